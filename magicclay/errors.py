@@ -1,0 +1,35 @@
+"""Exceptions that map to the documented exit codes of `magicclay-usd`.
+
+0 ok, 1 bug (any other exception), 2 bad input, 3 optimization failed,
+4 interrupted (a checkpoint was saved; `--resume` continues).
+"""
+
+EXIT_OK = 0
+EXIT_BUG = 1
+EXIT_BAD_INPUT = 2
+EXIT_OPTIMIZATION_FAILED = 3
+EXIT_INTERRUPTED = 4
+
+
+class MagicClayError(Exception):
+    """Base of every error the CLI reports as one line."""
+
+    exit_code = EXIT_BUG
+
+
+class InputError(MagicClayError):
+    """The user's file, prim, selection or option is unusable."""
+
+    exit_code = EXIT_BAD_INPUT
+
+
+class OptimizationError(MagicClayError):
+    """The optimization diverged or produced an invalid mesh."""
+
+    exit_code = EXIT_OPTIMIZATION_FAILED
+
+
+class Interrupted(MagicClayError):
+    """SIGINT/SIGTERM arrived; a checkpoint was written."""
+
+    exit_code = EXIT_INTERRUPTED

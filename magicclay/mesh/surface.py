@@ -1,0 +1,52 @@
+"""`SurfaceMesh`: the explicit half of the hybrid, as flat tensors plus attribute tables."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import torch
+
+
+@dataclass
+class SurfaceMesh:
+    """A triangle mesh with per-vertex and per-face attribute tables.
+
+    vertices: (V, 3) float, faces: (F, 3) int64, counter-clockwise = outward.
+    frozen: (V,) bool; frozen vertices never move and their attribute rows never change.
+    vertex_attrs / face_attrs: named columns with leading dimension V / F.
+      Floating columns are interpolated (barycentric average on split, survivor on collapse).
+      Integer and bool columns are identities: new vertices get -1 (False), survivors keep theirs.
+      Face columns are inherited from the parent face.
+    """
+
+    vertices: torch.Tensor
+    faces: torch.Tensor
+    frozen: torch.Tensor
+    vertex_attrs: dict[str, torch.Tensor] = field(default_factory=dict)
+    face_attrs: dict[str, torch.Tensor] = field(default_factory=dict)
+
+    @property
+    def num_vertices(self) -> int:
+        return int(self.vertices.shape[0])
+
+    @property
+    def num_faces(self) -> int:
+        return int(self.faces.shape[0])
+
+    @property
+    def device(self) -> torch.device:
+        return self.vertices.device
+
+    def with_vertices(self, vertices: torch.Tensor) -> "SurfaceMesh":
+        return replace(self, vertices=vertices)
+
+    def check_tables(self) -> None:
+        """Raise ValueError when a table's length disagrees with the mesh."""
+        if self.frozen.shape != (self.num_vertices,):
+            raise ValueError(f"frozen mask has shape {tuple(self.frozen.shape)}, mesh has {self.num_vertices} vertices")
+        for name, column in self.vertex_attrs.items():
+            if column.shape[0] != self.num_vertices:
+                raise ValueError(f"vertex attribute {name!r} has {column.shape[0]} rows, mesh has {self.num_vertices} vertices")
+        for name, column in self.face_attrs.items():
+            if column.shape[0] != self.num_faces:
+                raise ValueError(f"face attribute {name!r} has {column.shape[0]} rows, mesh has {self.num_faces} faces")

@@ -1,0 +1,33 @@
+"""Shared fixtures. Test data is read through `shared_data()` only."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+
+
+def shared_data(*parts: str) -> Path:
+    """Path inside `../shared/data` next to the repository root; skips nothing, fails loudly."""
+    path = REPO_ROOT.parent / "shared" / "data" / Path(*parts)
+    if not path.exists():
+        raise FileNotFoundError(f"shared test data missing: {path}")
+    return path
+
+
+@pytest.fixture(autouse=True)
+def _deterministic_torch():
+    torch.manual_seed(0)
+    yield
+
+
+def pytest_collection_modifyitems(config, items):
+    if torch.cuda.is_available():
+        return
+    skip_cuda = pytest.mark.skip(reason="no CUDA device on this machine")
+    for item in items:
+        if "cuda" in item.keywords:
+            item.add_marker(skip_cuda)
