@@ -1,0 +1,66 @@
+"""Atomic file writes and the advisory lock that serialises edits of one stage."""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import os
+import tempfile
+from pathlib import Path
+
+from pxr import Sdf
+
+from magicclay.errors import InputError
+
+
+def check_writable_folder(folder: Path, option: str = "output") -> None:
+    """Fail before any work when `folder` (or its nearest existing parent) cannot take new files."""
+    probe = folder
+    while not probe.exists():
+        probe = probe.parent
+    if not os.access(probe, os.W_OK | os.X_OK):
+        raise InputError(f"{folder}: {option} folder is not writable")
+
+
+@contextlib.contextmanager
+def temporary_path(final: Path):
+    """A temporary path beside `final` (same suffix, same filesystem); removed unless renamed."""
+    final.parent.mkdir(parents=True, exist_ok=True)
+    handle, name = tempfile.mkstemp(prefix=f".{final.stem}.", suffix=final.suffix, dir=final.parent)
+    os.close(handle)
+    temp = Path(name)
+    try:
+        yield temp
+    finally:
+        temp.unlink(missing_ok=True)
+
+
+def export_layer(layer: Sdf.Layer, final: Path, comment: str = "") -> None:
+    """Write `layer` to `final` through a temporary file and a rename."""
+    with temporary_path(final) as temp:
+        if not layer.Export(str(temp), comment=comment):
+            raise OSError(f"{final}: could not write layer")
+        os.replace(temp, final)
+
+
+def write_bytes(final: Path, data: bytes) -> None:
+    with temporary_path(final) as temp:
+        temp.write_bytes(data)
+        os.replace(temp, final)
+
+
+@contextlib.contextmanager
+def stage_lock(root_layer_path: Path, wait: bool = True):
+    """Advisory lock on a stage's root layer for the whole read-optimise-write of an edit."""
+    lock_path = root_layer_path.with_name(f".{root_layer_path.name}.magicclay.lock")
+    check_writable_folder(lock_path.parent, "stage")
+    with open(lock_path, "a+") as handle:
+        flags = fcntl.LOCK_EX if wait else fcntl.LOCK_EX | fcntl.LOCK_NB
+        try:
+            fcntl.flock(handle, flags)
+        except BlockingIOError:
+            raise InputError(f"{root_layer_path}: another magicclay-usd edit holds the lock") from None
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)

@@ -1,0 +1,70 @@
+"""`commit_edit`: author, validate and save one edit as a new history layer, root layer last."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from pxr import Sdf, Usd
+
+from magicclay.errors import OptimizationError
+from magicclay.mesh import SurfaceMesh
+from magicclay.usd.history import (
+    apply_edit_api,
+    check_root_can_take_history,
+    copy_stage_metadata,
+    history_folder,
+    new_edit_layer,
+    next_edit_number,
+    save_edit,
+    utc_now,
+)
+from magicclay.usd.read import EditInput
+from magicclay.usd.stage import open_stage
+from magicclay.usd.validate import check_mesh, validation_errors
+from magicclay.usd.write import WriteSummary, author_edit
+
+
+@dataclass
+class CommittedEdit:
+    edit_id: str
+    number: int
+    layer_path: Path
+    root_path: Path
+    summary: WriteSummary
+
+
+def compose_with(stage: Usd.Stage, edit_layer: Sdf.Layer) -> Usd.Stage:
+    """An in-memory stage: `edit_layer` over the whole of `stage`'s root layer, metadata copied."""
+    source = stage.GetRootLayer()
+    root = Sdf.Layer.CreateAnonymous("magicclay-preview.usda")
+    copy_stage_metadata(stage, root)
+    root.subLayerPaths = [edit_layer.identifier, source.identifier]
+    composed = Usd.Stage.Open(root)
+    composed.SetEditTarget(edit_layer)
+    return composed
+
+
+def commit_edit(
+    stage_path: Path,
+    edit_input: EditInput,
+    mesh: SurfaceMesh,
+    provenance: dict,
+    label: str,
+    output: Path | None = None,
+) -> CommittedEdit:
+    """Write `mesh` as the next edit of the stage at `stage_path` (or of a new shot layer `output`)."""
+    stage = open_stage(stage_path)
+    check_root_can_take_history(stage, edit_input.prim_path, output)
+    root_path = output if output is not None else Path(stage.GetRootLayer().realPath)
+    number = next_edit_number(stage.GetRootLayer(), history_folder(root_path))
+    provenance = {**provenance, "date": provenance.get("date") or utc_now()}
+    edit_id, edit_layer = new_edit_layer(number, label, provenance)
+    composed = compose_with(stage, edit_layer)
+    summary = author_edit(composed, edit_input, mesh)
+    apply_edit_api(composed.GetPrimAtPath(edit_input.prim_path), edit_id, number, provenance)
+    problems = check_mesh(composed, edit_input.prim_path, baseline_errors=validation_errors(stage))
+    if problems:
+        raise OptimizationError(f"{edit_input.prim_path}: the written edit does not validate: {problems[0]}")
+    layer_path, root_path = save_edit(stage, edit_layer, edit_id, output, comment=f"magicclay-usd {edit_id}")
+    return CommittedEdit(edit_id=edit_id, number=number, layer_path=layer_path, root_path=root_path, summary=summary)

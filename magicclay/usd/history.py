@@ -1,0 +1,208 @@
+"""The edit history: each edit is a layer file in the root layer's sublayers, strongest first.
+
+Layout beside the root layer `shot.usda`:
+    shot.magicclay/edit-0001-<slug>.usdc   (+ its textures beside it)
+    shot.magicclay/edit-0002-<slug>.usdc
+and `shot.usda` sublayers [@shot.magicclay/edit-0002-…@, @shot.magicclay/edit-0001-…@, …].
+Provenance lives in each layer's customLayerData["magicclay"] (a JSON string: Python lists
+break layer metadata) and in MagicClayEditAPI on the edited prim.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import os
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+from pxr import Sdf, Usd, UsdGeom
+
+import magicclay
+from magicclay.errors import InputError
+from magicclay.usd.atomic import check_writable_folder, export_layer
+
+HISTORY_KEY = "magicclay"
+EDIT_LAYER_PATTERN = re.compile(r"edit-(\d{4})-[a-z0-9-]*\.usd[ac]?$")
+EDIT_API = "MagicClayEditAPI"
+SLUG_LENGTH = 32
+WRITABLE_ROOT_SUFFIXES = (".usda", ".usdc", ".usd")
+STAGE_METADATA = ("upAxis", "metersPerUnit", "defaultPrim", "startTimeCode", "endTimeCode", "timeCodesPerSecond", "framesPerSecond")
+
+
+@dataclass
+class EditRecord:
+    """One history entry as stored in its layer."""
+
+    number: int
+    edit_id: str
+    layer_path: str
+    sublayer_path: str
+    provenance: dict
+    muted: bool = False
+
+    def to_json(self) -> dict:
+        return {"number": self.number, "edit_id": self.edit_id, "layer": self.layer_path, "muted": self.muted, **self.provenance}
+
+
+def slugify(text: str) -> str:
+    slug = re.sub(r"[^a-z0-9]+", "-", text.lower()).strip("-")[:SLUG_LENGTH].strip("-")
+    return slug or "edit"
+
+
+def history_folder(root_layer_path: Path) -> Path:
+    return root_layer_path.with_name(f"{root_layer_path.stem}.magicclay")
+
+
+def list_edits(root_layer: Sdf.Layer, muted: set[str] | None = None) -> list[EditRecord]:
+    """Edits in the root layer's sublayers, strongest first."""
+    records = []
+    for sublayer in root_layer.subLayerPaths:
+        name = Path(sublayer).name
+        match = EDIT_LAYER_PATTERN.match(name)
+        if not match:
+            continue
+        resolved = root_layer.ComputeAbsolutePath(sublayer)
+        layer = Sdf.Layer.FindOrOpen(resolved)
+        provenance = json.loads(layer.customLayerData.get(HISTORY_KEY, "{}")) if layer else {}
+        records.append(
+            EditRecord(
+                number=int(match.group(1)),
+                edit_id=Path(name).stem,
+                layer_path=resolved,
+                sublayer_path=sublayer,
+                provenance=provenance,
+                muted=bool(muted) and resolved in muted,
+            )
+        )
+    return records
+
+
+def next_edit_number(root_layer: Sdf.Layer, folder: Path) -> int:
+    """One more than any edit in the sublayers or already on disk (a reverted number is never reused)."""
+    numbers = [r.number for r in list_edits(root_layer)]
+    if folder.exists():
+        numbers += [int(m.group(1)) for m in (EDIT_LAYER_PATTERN.match(p.name) for p in folder.iterdir()) if m]
+    return max(numbers, default=0) + 1
+
+
+def new_edit_layer(number: int, label: str, provenance: dict) -> tuple[str, Sdf.Layer]:
+    """An anonymous layer for edit `number`, provenance stored JSON-safe."""
+    edit_id = f"edit-{number:04d}-{slugify(label)}"
+    layer = Sdf.Layer.CreateAnonymous(f"{edit_id}.usdc")
+    record = {**provenance, "edit_id": edit_id, "number": number, "tool_version": magicclay.__version__}
+    layer.customLayerData = {HISTORY_KEY: json.dumps(record, sort_keys=True)}
+    return edit_id, layer
+
+
+def apply_edit_api(prim: Usd.Prim, edit_id: str, number: int, provenance: dict) -> None:
+    """Provenance of the edit on the prim (authored into the stage's current edit target)."""
+    prim.ApplyAPI(EDIT_API)
+    values = {
+        "magicclay:editId": edit_id,
+        "magicclay:editNumber": number,
+        "magicclay:guidance": provenance.get("guidance", ""),
+        "magicclay:prompt": provenance.get("prompt") or "",
+        "magicclay:seed": int(provenance.get("seed", 0)),
+        "magicclay:date": provenance.get("date", ""),
+        "magicclay:toolVersion": magicclay.__version__,
+    }
+    for name, value in values.items():
+        prim.GetAttribute(name).Set(value)
+    if provenance.get("reference"):
+        prim.GetAttribute("magicclay:reference").Set(Sdf.AssetPath(provenance["reference"]))
+
+
+def utc_now() -> str:
+    return dt.datetime.now(dt.timezone.utc).replace(microsecond=0).isoformat()
+
+
+def check_root_can_take_history(stage: Usd.Stage, prim_path: str, output: Path | None) -> None:
+    """Edit layers go below the root layer, so the root must not hold opinions on the edited prim."""
+    root = stage.GetRootLayer()
+    if output is not None:
+        return
+    root_path = Path(root.realPath or root.identifier)
+    if root_path.suffix not in WRITABLE_ROOT_SUFFIXES:
+        raise InputError(f"{root_path}: a {root_path.suffix} root layer cannot take edit sublayers; pass --output SHOT.usda")
+    spec = root.GetPrimAtPath(prim_path)
+    if spec and _has_geometry_opinions(spec):
+        raise InputError(
+            f"{root_path}: the root layer itself defines {prim_path}; edits are sublayers and would lose to it — pass --output SHOT.usda"
+        )
+    check_writable_folder(root_path.parent, "stage")
+
+
+def _has_geometry_opinions(spec: Sdf.PrimSpec) -> bool:
+    if any(True for _ in spec.properties):
+        return True
+    return any(_has_geometry_opinions(child) for child in spec.nameChildren)
+
+
+def save_edit(
+    stage: Usd.Stage, edit_layer: Sdf.Layer, edit_id: str, output: Path | None, comment: str
+) -> tuple[Path, Path]:
+    """Write the edit layer, then (last) the root layer that lists it. Returns (layer path, root path)."""
+    source_root = stage.GetRootLayer()
+    root_path = output if output is not None else Path(source_root.realPath)
+    folder = history_folder(root_path)
+    check_writable_folder(folder, "history")
+    layer_path = folder / f"{edit_id}.usdc"
+    export_layer(edit_layer, layer_path, comment=comment)
+    sublayer = os.path.relpath(layer_path, root_path.parent)
+    if output is not None:
+        root = _new_shot_layer(stage, output, sublayer)
+    else:
+        root = Sdf.Layer.FindOrOpen(str(root_path))
+        root.subLayerPaths.insert(0, sublayer)
+    export_layer(root, root_path, comment="magicclay-usd history")
+    if output is None:
+        root.Reload(force=True)
+    return layer_path, root_path
+
+
+def _new_shot_layer(stage: Usd.Stage, output: Path, first_sublayer: str) -> Sdf.Layer:
+    if output.suffix not in WRITABLE_ROOT_SUFFIXES:
+        raise InputError(f"--output {output}: must end in .usda, .usdc or .usd")
+    source = stage.GetRootLayer()
+    layer = Sdf.Layer.CreateAnonymous(output.name)
+    copy_stage_metadata(stage, layer)
+    source_path = source.realPath or source.identifier
+    layer.subLayerPaths = [first_sublayer, os.path.relpath(source_path, output.parent)]
+    return layer
+
+
+def copy_stage_metadata(stage: Usd.Stage, layer: Sdf.Layer) -> None:
+    """Stage metadata is read from the root layer only, so a new root layer must carry it."""
+    source, target = stage.GetRootLayer().pseudoRoot, layer.pseudoRoot
+    for key in STAGE_METADATA:
+        if source.HasInfo(key):
+            target.SetInfo(key, source.GetInfo(key))
+    if not target.HasInfo("upAxis"):
+        target.SetInfo("upAxis", UsdGeom.GetStageUpAxis(stage))
+    if not target.HasInfo("metersPerUnit"):
+        target.SetInfo("metersPerUnit", UsdGeom.GetStageMetersPerUnit(stage))
+
+
+def revert(root_layer_path: Path, keep: int, delete: bool = False) -> list[EditRecord]:
+    """Drop every edit numbered above `keep` from the sublayers (files kept unless `delete`)."""
+    root = Sdf.Layer.FindOrOpen(str(root_layer_path))
+    if root is None:
+        raise InputError(f"{root_layer_path}: cannot open the root layer")
+    removed = [r for r in list_edits(root) if r.number > keep]
+    if not removed:
+        return []
+    paths = {r.sublayer_path for r in removed}
+    root.subLayerPaths = [p for p in root.subLayerPaths if p not in paths]
+    export_layer(root, root_layer_path, comment="magicclay-usd revert")
+    root.Reload(force=True)
+    if delete:
+        for record in removed:
+            Path(record.layer_path).unlink(missing_ok=True)
+    return removed
+
+
+def mute_edit(stage: Usd.Stage, record: EditRecord, muted: bool = True) -> None:
+    """Preview a revert in this session only (usdview's Layer Stack mutes the same way)."""
+    (stage.MuteLayer if muted else stage.UnmuteLayer)(record.layer_path)

@@ -1,0 +1,235 @@
+"""`read_edit_input`: everything the optimizer and the layer writer need from a stage, read once."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from pxr import Gf, Usd, UsdGeom, UsdShade, UsdSkel
+
+from magicclay.errors import InputError
+from magicclay.mesh import SurfaceMesh
+from magicclay.mesh.weld import weld
+from magicclay.usd.primvars import MeshSizes, PrimvarData, read_primvars
+from magicclay.usd.selection import read_selection
+from magicclay.usd.skin import SkinBinding, read_skin
+from magicclay.usd.stage import find_mesh, open_stage
+
+# Vertex attribute columns of the welded SurfaceMesh (see SurfaceMesh's transfer rules).
+SOURCE_INDEX = "source_index"
+SOURCE_TRIANGLE = "source_triangle"
+SKIN_WEIGHTS = "skin_weights"
+PRIMVAR_PREFIX = "primvar:"
+BLENDSHAPE_PREFIX = "blendshape:"
+
+
+@dataclass
+class SubsetData:
+    name: str
+    element_type: str
+    family: str
+    indices: np.ndarray
+
+
+@dataclass
+class BlendShapeData:
+    path: str
+    offsets: np.ndarray  # (N, 3) dense over the mesh's points, zero where the shape does not move a point
+    normal_offsets: np.ndarray | None
+
+
+@dataclass
+class EditInput:
+    """The mesh prim to edit, as arrays exactly as authored plus a welded triangle mesh.
+
+    points (N, 3) float32 in the mesh's local space; counts (P,), indices (C,) as authored.
+    triangles (T, 3) index points; tri_face (T,) is each triangle's polygon; tri_corner (T, 3)
+    each corner's position in the face-vertex list (for faceVarying data).
+    point_to_welded (N,) maps points to welded vertices (W), first occurrence first.
+    """
+
+    stage_path: Path
+    prim_path: str
+    up_axis: str
+    meters_per_unit: float
+    points: np.ndarray
+    counts: np.ndarray
+    indices: np.ndarray
+    triangles: np.ndarray
+    tri_face: np.ndarray
+    tri_corner: np.ndarray
+    point_to_welded: np.ndarray
+    welded_points: np.ndarray
+    selected_faces: np.ndarray
+    primvars: dict[str, PrimvarData]
+    normals: np.ndarray | None
+    normals_interpolation: str | None
+    skin: SkinBinding | None
+    blend_shapes: list[BlendShapeData]
+    subsets: list[SubsetData]
+    material_binding: str | None
+    local_to_world: Gf.Matrix4d
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def sizes(self) -> MeshSizes:
+        return MeshSizes(points=len(self.points), faces=len(self.counts), face_vertices=len(self.indices))
+
+    @property
+    def selected_triangles(self) -> np.ndarray:
+        return self.selected_faces[self.tri_face]
+
+    def frozen_welded(self) -> np.ndarray:
+        """(W,) bool: welded vertices touching an unselected face never move."""
+        frozen = np.zeros(len(self.welded_points), dtype=bool)
+        frozen[self.point_to_welded[self.triangles[~self.selected_triangles]].ravel()] = True
+        return frozen
+
+    def surface_mesh(self, device: str | torch.device = "cpu") -> SurfaceMesh:
+        """The welded triangle mesh with every per-vertex quantity in its attribute table."""
+        first_point = first_points(self.point_to_welded, len(self.welded_points))
+        vertex_attrs = {SOURCE_INDEX: torch.arange(len(self.welded_points), dtype=torch.long)}
+        for name, primvar in self.primvars.items():
+            if primvar.interpolation in (UsdGeom.Tokens.vertex, UsdGeom.Tokens.varying) and primvar.is_transferable and not name.startswith("skel:"):
+                per_point = flattened(primvar).reshape(len(self.points), -1)
+                vertex_attrs[PRIMVAR_PREFIX + name] = torch.from_numpy(per_point[first_point].astype(np.float32))
+        if self.skin is not None:
+            vertex_attrs[SKIN_WEIGHTS] = torch.from_numpy(self.skin.dense[first_point])
+        for shape in self.blend_shapes:
+            vertex_attrs[BLENDSHAPE_PREFIX + shape.path] = torch.from_numpy(shape.offsets[first_point].astype(np.float32))
+        mesh = SurfaceMesh(
+            vertices=torch.from_numpy(self.welded_points.copy()),
+            faces=torch.from_numpy(self.point_to_welded[self.triangles]),
+            frozen=torch.from_numpy(self.frozen_welded()),
+            vertex_attrs=vertex_attrs,
+            face_attrs={SOURCE_TRIANGLE: torch.arange(len(self.triangles), dtype=torch.long)},
+        )
+        return _to_device(mesh, device)
+
+
+def _to_device(mesh: SurfaceMesh, device) -> SurfaceMesh:
+    return SurfaceMesh(
+        vertices=mesh.vertices.to(device),
+        faces=mesh.faces.to(device),
+        frozen=mesh.frozen.to(device),
+        vertex_attrs={k: v.to(device) for k, v in mesh.vertex_attrs.items()},
+        face_attrs={k: v.to(device) for k, v in mesh.face_attrs.items()},
+    )
+
+
+def first_points(point_to_welded: np.ndarray, num_welded: int) -> np.ndarray:
+    """(W,) the lowest original point index of each welded vertex."""
+    first = np.full(num_welded, len(point_to_welded), dtype=np.int64)
+    np.minimum.at(first, point_to_welded, np.arange(len(point_to_welded)))
+    return first
+
+
+def flattened(primvar: PrimvarData) -> np.ndarray:
+    """Values per addressed element (indices resolved)."""
+    return primvar.values[primvar.indices] if primvar.indices is not None else primvar.values
+
+
+def triangulate(counts: np.ndarray, indices: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Fan-triangulate polygons: (triangles (T,3) point ids, tri_face (T,), tri_corner (T,3) face-vertex ids)."""
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    fan = np.maximum(counts - 2, 0)
+    tri_face = np.repeat(np.arange(counts.size), fan)
+    offset_in_face = np.arange(tri_face.size) - np.repeat(np.cumsum(fan) - fan, fan)
+    base = starts[tri_face]
+    tri_corner = np.stack([base, base + offset_in_face + 1, base + offset_in_face + 2], axis=1)
+    return indices[tri_corner], tri_face, tri_corner
+
+
+def read_edit_input(stage_or_path, prim_path: str | None = None, selection: str | None = None, require_selection: bool = True) -> EditInput:
+    """Read the mesh to edit from a stage (path or opened Usd.Stage)."""
+    stage = stage_or_path if isinstance(stage_or_path, Usd.Stage) else open_stage(stage_or_path)
+    mesh = find_mesh(stage, prim_path)
+    where = str(mesh.GetPath())
+    points = np.asarray(mesh.GetPointsAttr().Get() or [], dtype=np.float32)
+    counts = np.asarray(mesh.GetFaceVertexCountsAttr().Get() or [], dtype=np.int64)
+    indices = np.asarray(mesh.GetFaceVertexIndicesAttr().Get() or [], dtype=np.int64)
+    _check_topology(where, points, counts, indices)
+    triangles, tri_face, tri_corner = triangulate(counts, indices)
+    welded_points, _, point_to_welded = weld(torch.from_numpy(points.copy()), torch.from_numpy(triangles))
+    selected = (
+        read_selection(mesh, selection, counts, indices, len(points))
+        if require_selection or selection
+        else np.ones(counts.size, dtype=bool)
+    )
+    normals_attr = mesh.GetNormalsAttr()
+    normals = normals_attr.Get()
+    return EditInput(
+        stage_path=Path(stage.GetRootLayer().realPath or stage.GetRootLayer().identifier),
+        prim_path=where,
+        up_axis=str(UsdGeom.GetStageUpAxis(stage)),
+        meters_per_unit=float(UsdGeom.GetStageMetersPerUnit(stage)),
+        points=points,
+        counts=counts,
+        indices=indices,
+        triangles=triangles,
+        tri_face=tri_face,
+        tri_corner=tri_corner,
+        point_to_welded=point_to_welded.numpy(),
+        welded_points=welded_points.numpy(),
+        selected_faces=selected,
+        primvars=read_primvars(mesh),
+        normals=np.asarray(normals, dtype=np.float32) if normals is not None else None,
+        normals_interpolation=str(mesh.GetNormalsInterpolation()) if normals is not None else None,
+        skin=read_skin(mesh, len(points)),
+        blend_shapes=_read_blend_shapes(mesh, len(points)),
+        subsets=_read_subsets(mesh),
+        material_binding=_material_binding(mesh),
+        local_to_world=UsdGeom.Xformable(mesh).ComputeLocalToWorldTransform(Usd.TimeCode.Default()),
+    )
+
+
+def _check_topology(where: str, points: np.ndarray, counts: np.ndarray, indices: np.ndarray) -> None:
+    if points.size == 0 or counts.size == 0:
+        raise InputError(f"{where}: mesh has no points or no faces")
+    if not np.isfinite(points).all():
+        bad = int(np.flatnonzero(~np.isfinite(points).all(axis=1))[0])
+        raise InputError(f"{where}: point {bad} is not finite (NaN or inf)")
+    if counts.min() < 3:
+        raise InputError(f"{where}: face {int(np.argmin(counts))} has {int(counts.min())} vertices")
+    if counts.sum() != indices.size:
+        raise InputError(f"{where}: faceVertexCounts sum to {int(counts.sum())} but there are {indices.size} faceVertexIndices")
+    if indices.min() < 0 or indices.max() >= len(points):
+        raise InputError(f"{where}: faceVertexIndices reach {int(indices.max())} but there are {len(points)} points")
+
+
+def _read_subsets(mesh: UsdGeom.Mesh) -> list[SubsetData]:
+    return [
+        SubsetData(
+            name=s.GetPrim().GetName(),
+            element_type=str(s.GetElementTypeAttr().Get()),
+            family=str(s.GetFamilyNameAttr().Get() or ""),
+            indices=np.asarray(s.GetIndicesAttr().Get() or [], dtype=np.int64),
+        )
+        for s in UsdGeom.Subset.GetAllGeomSubsets(mesh)
+    ]
+
+
+def _read_blend_shapes(mesh: UsdGeom.Mesh, num_points: int) -> list[BlendShapeData]:
+    binding = UsdSkel.BindingAPI(mesh.GetPrim())
+    targets = binding.GetBlendShapeTargetsRel().GetTargets() if binding.GetBlendShapeTargetsRel() else []
+    shapes = []
+    for target in targets:
+        shape = UsdSkel.BlendShape(mesh.GetPrim().GetStage().GetPrimAtPath(target))
+        if not shape:
+            raise InputError(f"{mesh.GetPath()}: skel:blendShapeTargets points at {target}, which is not a BlendShape")
+        offsets = np.asarray(shape.GetOffsetsAttr().Get() or [], dtype=np.float32).reshape(-1, 3)
+        point_indices = shape.GetPointIndicesAttr().Get()
+        dense = np.zeros((num_points, 3), dtype=np.float32)
+        rows = np.asarray(point_indices, dtype=np.int64) if point_indices else np.arange(len(offsets))
+        if len(rows) != len(offsets) or (rows.size and rows.max() >= num_points):
+            raise InputError(f"{target}: offsets and pointIndices disagree with the mesh's {num_points} points")
+        dense[rows] = offsets
+        shapes.append(BlendShapeData(path=str(target), offsets=dense, normal_offsets=None))
+    return shapes
+
+
+def _material_binding(mesh: UsdGeom.Mesh) -> str | None:
+    material, _ = UsdShade.MaterialBindingAPI(mesh.GetPrim()).ComputeBoundMaterial()
+    return str(material.GetPath()) if material else None

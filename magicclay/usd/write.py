@@ -1,0 +1,268 @@
+"""The layer writer: one `over` on the edited prim that leaves no primvar stale.
+
+Rules (docs/usd.md): vertex/varying primvars keep their values on surviving input points and
+take the mesh's interpolated attribute columns on new points; faceVarying data is kept on
+unselected polygons and interpolated from the parent triangle on new ones; uniform data is
+inherited from the parent polygon; constant data is left alone; normals are recomputed where
+the surface changed; skin weights are re-sparsified to the input's influence count; anything
+we cannot move is blocked, with a warning.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from pxr import Sdf, Usd, UsdGeom, UsdSkel, Vt
+
+from magicclay.mesh import SurfaceMesh
+from magicclay.mesh.attributes import resparsify_weights
+from magicclay.usd.primvars import PrimvarData, vt_array, vt_int_array
+from magicclay.usd.read import BLENDSHAPE_PREFIX, PRIMVAR_PREFIX, SKIN_WEIGHTS, SOURCE_INDEX, EditInput, flattened
+from magicclay.usd.skin import JOINT_INDICES, JOINT_WEIGHTS
+from magicclay.usd.transfer import OutputLayout, layout_output, parent_barycentrics, vertex_normals
+
+NORMALS = "normals"
+POINT_INTERPOLATIONS = (UsdGeom.Tokens.vertex, UsdGeom.Tokens.varying)
+
+
+@dataclass
+class WriteSummary:
+    """What the writer did, for the JSON report."""
+
+    points: int
+    faces: int
+    new_points: int
+    kept_faces: int
+    new_faces: int
+    transferred: list[str] = field(default_factory=list)
+    blocked: list[str] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
+
+
+def author_edit(stage: Usd.Stage, edit_input: EditInput, mesh: SurfaceMesh) -> WriteSummary:
+    """Author `mesh` over `edit_input.prim_path` into the stage's current edit target."""
+    layout = layout_output(edit_input, mesh)
+    prim = stage.GetPrimAtPath(edit_input.prim_path)
+    usd_mesh = UsdGeom.Mesh(prim)
+    usd_mesh.GetPointsAttr().Set(Vt.Vec3fArray.FromNumpy(layout.points))
+    usd_mesh.GetFaceVertexCountsAttr().Set(vt_int_array(layout.counts))
+    usd_mesh.GetFaceVertexIndicesAttr().Set(vt_int_array(layout.indices))
+    usd_mesh.GetExtentAttr().Set(UsdGeom.PointBased.ComputeExtent(Vt.Vec3fArray.FromNumpy(layout.points)))
+    summary = WriteSummary(
+        points=len(layout.points),
+        faces=len(layout.counts),
+        new_points=layout.num_new_points,
+        kept_faces=len(layout.kept_faces),
+        new_faces=len(layout.new_triangles),
+    )
+    context = _TransferContext(edit_input, mesh, layout)
+    _author_normals(usd_mesh, context, summary)
+    api = UsdGeom.PrimvarsAPI(prim)
+    for name, primvar in edit_input.primvars.items():
+        if name in (JOINT_INDICES, JOINT_WEIGHTS, NORMALS) or primvar.interpolation == UsdGeom.Tokens.constant:
+            continue
+        target = api.GetPrimvar(name)
+        if not primvar.is_transferable:
+            _block(target, summary, f"primvars:{name} ({primvar.type_name}) cannot be transferred; blocked")
+            continue
+        moved = context.transfer(primvar)
+        _set_primvar(target, moved)
+        summary.transferred.append(name)
+    if edit_input.skin is not None:
+        _author_skin(prim, context)
+        summary.transferred.append("skel:jointIndices/jointWeights")
+    _author_blend_shapes(stage, context, summary)
+    _author_subsets(stage, context)
+    return summary
+
+
+class _TransferContext:
+    """Per-element sources of the output layout, shared by every primvar."""
+
+    def __init__(self, edit_input: EditInput, mesh: SurfaceMesh, layout: OutputLayout):
+        self.edit_input, self.mesh, self.layout = edit_input, mesh, layout
+        self.new_points = np.flatnonzero(layout.point_source < 0)
+        row_of_point = np.full(len(layout.points), -1, dtype=np.int64)
+        row_of_point[layout.vertex_point] = np.arange(len(layout.vertex_point))
+        self.new_point_rows = row_of_point[self.new_points]
+        self.corner_source = layout.corner_source
+        self._weights = None
+
+    @property
+    def corner_weights(self) -> np.ndarray:
+        if self._weights is None:
+            self._weights = parent_barycentrics(self.edit_input, self.layout)
+        return self._weights
+
+    def column(self, name: str) -> np.ndarray:
+        return self.mesh.vertex_attrs[name].detach().cpu().numpy()[self.new_point_rows]
+
+    def transfer(self, primvar: PrimvarData) -> PrimvarData:
+        if primvar.interpolation in POINT_INTERPOLATIONS:
+            new_values = self.column(PRIMVAR_PREFIX + primvar.name) if len(self.new_points) else None
+            return _move_elements(primvar, self.layout.point_source, new_values)
+        if primvar.interpolation == UsdGeom.Tokens.faceVarying:
+            return _move_elements(primvar, self.corner_source, self._interpolated_corners(primvar))
+        return _move_elements(primvar, self.layout.face_source, None)
+
+    def _interpolated_corners(self, primvar: PrimvarData) -> np.ndarray:
+        if not len(self.layout.new_triangles):
+            return None
+        per_corner = flattened(primvar).reshape(len(self.edit_input.indices), -1)
+        parent_corners = self.edit_input.tri_corner[self.layout.new_parent_triangle]
+        values = per_corner[parent_corners]
+        if values.dtype.kind == "f":
+            blended = (values.astype(np.float64) * self.corner_weights[..., None]).sum(axis=2)
+        else:
+            nearest = np.argmax(self.corner_weights, axis=-1)
+            blended = np.take_along_axis(values, nearest[..., None, None], axis=2)[:, :, 0]
+        return blended.reshape(-1, per_corner.shape[1]).astype(values.dtype)
+
+
+def _move_elements(primvar: PrimvarData, element_source: np.ndarray, new_values) -> PrimvarData:
+    """Re-lay `primvar` over output elements: source >= 0 copies that input element, -1 takes new rows in order.
+
+    Indexed primvars keep their value array as a prefix and their indices on copied elements.
+    """
+    size = primvar.element_size
+    keep = element_source >= 0
+    block = element_source[keep, None] * size + np.arange(size)
+    new_count = int((~keep).sum())
+    if primvar.indices is not None:
+        indices = np.empty((len(element_source), size), dtype=np.int64)
+        indices[keep] = primvar.indices[block]
+        values = primvar.values
+        if new_count:
+            new_rows = np.asarray(new_values).reshape(new_count * size, *primvar.values.shape[1:])
+            indices[~keep] = len(values) + np.arange(new_count * size).reshape(new_count, size)
+            values = np.concatenate([values, new_rows.astype(values.dtype)])
+        return _replaced(primvar, values, indices.ravel())
+    trailing = primvar.values.shape[1:]
+    values = np.empty((len(element_source), size, *trailing), dtype=primvar.values.dtype)
+    values[keep] = primvar.values[block]
+    if new_count:
+        values[~keep] = np.asarray(new_values).reshape(new_count, size, *trailing).astype(values.dtype)
+    return _replaced(primvar, values.reshape(-1, *trailing), None)
+
+
+def _replaced(primvar: PrimvarData, values: np.ndarray, indices) -> PrimvarData:
+    return PrimvarData(primvar.name, primvar.type_name, primvar.interpolation, primvar.element_size, values, indices)
+
+
+def _set_primvar(target: UsdGeom.Primvar, data: PrimvarData) -> None:
+    target.Set(vt_array(data.type_name, data.values))
+    if data.indices is not None:
+        target.SetIndices(vt_int_array(data.indices))
+    elif target.IsIndexed():
+        target.BlockIndices()
+
+
+def _block(target: UsdGeom.Primvar, summary: WriteSummary, message: str) -> None:
+    target.GetAttr().Block()
+    if target.IsIndexed():
+        target.BlockIndices()
+    summary.blocked.append(target.GetPrimvarName())
+    summary.warnings.append(message)
+
+
+def _author_normals(usd_mesh: UsdGeom.Mesh, context: _TransferContext, summary: WriteSummary) -> None:
+    """Normals keep their input values on frozen elements and are recomputed everywhere else."""
+    layout, edit_input = context.layout, context.edit_input
+    fresh = vertex_normals(layout.points, layout.counts, layout.indices)
+    frozen_points = np.zeros(len(layout.points), dtype=bool)
+    frozen_input = edit_input.frozen_welded()[edit_input.point_to_welded]
+    frozen_points[: len(frozen_input)] = frozen_input & (layout.point_source[: len(frozen_input)] >= 0)
+    sources = []
+    if edit_input.normals is not None:
+        sources.append((usd_mesh.GetNormalsAttr(), edit_input.normals, edit_input.normals_interpolation, None))
+    if NORMALS in edit_input.primvars:
+        primvar = edit_input.primvars[NORMALS]
+        sources.append((None, flattened(primvar), primvar.interpolation, primvar))
+    for attr, values, interpolation, primvar in sources:
+        if interpolation in POINT_INTERPOLATIONS:
+            out = fresh.copy()
+            out[frozen_points] = values.reshape(-1, 3)[layout.point_source[frozen_points]]
+        elif interpolation == UsdGeom.Tokens.faceVarying:
+            out = fresh[layout.indices]
+            kept = context.corner_source >= 0
+            out[kept] = values.reshape(-1, 3)[context.corner_source[kept]]
+        else:
+            summary.warnings.append(f"normals with {interpolation} interpolation are kept as authored")
+            continue
+        array = Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(out, dtype=np.float32))
+        if attr is not None:
+            attr.Set(array)
+        else:
+            target = UsdGeom.PrimvarsAPI(usd_mesh.GetPrim()).GetPrimvar(NORMALS)
+            target.Set(array)
+            if target.IsIndexed():
+                target.BlockIndices()
+        summary.transferred.append("normals" if attr is not None else "primvars:normals")
+
+
+def _author_skin(prim: Usd.Prim, context: _TransferContext) -> None:
+    skin, layout = context.edit_input.skin, context.layout
+    k = skin.influences
+    indices = np.zeros((len(layout.points), k), dtype=np.int32)
+    weights = np.zeros((len(layout.points), k), dtype=np.float32)
+    kept = layout.point_source >= 0
+    indices[kept] = skin.joint_indices[layout.point_source[kept]]
+    weights[kept] = skin.joint_weights[layout.point_source[kept]]
+    if len(context.new_points):
+        new_idx, new_w = resparsify_weights(torch.from_numpy(context.column(SKIN_WEIGHTS)), k)
+        indices[~kept] = new_idx.numpy()
+        weights[~kept] = new_w.numpy()
+    binding = UsdSkel.BindingAPI(prim)
+    binding.GetJointIndicesPrimvar().Set(Vt.IntArray.FromNumpy(indices.ravel()))
+    binding.GetJointWeightsPrimvar().Set(Vt.FloatArray.FromNumpy(weights.ravel()))
+
+
+def _author_blend_shapes(stage: Usd.Stage, context: _TransferContext, summary: WriteSummary) -> None:
+    layout = context.layout
+    kept = layout.point_source >= 0
+    for shape in context.edit_input.blend_shapes:
+        dense = np.zeros((len(layout.points), 3), dtype=np.float32)
+        dense[kept] = shape.offsets[layout.point_source[kept]]
+        if len(context.new_points):
+            dense[~kept] = context.column(BLENDSHAPE_PREFIX + shape.path)
+        moved = np.flatnonzero(np.abs(dense).max(axis=1) > 0)
+        blend = UsdSkel.BlendShape(stage.GetPrimAtPath(shape.path))
+        blend.GetOffsetsAttr().Set(Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(dense[moved])))
+        blend.GetPointIndicesAttr().Set(vt_int_array(moved))
+        if blend.GetNormalOffsetsAttr().HasAuthoredValue():
+            blend.GetNormalOffsetsAttr().Block()
+            summary.warnings.append(f"{shape.path}: normalOffsets blocked (recomputed by the renderer)")
+        summary.transferred.append(shape.path)
+
+
+def _author_subsets(stage: Usd.Stage, context: _TransferContext) -> None:
+    """Face subsets follow their faces (new faces inherit the parent polygon); point subsets follow points."""
+    layout, edit_input = context.layout, context.edit_input
+    mesh_path = Sdf.Path(edit_input.prim_path)
+    for subset in edit_input.subsets:
+        if subset.element_type == UsdGeom.Tokens.face:
+            member = np.zeros(len(edit_input.counts), dtype=bool)
+            member[subset.indices] = True
+            indices = np.flatnonzero(member[layout.face_source])
+        elif subset.element_type == UsdGeom.Tokens.point:
+            indices = _point_subset(subset.indices, layout, len(edit_input.points))
+        else:
+            continue
+        prim = stage.GetPrimAtPath(mesh_path.AppendChild(subset.name))
+        UsdGeom.Subset(prim).GetIndicesAttr().Set(vt_int_array(indices))
+
+
+def _point_subset(members: np.ndarray, layout: OutputLayout, num_input_points: int) -> np.ndarray:
+    """Surviving members stay; a new point joins when a new face around it touches a member."""
+    is_member = np.zeros(num_input_points, dtype=bool)
+    is_member[members] = True
+    out = np.zeros(len(layout.points), dtype=bool)
+    kept = layout.point_source >= 0
+    out[kept] = is_member[layout.point_source[kept]]
+    if len(layout.new_triangles):
+        touches_member = out[layout.new_triangles].any(axis=1)
+        new_corners = layout.new_triangles[touches_member].ravel()
+        out[new_corners[layout.point_source[new_corners] < 0]] = True
+    return np.flatnonzero(out)
