@@ -127,17 +127,17 @@ def check_root_can_take_history(stage: Usd.Stage, prim_path: str, output: Path |
     if root_path.suffix not in WRITABLE_ROOT_SUFFIXES:
         raise InputError(f"{root_path}: a {root_path.suffix} root layer cannot take edit sublayers; pass --output SHOT.usda")
     spec = root.GetPrimAtPath(prim_path)
-    if spec and _has_geometry_opinions(spec):
+    if spec and has_opinions_on(spec):
         raise InputError(
             f"{root_path}: the root layer itself defines {prim_path}; edits are sublayers and would lose to it — pass --output SHOT.usda"
         )
     check_writable_folder(root_path.parent, "stage")
 
 
-def _has_geometry_opinions(spec: Sdf.PrimSpec) -> bool:
+def has_opinions_on(spec: Sdf.PrimSpec) -> bool:
     if any(True for _ in spec.properties):
         return True
-    return any(_has_geometry_opinions(child) for child in spec.nameChildren)
+    return any(has_opinions_on(child) for child in spec.nameChildren)
 
 
 def save_edit(

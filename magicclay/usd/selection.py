@@ -102,3 +102,12 @@ def author_selection(
         subset.CreateIndicesAttr(Vt.IntArray.FromNumpy(faces.astype(np.int32)))
         UsdGeom.Subset.SetFamilyType(mesh, SELECTION_FAMILY, UsdGeom.Tokens.unrestricted)
     return subset
+
+
+def faces_in_sphere(points: np.ndarray, counts: np.ndarray, indices: np.ndarray, centre: np.ndarray, radius: float) -> np.ndarray:
+    """Faces whose centroid lies inside the sphere, as sorted face indices."""
+    face_of_corner = np.repeat(np.arange(counts.size), counts)
+    sums = np.zeros((counts.size, 3))
+    np.add.at(sums, face_of_corner, points[indices].astype(np.float64))
+    centroids = sums / counts[:, None]
+    return np.flatnonzero(np.linalg.norm(centroids - centre, axis=1) <= radius)

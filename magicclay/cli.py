@@ -1,0 +1,194 @@
+"""`magicclay-usd`: thin command-line shell over magicclay.usd and magicclay.hybrid.
+
+Exit codes: 0 ok, 1 bug, 2 bad input, 3 optimization failed, 4 interrupted (resumable).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from magicclay import __version__
+from magicclay.errors import EXIT_INTERRUPTED, EXIT_OK, InputError, MagicClayError
+
+
+def _add_inspect(sub) -> None:
+    p = sub.add_parser("inspect", help="meshes, primvars, skinning, subsets, selection, topology and validation of a stage")
+    p.add_argument("stage", type=Path)
+    p.add_argument("--json", action="store_true", help="print the report as JSON")
+    p.set_defaults(run=_run_inspect)
+
+
+def _run_inspect(args) -> int:
+    from magicclay.usd.inspect import format_report, inspect_stage
+    from magicclay.usd.stage import open_stage
+
+    report = inspect_stage(open_stage(args.stage))
+    print(json.dumps(report, indent=2) if args.json else format_report(report))
+    return EXIT_OK
+
+
+def _add_select(sub) -> None:
+    p = sub.add_parser("select", help="author the region to edit as a GeomSubset (family magicclay:selection)")
+    p.add_argument("stage", type=Path)
+    p.add_argument("--prim", help="mesh prim path (default: the only mesh)")
+    how = p.add_mutually_exclusive_group(required=True)
+    how.add_argument("--faces", help="face indices, e.g. 1,2,5-9")
+    how.add_argument("--points", help="point indices; selects faces whose points are all listed")
+    how.add_argument("--sphere", help="x,y,z,r in the mesh's local space; selects faces whose centroid is inside")
+    how.add_argument("--from-subset", metavar="NAME", help="copy the faces of another GeomSubset (e.g. a Maya/Houdini group)")
+    p.add_argument("--layer", type=Path, help="author into this layer instead (created if missing)")
+    p.set_defaults(run=_run_select)
+
+
+def _run_select(args) -> int:
+    import numpy as np
+
+    from magicclay.usd.read import read_edit_input
+    from magicclay.usd.select_cmd import select_faces
+    from magicclay.usd.selection import faces_in_sphere, parse_index_list, read_selection
+    from magicclay.usd.stage import find_mesh, open_stage
+
+    faces = points = None
+    if args.faces:
+        faces = parse_index_list(args.faces, "--faces")
+    elif args.points:
+        points = parse_index_list(args.points, "--points")
+    else:
+        edit_input = read_edit_input(args.stage, args.prim, require_selection=False)
+        if args.sphere:
+            values = _floats(args.sphere, 4, "--sphere")
+            faces = faces_in_sphere(edit_input.points, edit_input.counts, edit_input.indices, np.array(values[:3]), values[3])
+        else:
+            mesh = find_mesh(open_stage(args.stage), args.prim)
+            mask = read_selection(mesh, args.from_subset, edit_input.counts, edit_input.indices, len(edit_input.points))
+            faces = np.flatnonzero(mask)
+    layer, prim, count = select_faces(args.stage, args.prim, faces=faces, points=points, layer_path=args.layer)
+    print(f"selected {count} faces of {prim} in {layer}")
+    return EXIT_OK
+
+
+def _floats(text: str, count: int, option: str) -> list[float]:
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        values = []
+    if len(values) != count:
+        raise InputError(f"{option} {text!r}: expected {count} comma-separated numbers")
+    return values
+
+
+def _add_history(sub) -> None:
+    p = sub.add_parser("history", help="list the edits of a stage, strongest first")
+    p.add_argument("stage", type=Path)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(run=_run_history)
+
+
+def _run_history(args) -> int:
+    from magicclay.usd.history import list_edits
+    from magicclay.usd.stage import open_stage
+
+    records = [r.to_json() for r in list_edits(open_stage(args.stage).GetRootLayer())]
+    if args.json:
+        print(json.dumps(records, indent=2))
+        return EXIT_OK
+    if not records:
+        print("no edits")
+    for r in records:
+        what = r.get("prompt") or r.get("reference") or r.get("guidance", "")
+        print(
+            f"#{r['number']:<3} {r.get('date', ''):<25} {r.get('guidance', ''):<9} {what!s:<30} seed {r.get('seed', '-')}  "
+            f"faces {r.get('faces_before', '?')} -> {r.get('faces_after', '?')}  {r['layer']}"
+        )
+    return EXIT_OK
+
+
+def _add_revert(sub) -> None:
+    p = sub.add_parser("revert", help="remove later edits from the sublayer list (files kept unless --delete)")
+    p.add_argument("stage", type=Path)
+    which = p.add_mutually_exclusive_group(required=True)
+    which.add_argument("--last", action="store_true", help="undo the strongest edit")
+    which.add_argument("--to", type=int, metavar="N", help="keep edits 1..N")
+    p.add_argument("--delete", action="store_true", help="also delete the removed layer files")
+    p.set_defaults(run=_run_revert)
+
+
+def _run_revert(args) -> int:
+    from magicclay.usd.history import list_edits, revert
+    from magicclay.usd.stage import open_stage
+
+    root = open_stage(args.stage).GetRootLayer()
+    records = list_edits(root)
+    if not records:
+        raise InputError(f"{args.stage}: no edits to revert")
+    keep = records[0].number - 1 if args.last else args.to
+    if keep < 0:
+        raise InputError(f"--to {keep}: must be 0 or more")
+    removed = revert(Path(root.realPath), keep, delete=args.delete)
+    print(f"removed {len(removed)} edit(s); {len(records) - len(removed)} remain")
+    return EXIT_OK
+
+
+def _add_bench(sub) -> None:
+    p = sub.add_parser("bench", help="time the renderer, fields, remesher and optimizer on this machine")
+    p.add_argument("--json", type=Path, metavar="FILE", help="also write the results here")
+    p.add_argument("--quick", action="store_true", help="small sizes, for a smoke run")
+    p.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
+    p.add_argument("--only", action="append", default=[], help="suite to run (mesh, render, field, hybrid); repeatable")
+    p.set_defaults(run=_run_bench)
+
+
+def _run_bench(args) -> int:
+    from magicclay.bench import run_all
+    from magicclay.usd.atomic import write_bytes
+
+    results = run_all(quick=args.quick, device=args.device, only=tuple(args.only))
+    width = max(len(k) for k in results)
+    for key, value in results.items():
+        print(f"{key:<{width}}  {value:.4g}" if isinstance(value, float) else f"{key:<{width}}  {value}")
+    if args.json:
+        write_bytes(args.json, json.dumps(results, indent=2).encode())
+    return EXIT_OK
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="magicclay-usd", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"magicclay-usd {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True)
+    for add in (_add_inspect, _add_select, _add_history, _add_revert, _add_bench, _add_demo):
+        add(sub)
+    return parser
+
+
+def _add_demo(sub) -> None:
+    p = sub.add_parser("demo", help="build the bundled Spot example and run the parts of the pipeline that exist")
+    p.add_argument("--out", type=Path, default=Path("magicclay-demo"))
+    p.set_defaults(run=_run_demo)
+
+
+def _run_demo(args) -> int:
+    from magicclay.demo import run_demo
+
+    return run_demo(args.out)
+
+
+def main(argv: list[str] | None = None) -> int:
+    import magicclay.usd  # noqa: F401  (registers the schema before pxr's registry loads)
+
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.run(args)
+    except MagicClayError as exc:
+        print(f"magicclay-usd {args.command}: error: {exc}", file=sys.stderr)
+        return exc.exit_code
+    except KeyboardInterrupt:
+        print(f"magicclay-usd {args.command}: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+
+
+if __name__ == "__main__":
+    sys.exit(main())
