@@ -62,7 +62,8 @@ def _run_select(args) -> int:
             values = _floats(args.sphere, 4, "--sphere")
             faces = faces_in_sphere(edit_input.points, edit_input.counts, edit_input.indices, np.array(values[:3]), values[3])
         else:
-            mesh = find_mesh(open_stage(args.stage), args.prim)
+            stage = open_stage(args.stage)
+            mesh = find_mesh(stage, args.prim)
             mask = read_selection(mesh, args.from_subset, edit_input.counts, edit_input.indices, len(edit_input.points))
             faces = np.flatnonzero(mask)
     layer, prim, count = select_faces(args.stage, args.prim, faces=faces, points=points, layer_path=args.layer)
@@ -91,7 +92,8 @@ def _run_history(args) -> int:
     from magicclay.usd.history import list_edits
     from magicclay.usd.stage import open_stage
 
-    records = [r.to_json() for r in list_edits(open_stage(args.stage).GetRootLayer())]
+    stage = open_stage(args.stage)  # layers live only as long as a stage holds them
+    records = [r.to_json() for r in list_edits(stage.GetRootLayer())]
     if args.json:
         print(json.dumps(records, indent=2))
         return EXIT_OK
@@ -120,7 +122,8 @@ def _run_revert(args) -> int:
     from magicclay.usd.history import list_edits, revert
     from magicclay.usd.stage import open_stage
 
-    root = open_stage(args.stage).GetRootLayer()
+    stage = open_stage(args.stage)
+    root = stage.GetRootLayer()
     records = list_edits(root)
     if not records:
         raise InputError(f"{args.stage}: no edits to revert")

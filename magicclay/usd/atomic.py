@@ -18,7 +18,7 @@ def check_writable_folder(folder: Path, option: str = "output") -> None:
     probe = folder
     while not probe.exists():
         probe = probe.parent
-    if not os.access(probe, os.W_OK | os.X_OK):
+    if not probe.is_dir() or not os.access(probe, os.W_OK | os.X_OK):
         raise InputError(f"{folder}: {option} folder is not writable")
 
 

@@ -40,7 +40,9 @@ def select_faces(stage_path: Path, prim_path: str | None, faces: np.ndarray | No
         raise InputError(f"{edit_input.prim_path}: the selection is empty")
     root = stage.GetRootLayer()
     root_path = Path(root.realPath)
+    check_writable_folder(root_path.parent, "stage")
     if layer_path is not None:
+        check_writable_folder(layer_path.parent, "--layer")
         target, new_sublayer = _open_or_create(layer_path), layer_path
     elif (spec := root.GetPrimAtPath(edit_input.prim_path)) and has_opinions_on(spec):
         target, new_sublayer = root, None

@@ -174,7 +174,8 @@ def parent_barycentrics(edit_input: EditInput, layout: OutputLayout) -> np.ndarr
     """(M, 3, 3) weights of each new triangle corner w.r.t. its parent input triangle's corners.
 
     Corners are projected onto the parent's plane in the rest pose and clamped inside it, so
-    interpolated faceVarying data stays within the parent's range.
+    interpolated faceVarying data stays within the parent's range; a corner that is one of the
+    parent's own points takes that corner's value exactly.
     """
     parent_points = edit_input.points[edit_input.triangles[layout.new_parent_triangle]].astype(np.float64)
     corners = layout.points[layout.new_triangles].astype(np.float64)
@@ -191,7 +192,10 @@ def parent_barycentrics(edit_input: EditInput, layout: OutputLayout) -> np.ndarr
     w2 = (d00 * d21 - d01 * d20) / safe
     weights = np.clip(np.stack([1.0 - w1 - w2, w1, w2], axis=-1), 0.0, None)
     weights /= np.maximum(weights.sum(-1, keepdims=True), np.finfo(np.float64).tiny)
-    weights[np.abs(denom) == 0] = 1.0 / 3.0
+    weights[np.abs(denom[:, 0]) == 0] = 1.0 / 3.0
+    same_point = layout.new_triangles[:, :, None] == edit_input.triangles[layout.new_parent_triangle][:, None, :]
+    is_parent_corner = same_point.any(axis=-1)
+    weights[is_parent_corner] = same_point[is_parent_corner]
     return weights
 
 

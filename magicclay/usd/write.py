@@ -112,12 +112,12 @@ class _TransferContext:
             return None
         per_corner = flattened(primvar).reshape(len(self.edit_input.indices), -1)
         parent_corners = self.edit_input.tri_corner[self.layout.new_parent_triangle]
-        values = per_corner[parent_corners]
+        values = per_corner[parent_corners]  # (M, parent corner, C)
         if values.dtype.kind == "f":
-            blended = (values.astype(np.float64) * self.corner_weights[..., None]).sum(axis=2)
+            blended = np.einsum("mkp,mpc->mkc", self.corner_weights, values.astype(np.float64))
         else:
-            nearest = np.argmax(self.corner_weights, axis=-1)
-            blended = np.take_along_axis(values, nearest[..., None, None], axis=2)[:, :, 0]
+            nearest = np.argmax(self.corner_weights, axis=-1)  # (M, new corner)
+            blended = np.take_along_axis(values, nearest[..., None], axis=1)
         return blended.reshape(-1, per_corner.shape[1]).astype(values.dtype)
 
 

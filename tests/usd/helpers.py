@@ -1,0 +1,74 @@
+"""Stages and edits shared by the USD tests."""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from magicclay.mesh import SurfaceMesh
+from magicclay.mesh.attributes import blend_rows, concat_rows
+from magicclay.usd.assets import build_stage, load_obj
+from tests.conftest import shared_data
+
+CESIUM_MAN = ("usd-wg", "CesiumMan", "CesiumMan.usdz")
+RIGGED_SIMPLE = ("usd-wg", "RiggedSimple", "RiggedSimple.usdz")
+SPLIT_OFFSET = 0.01
+
+
+def spot_stage(folder: Path) -> tuple[Path, str]:
+    points, faces, corner_uv = load_obj(shared_data("spot", "spot_triangulated.obj"))
+    return build_stage(folder / "spot.usda", points, faces, corner_uv, texture=shared_data("spot", "spot_texture.png"), name="Spot")
+
+
+def quad_stage(folder: Path) -> tuple[Path, str]:
+    """A 4x4 grid of quads (an open mesh) with a vertex primvar, a uniform primvar and a face subset."""
+    from pxr import Sdf, Usd, UsdGeom, Vt
+
+    n = 5
+    xs, ys = np.meshgrid(np.arange(n, dtype=np.float32), np.arange(n, dtype=np.float32))
+    points = np.stack([xs.ravel(), ys.ravel(), np.zeros(n * n, np.float32)], axis=1)
+    quads = np.array([[r * n + c, r * n + c + 1, (r + 1) * n + c + 1, (r + 1) * n + c] for r in range(n - 1) for c in range(n - 1)])
+    path, prim = build_stage(folder / "grid.usda", points, quads[:, :3], None, name="Grid")
+    asset = Usd.Stage.Open(str(path.with_name("grid.asset.usdc")))
+    mesh = UsdGeom.Mesh(asset.GetPrimAtPath(prim))
+    mesh.GetFaceVertexCountsAttr().Set(Vt.IntArray([4] * len(quads)))
+    mesh.GetFaceVertexIndicesAttr().Set(Vt.IntArray(quads.ravel().tolist()))
+    api = UsdGeom.PrimvarsAPI(mesh)
+    api.CreatePrimvar("heat", Sdf.ValueTypeNames.FloatArray, UsdGeom.Tokens.vertex).Set(Vt.FloatArray((points[:, 0] * 10 + points[:, 1]).tolist()))
+    api.CreatePrimvar("faceId", Sdf.ValueTypeNames.IntArray, UsdGeom.Tokens.uniform).Set(Vt.IntArray(list(range(len(quads)))))
+    UsdGeom.Subset.CreateGeomSubset(mesh, "left", UsdGeom.Tokens.face, Vt.IntArray([0, 4, 8, 12]), "parts")
+    asset.GetRootLayer().Save()
+    return path, prim
+
+
+def split_selected(mesh: SurfaceMesh, selected_triangles: np.ndarray, offset: float = SPLIT_OFFSET) -> SurfaceMesh:
+    """Split each selected triangle 1->3 at its centroid, pushed `offset` along the face normal."""
+    faces = mesh.faces
+    chosen = torch.from_numpy(np.flatnonzero(selected_triangles))
+    parents = faces[chosen]
+    weights = torch.full(parents.shape, 1.0 / 3.0)
+    new_rows = blend_rows(mesh.vertex_attrs, parents, weights)
+    corners = mesh.vertices[parents]
+    normal = torch.linalg.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    centre = corners.mean(dim=1) + offset * normal / normal.norm(dim=1, keepdim=True)
+    centre_ids = mesh.num_vertices + torch.arange(len(chosen))
+    a, b, c = parents.unbind(1)
+    children = torch.cat([torch.stack([a, b, centre_ids], 1), torch.stack([b, c, centre_ids], 1), torch.stack([c, a, centre_ids], 1)])
+    keep = torch.ones(len(faces), dtype=torch.bool)
+    keep[chosen] = False
+    face_attrs = {k: torch.cat([v[keep], v[chosen].repeat(3, *[1] * (v.dim() - 1))]) for k, v in mesh.face_attrs.items()}
+    return SurfaceMesh(
+        vertices=torch.cat([mesh.vertices, centre.to(mesh.vertices.dtype)]),
+        faces=torch.cat([faces[keep], children]),
+        frozen=torch.cat([mesh.frozen, torch.zeros(len(chosen), dtype=torch.bool)]),
+        vertex_attrs=concat_rows(mesh.vertex_attrs, new_rows),
+        face_attrs=face_attrs,
+    )
+
+
+def folder_digest(folder: Path) -> dict[str, str]:
+    """Path -> sha256 of every file below `folder` (to prove a failed command changed nothing)."""
+    return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(folder.rglob("*")) if p.is_file()}

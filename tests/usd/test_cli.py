@@ -1,0 +1,57 @@
+"""select / inspect / demo through the command line on real assets."""
+
+from __future__ import annotations
+
+import json
+
+from pxr import Usd, UsdGeom
+
+from magicclay.cli import main
+from magicclay.usd.read import read_edit_input
+from magicclay.usd.selection import SELECTION_FAMILY
+from tests.conftest import shared_data
+from tests.usd.helpers import CESIUM_MAN, spot_stage
+
+
+def test_select_faces_then_edit_reads_it(tmp_path, capsys):
+    stage_path, prim = spot_stage(tmp_path)
+    assert main(["select", str(stage_path), "--faces", "1,2,5-9"]) == 0
+    assert "selected 7 faces" in capsys.readouterr().out
+    edit_input = read_edit_input(stage_path, prim)
+    assert sorted(edit_input.selected_faces.nonzero()[0]) == [1, 2, 5, 6, 7, 8, 9]
+    stage = Usd.Stage.Open(str(stage_path))
+    assert stage.GetRootLayer().GetPrimAtPath(prim) is None, "the shot layer itself stays free of mesh opinions"
+
+
+def test_select_points_sphere_and_from_subset(tmp_path, capsys):
+    stage_path, prim = spot_stage(tmp_path)
+    assert main(["select", str(stage_path), "--sphere", "0,0.45,0.75,0.35"]) == 0
+    head = read_edit_input(stage_path, prim).selected_faces.sum()
+    assert 50 < head < 1000
+    assert main(["select", str(stage_path), "--from-subset", "magicclay_selection", "--layer", str(tmp_path / "copy.usda")]) == 0
+    assert read_edit_input(stage_path, prim).selected_faces.sum() == head
+    assert main(["select", str(stage_path), "--points", "0-2929"]) == 0
+    assert read_edit_input(stage_path, prim).selected_faces.all()
+
+
+def test_inspect_json_on_cesium_man(capsys):
+    assert main(["inspect", str(shared_data(*CESIUM_MAN)), "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    (mesh,) = report["meshes"]
+    assert mesh["points"] == 3273 and mesh["welded_vertices"] == 2338 and mesh["faces"] == 4672
+    assert mesh["skinning"]["joints"] == 19 and mesh["skinning"]["influences"] == 4
+    assert mesh["non_manifold_edges"] == 0
+    assert {p["name"] for p in mesh["primvars"]} >= {"st", "normals", "skel:jointIndices", "skel:jointWeights"}
+    assert report["up_axis"] == "Y"
+    assert any("varname" in e for e in report["validation_errors"]), "the asset's own token-typed varname is reported"
+
+
+def test_demo_builds_stage_with_selection(tmp_path, capsys):
+    assert main(["demo", "--out", str(tmp_path / "demo")]) == 0
+    out = capsys.readouterr().out
+    assert "no edit was run" in out
+    stage = Usd.Stage.Open(str(tmp_path / "demo" / "spot.usda"))
+    mesh = UsdGeom.Mesh(stage.GetPrimAtPath("/Spot/Mesh"))
+    subsets = [s for s in UsdGeom.Subset.GetAllGeomSubsets(mesh) if s.GetFamilyNameAttr().Get() == SELECTION_FAMILY]
+    assert len(subsets) == 1 and len(subsets[0].GetIndicesAttr().Get()) > 50
+    assert json.loads((tmp_path / "demo" / "inspect.json").read_text())["meshes"][0]["selected_faces"] > 50

@@ -1,0 +1,64 @@
+"""Two edits stack as sublayers; history lists them strongest first; revert and mute undo them."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+from pxr import Usd, UsdGeom
+
+from magicclay.cli import main
+from magicclay.usd.commit import commit_edit
+from magicclay.usd.history import list_edits, mute_edit
+from magicclay.usd.read import read_edit_input
+from magicclay.usd.selection import faces_in_sphere
+from tests.usd.helpers import spot_stage, split_selected
+
+HEAD = (np.array([0.0, 0.45, 0.75]), 0.35)
+
+
+def _points(path, prim):
+    stage = Usd.Stage.Open(str(path))  # prims only weakly reference their stage: keep it alive
+    return np.asarray(UsdGeom.Mesh(stage.GetPrimAtPath(prim)).GetPointsAttr().Get())
+
+
+def _edit(stage_path, prim, label, seed):
+    edit_input = read_edit_input(stage_path, prim, require_selection=False)
+    faces = faces_in_sphere(edit_input.points, edit_input.counts, edit_input.indices, *HEAD)
+    edit_input.selected_faces[:] = False
+    edit_input.selected_faces[faces] = True
+    edited = split_selected(edit_input.surface_mesh(), edit_input.selected_triangles)
+    provenance = {"guidance": "reference", "reference": "target.usda", "seed": seed, "faces_before": len(edit_input.counts)}
+    return commit_edit(stage_path, edit_input, edited, provenance, label)
+
+
+def test_two_edits_history_revert_and_mute(tmp_path, capsys):
+    stage_path, prim = spot_stage(tmp_path)
+    original = _points(stage_path, prim)
+    first = _edit(stage_path, prim, "first horn", 1)
+    after_first = _points(stage_path, prim)
+    second = _edit(stage_path, prim, "second horn", 2)
+    assert len(_points(stage_path, prim)) > len(after_first) > len(original)
+
+    assert main(["history", str(stage_path), "--json"]) == 0
+    records = json.loads(capsys.readouterr().out)
+    assert [r["number"] for r in records] == [2, 1]
+    assert records[0]["edit_id"] == second.edit_id == "edit-0002-second-horn"
+    assert records[1]["seed"] == 1 and records[1]["guidance"] == "reference"
+
+    stage = Usd.Stage.Open(str(stage_path))
+    assert stage.GetPrimAtPath(prim).HasAPI("MagicClayEditAPI")
+    assert stage.GetPrimAtPath(prim).GetAttribute("magicclay:editNumber").Get() == 2
+    mute_edit(stage, list_edits(stage.GetRootLayer())[0])
+    assert np.asarray(UsdGeom.Mesh(stage.GetPrimAtPath(prim)).GetPointsAttr().Get()).tobytes() == after_first.tobytes()
+
+    assert main(["revert", str(stage_path), "--last"]) == 0
+    assert [r.number for r in list_edits(Usd.Stage.Open(str(stage_path)).GetRootLayer())] == [1]
+    assert _points(stage_path, prim).tobytes() == after_first.tobytes()
+    assert second.layer_path.exists()
+
+    assert main(["revert", str(stage_path), "--to", "0", "--delete"]) == 0
+    assert _points(stage_path, prim).tobytes() == original.tobytes()
+    assert not first.layer_path.exists()
+    third = _edit(stage_path, prim, "again", 3)
+    assert third.number == 3, "a reverted number is never reused"

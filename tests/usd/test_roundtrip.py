@@ -1,0 +1,63 @@
+"""Writing back an unchanged mesh as an edit layer composes to exactly the input."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from pxr import Usd
+
+from magicclay.usd.commit import commit_edit
+from magicclay.usd.read import read_edit_input
+from magicclay.usd.skin import skinned_points
+from tests.conftest import shared_data
+from tests.usd.helpers import CESIUM_MAN, RIGGED_SIMPLE, spot_stage
+
+GEOMETRY = ("points", "faceVertexCounts", "faceVertexIndices", "normals")
+SKIN_TIMES = (1.0, 24.0, 48.0)
+
+
+def _select_first_faces(edit_input, count=40):
+    edit_input.selected_faces[:] = False
+    edit_input.selected_faces[:count] = True
+
+
+def _composed_values(stage: Usd.Stage, prim_path: str) -> dict:
+    prim = stage.GetPrimAtPath(prim_path)
+    names = [n for n in GEOMETRY if prim.GetAttribute(n).HasValue()]
+    names += [a.GetName() for a in prim.GetAttributes() if a.GetName().startswith("primvars:") and a.HasValue()]
+    return {name: np.asarray(prim.GetAttribute(name).Get()) for name in names}
+
+
+def _assert_same(before: dict, after: dict) -> None:
+    assert before.keys() == after.keys()
+    for name, value in before.items():
+        assert value.shape == after[name].shape, name
+        assert value.tobytes() == after[name].tobytes(), name
+
+
+@pytest.mark.parametrize("asset", [CESIUM_MAN, RIGGED_SIMPLE], ids=["CesiumMan", "RiggedSimple"])
+def test_unchanged_skinned_asset_round_trips(tmp_path, asset):
+    source = shared_data(*asset)
+    edit_input = read_edit_input(source, require_selection=False)
+    _select_first_faces(edit_input)
+    committed = commit_edit(source, edit_input, edit_input.surface_mesh(), {"guidance": "none"}, "roundtrip", output=tmp_path / "shot.usda")
+    before, after = Usd.Stage.Open(str(source)), Usd.Stage.Open(str(committed.root_path))
+    _assert_same(_composed_values(before, edit_input.prim_path), _composed_values(after, edit_input.prim_path))
+    for expected, got in zip(skinned_points(before, edit_input.prim_path, SKIN_TIMES), skinned_points(after, edit_input.prim_path, SKIN_TIMES)):
+        assert expected.tobytes() == got.tobytes()
+
+
+def test_unchanged_spot_round_trips_in_place(tmp_path):
+    stage_path, prim = spot_stage(tmp_path)
+    before = _composed_values(Usd.Stage.Open(str(stage_path)), prim)
+    edit_input = read_edit_input(stage_path, prim, require_selection=False)
+    _select_first_faces(edit_input)
+    committed = commit_edit(stage_path, edit_input, edit_input.surface_mesh(), {"guidance": "none"}, "roundtrip")
+    assert committed.root_path == stage_path
+    _assert_same(before, _composed_values(Usd.Stage.Open(str(stage_path)), prim))
+
+
+def test_cesium_man_welds_seams_with_exact_map_back():
+    edit_input = read_edit_input(shared_data(*CESIUM_MAN), require_selection=False)
+    assert len(edit_input.points) == 3273 and len(edit_input.welded_points) == 2338
+    assert edit_input.welded_points[edit_input.point_to_welded].tobytes() == edit_input.points.tobytes()

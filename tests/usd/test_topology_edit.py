@@ -1,0 +1,82 @@
+"""A topology-changing edit (selected faces split 1->3) writes a layer with nothing stale."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from pxr import Usd, UsdGeom
+
+from magicclay.usd.commit import commit_edit
+from magicclay.usd.read import read_edit_input
+from magicclay.usd.selection import faces_in_sphere
+from magicclay.usd.skin import skinned_points
+from magicclay.usd.validate import check_mesh, validation_errors
+from tests.conftest import shared_data
+from tests.usd.helpers import CESIUM_MAN, quad_stage, split_selected
+
+SKIN_TIMES = (1.0, 24.0, 48.0)
+TORSO_CENTRE = np.array([0.0, 0.0, 1.0])
+TORSO_RADIUS = 0.25
+
+
+@pytest.fixture(scope="module")
+def cesium_split(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("cesium")
+    source = shared_data(*CESIUM_MAN)
+    edit_input = read_edit_input(source, require_selection=False)
+    torso = faces_in_sphere(edit_input.points, edit_input.counts, edit_input.indices, TORSO_CENTRE, TORSO_RADIUS)
+    edit_input.selected_faces[:] = False
+    edit_input.selected_faces[torso] = True
+    edited = split_selected(edit_input.surface_mesh(), edit_input.selected_triangles)
+    committed = commit_edit(source, edit_input, edited, {"guidance": "none"}, "split", output=folder / "shot.usda")
+    return source, edit_input, edited, committed
+
+
+def test_split_edit_sizes_validation_and_skinning(cesium_split):
+    source, edit_input, edited, committed = cesium_split
+    stage = Usd.Stage.Open(str(committed.root_path))
+    assert edit_input.selected_faces.sum() > 50
+    assert check_mesh(stage, edit_input.prim_path, baseline_errors=validation_errors(Usd.Stage.Open(str(source)))) == []
+    mesh = UsdGeom.Mesh(stage.GetPrimAtPath(edit_input.prim_path))
+    assert len(mesh.GetFaceVertexCountsAttr().Get()) == len(edit_input.counts) + 2 * edit_input.selected_faces.sum()
+    assert committed.summary.new_points == edit_input.selected_faces.sum()
+    weights = np.asarray(UsdGeom.PrimvarsAPI(mesh).GetPrimvar("skel:jointWeights").Get()).reshape(-1, 4)
+    indices = np.asarray(UsdGeom.PrimvarsAPI(mesh).GetPrimvar("skel:jointIndices").Get())
+    np.testing.assert_allclose(weights.sum(axis=1), 1.0, atol=1e-5)
+    assert indices.min() >= 0 and indices.max() < len(edit_input.skin.joints)
+
+
+def test_split_edit_keeps_frozen_points_bit_identical(cesium_split):
+    source, edit_input, _, committed = cesium_split
+    before, after = Usd.Stage.Open(str(source)), Usd.Stage.Open(str(committed.root_path))
+    frozen = edit_input.frozen_welded()[edit_input.point_to_welded]
+    old = np.asarray(UsdGeom.Mesh(before.GetPrimAtPath(edit_input.prim_path)).GetPointsAttr().Get())
+    new = np.asarray(UsdGeom.Mesh(after.GetPrimAtPath(edit_input.prim_path)).GetPointsAttr().Get())
+    assert old[frozen].tobytes() == new[: len(old)][frozen].tobytes()
+    for name in ("primvars:st", "primvars:normals"):
+        a = np.asarray(before.GetPrimAtPath(edit_input.prim_path).GetAttribute(name).Get())
+        b = np.asarray(after.GetPrimAtPath(edit_input.prim_path).GetAttribute(name).Get())
+        assert a[frozen].tobytes() == b[: len(a)][frozen].tobytes(), name
+    for a, b in zip(skinned_points(before, edit_input.prim_path, SKIN_TIMES), skinned_points(after, edit_input.prim_path, SKIN_TIMES)):
+        assert a[frozen].tobytes() == b[: len(a)][frozen].tobytes()
+
+
+def test_quads_outside_selection_stay_quads(tmp_path):
+    stage_path, prim = quad_stage(tmp_path)
+    edit_input = read_edit_input(stage_path, prim, require_selection=False)
+    edit_input.selected_faces[:] = False
+    edit_input.selected_faces[[5, 6]] = True
+    committed = commit_edit(stage_path, edit_input, split_selected(edit_input.surface_mesh(), edit_input.selected_triangles), {}, "split")
+    stage = Usd.Stage.Open(str(committed.root_path))
+    mesh = UsdGeom.Mesh(stage.GetPrimAtPath(prim))
+    counts = np.asarray(mesh.GetFaceVertexCountsAttr().Get())
+    assert (counts == 4).sum() == 14 and (counts == 3).sum() == 2 * 2 * 3
+    face_id = np.asarray(UsdGeom.PrimvarsAPI(mesh).GetPrimvar("faceId").Get())
+    assert sorted(set(face_id[counts == 3])) == [5, 6]
+    assert list(face_id[counts == 4]) == [i for i in range(16) if i not in (5, 6)]
+    heat = np.asarray(UsdGeom.PrimvarsAPI(mesh).GetPrimvar("heat").Get())
+    assert heat.shape == (len(mesh.GetPointsAttr().Get()),)
+    np.testing.assert_array_equal(heat[:25], np.asarray(edit_input.primvars["heat"].values))
+    left = UsdGeom.Subset(stage.GetPrimAtPath(f"{prim}/left"))
+    assert list(face_id[np.asarray(left.GetIndicesAttr().Get())]) == [0, 4, 8, 12]
+    assert check_mesh(stage, prim) == []
