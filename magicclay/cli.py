@@ -157,11 +157,104 @@ def _run_bench(args) -> int:
     return EXIT_OK
 
 
+def _add_collect(sub) -> None:
+    p = sub.add_parser("collect", help="gather wedge candidates (seed-N.usda) into one variant set, plus a contact sheet")
+    p.add_argument("output", type=Path, help="the collected stage to write, e.g. OUT/collected.usda")
+    p.add_argument("--candidates", type=Path, required=True, help="folder of seed-N.usda shot layers, seed-N.json reports, seed-N/ previews")
+    p.add_argument("--prim", help="the edited mesh prim (default: the only mesh); its model root gets the variant set")
+    p.set_defaults(run=_run_collect)
+
+
+def _run_collect(args) -> int:
+    from magicclay.usd.variants import VARIANT_SET, collect_candidates, contact_sheet_path, find_candidates, write_contact_sheet
+
+    candidates, skipped = find_candidates(args.candidates)
+    sheet = contact_sheet_path(args.output)
+    result = collect_candidates(args.output, candidates, args.prim, notes={"contact_sheet": sheet.name, "skipped": skipped})
+    warnings = skipped + write_contact_sheet(sheet, candidates)
+    for warning in warnings:
+        print(f"magicclay-usd collect: warning: {warning}", file=sys.stderr)
+    print(f"wrote {result.stage_path}: {result.model_path} variant set {VARIANT_SET} = {', '.join(result.variants)}; contact sheet {sheet}")
+    return EXIT_OK
+
+
+def _add_edit_options(p, stage_help: str) -> None:
+    p.add_argument("--prompt", help="text prompt (sds guidance, needs --model)")
+    p.add_argument("--model", type=Path, help="local diffusers-format folder (safetensors weights)")
+    p.add_argument("--reference", type=Path, help="target mesh or USD stage to sculpt toward (reference guidance)")
+    p.add_argument("--noise", type=float, default=0.0, help="Gaussian pixel noise sigma on reference renders")
+    p.add_argument("--iterations", type=int)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--resolution", type=int, help="mesh render size (the SDF volume render is capped at 128)")
+    p.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
+    p.add_argument("--config", type=Path, help="TOML file overriding EditConfig fields")
+    p.add_argument("--json", type=Path, metavar="REPORT", help="write the JSON report here (also on failure)")
+    p.add_argument("--preview", type=Path, metavar="DIR", help="write before/after turntables and a loss plot here")
+    p.add_argument("--resume", action="store_true", help="continue from the checkpoint of an interrupted identical run")
+
+
+def _add_edit(sub) -> None:
+    p = sub.add_parser("edit", help="sculpt the selected region toward a prompt or a reference and record it as a new layer")
+    p.add_argument("stage", type=Path)
+    p.add_argument("--prim")
+    p.add_argument("--selection", help="GeomSubset or vertex primvar naming the region (default: family magicclay:selection)")
+    p.add_argument("--output", type=Path, metavar="ROOT.usda", help="write a new shot layer here; the input stays untouched")
+    _add_edit_options(p, "stage")
+    p.set_defaults(run=_run_edit)
+
+
+def _request(args, stage: Path, **extra):
+    from magicclay.edit_job import EditRequest, build_config
+
+    return EditRequest(
+        stage=stage,
+        prompt=args.prompt,
+        model=args.model,
+        reference=args.reference,
+        noise_sigma=args.noise,
+        report=args.json,
+        preview=args.preview,
+        resume=args.resume,
+        config=build_config(args.config, args.seed, args.device, args.iterations, args.resolution),
+        **extra,
+    )
+
+
+def _run_edit(args) -> int:
+    from magicclay.edit_job import run_edit
+
+    request = _request(args, args.stage, prim=args.prim, selection=args.selection, output=args.output)
+    report = run_edit(request)
+    print(f"{report['edit_id']}: {report['faces_before']} -> {report['faces_after']} faces, "
+          f"frozen max change {report['frozen_max_abs_change']}, layer {report['layer']}")
+    return EXIT_OK
+
+
+def _add_generate(sub) -> None:
+    p = sub.add_parser("generate", help="text/reference-to-3D: a primitive, all selected, through the same edit path")
+    p.add_argument("--output", type=Path, required=True, metavar="STAGE.usda")
+    p.add_argument("--primitive", choices=("sphere", "cube"), default="sphere")
+    _add_edit_options(p, "output")
+    p.set_defaults(run=_run_generate)
+
+
+def _run_generate(args) -> int:
+    from magicclay.edit_job import run_edit
+    from magicclay.usd.assets import build_primitive_stage
+
+    request = _request(args, args.output, label=args.prompt or f"generate-{args.primitive}")
+    request.check_guidance_options()
+    request.stage, request.prim = build_primitive_stage(args.output, args.primitive)
+    report = run_edit(request)
+    print(f"{report['edit_id']}: generated {report['faces_after']} faces in {report['root_layer']}")
+    return EXIT_OK
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="magicclay-usd", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=f"magicclay-usd {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
-    for add in (_add_inspect, _add_select, _add_history, _add_revert, _add_bench, _add_demo):
+    for add in (_add_inspect, _add_select, _add_history, _add_revert, _add_bench, _add_demo, _add_collect):
         add(sub)
     return parser
 

@@ -21,8 +21,8 @@ from magicclay.usd.selection import faces_in_sphere
 from magicclay.usd.stage import open_stage
 
 # Spot's head in its own (Y-up) coordinates: a ball around the snout and ears.
-HEAD_CENTRE = np.array([0.0, 0.45, 0.75])
-HEAD_RADIUS = 0.35
+HEAD_CENTRE = np.array([0.0, 0.55, -0.45])
+HEAD_RADIUS = 0.3
 
 
 def run_demo(out: Path) -> int:

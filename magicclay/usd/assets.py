@@ -117,3 +117,33 @@ def build_spot_stage(out: Path) -> tuple[Path, str]:
     obj, texture = bundled_spot()
     points, faces, corner_uv = load_obj(obj)
     return build_stage(out, points, faces, corner_uv, texture=texture, name="Spot")
+
+
+PRIMITIVE_RADIUS = 0.5
+SPHERE_SUBDIVISIONS = 3
+CUBE_SUBDIVISIONS = 4
+
+
+def primitive_mesh(kind: str) -> tuple[np.ndarray, np.ndarray]:
+    """A closed triangle sphere (icosphere) or cube (subdivided) of radius ~0.5 at the origin."""
+    if kind == "sphere":
+        mesh = trimesh.creation.icosphere(subdivisions=SPHERE_SUBDIVISIONS, radius=PRIMITIVE_RADIUS)
+    elif kind == "cube":
+        mesh = trimesh.creation.box(extents=(2 * PRIMITIVE_RADIUS,) * 3)
+        for _ in range(CUBE_SUBDIVISIONS):
+            mesh = mesh.subdivide()
+    else:
+        raise InputError(f"--primitive {kind!r}: expected sphere or cube")
+    return np.asarray(mesh.vertices, dtype=np.float32), np.asarray(mesh.faces, dtype=np.int64)
+
+
+def build_primitive_stage(out: Path, kind: str) -> tuple[Path, str]:
+    """A shot layer over a primitive asset with every face selected (the text-to-3D setting)."""
+    from magicclay.usd.select_cmd import select_faces
+
+    if out.exists():
+        raise InputError(f"--output {out}: already exists")
+    points, faces = primitive_mesh(kind)
+    stage_path, prim = build_stage(out, points, faces, name="Generated")
+    select_faces(stage_path, prim, faces=np.arange(len(faces)))
+    return stage_path, prim

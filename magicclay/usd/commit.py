@@ -16,13 +16,14 @@ from magicclay.usd.history import (
     history_folder,
     new_edit_layer,
     next_edit_number,
+    record_counts,
     save_edit,
     utc_now,
 )
 from magicclay.usd.read import EditInput
 from magicclay.usd.stage import open_stage
 from magicclay.usd.validate import check_mesh, validation_errors
-from magicclay.usd.write import WriteSummary, author_edit
+from magicclay.usd.write import Appearance, WriteSummary, author_edit
 
 
 @dataclass
@@ -52,8 +53,12 @@ def commit_edit(
     provenance: dict,
     label: str,
     output: Path | None = None,
+    appearance: Appearance | None = None,
 ) -> CommittedEdit:
-    """Write `mesh` as the next edit of the stage at `stage_path` (or of a new shot layer `output`)."""
+    """Write `mesh` as the next edit of the stage at `stage_path` (or of a new shot layer `output`).
+
+    With `appearance`, baked textures are written beside the edit layer before it is saved.
+    """
     stage = open_stage(stage_path)
     check_root_can_take_history(stage, edit_input.prim_path, output)
     root_path = output if output is not None else Path(stage.GetRootLayer().realPath)
@@ -61,10 +66,13 @@ def commit_edit(
     provenance = {**provenance, "date": provenance.get("date") or utc_now()}
     edit_id, edit_layer = new_edit_layer(number, label, provenance)
     composed = compose_with(stage, edit_layer)
-    summary = author_edit(composed, edit_input, mesh)
+    summary = author_edit(composed, edit_input, mesh, appearance=appearance, texture_stem=edit_id)
+    record_counts(edit_layer, {"faces_after": summary.faces, "points_after": summary.points})
     apply_edit_api(composed.GetPrimAtPath(edit_input.prim_path), edit_id, number, provenance)
     problems = check_mesh(composed, edit_input.prim_path, baseline_errors=validation_errors(stage))
     if problems:
         raise OptimizationError(f"{edit_input.prim_path}: the written edit does not validate: {problems[0]}")
+    if summary.bake is not None:
+        summary.bake.write(history_folder(root_path))
     layer_path, root_path = save_edit(stage, edit_layer, edit_id, output, comment=f"magicclay-usd {edit_id}")
     return CommittedEdit(edit_id=edit_id, number=number, layer_path=layer_path, root_path=root_path, summary=summary)

@@ -96,6 +96,12 @@ def new_edit_layer(number: int, label: str, provenance: dict) -> tuple[str, Sdf.
     return edit_id, layer
 
 
+def record_counts(layer: Sdf.Layer, counts: dict) -> None:
+    """Add what the writer measured to the layer's provenance record."""
+    record = json.loads(layer.customLayerData.get(HISTORY_KEY, "{}"))
+    layer.customLayerData = {HISTORY_KEY: json.dumps({**record, **counts}, sort_keys=True)}
+
+
 def apply_edit_api(prim: Usd.Prim, edit_id: str, number: int, provenance: dict) -> None:
     """Provenance of the edit on the prim (authored into the stage's current edit target)."""
     prim.ApplyAPI(EDIT_API)

@@ -106,10 +106,11 @@ class EditInput:
             vertex_attrs=vertex_attrs,
             face_attrs={SOURCE_TRIANGLE: torch.arange(len(self.triangles), dtype=torch.long)},
         )
-        return _to_device(mesh, device)
+        return mesh_to_device(mesh, device)
 
 
-def _to_device(mesh: SurfaceMesh, device) -> SurfaceMesh:
+def mesh_to_device(mesh: SurfaceMesh, device) -> SurfaceMesh:
+    """A copy of `mesh` with every tensor on `device`."""
     return SurfaceMesh(
         vertices=mesh.vertices.to(device),
         faces=mesh.faces.to(device),

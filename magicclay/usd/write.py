@@ -18,6 +18,7 @@ from pxr import Sdf, Usd, UsdGeom, UsdSkel, Vt
 
 from magicclay.mesh import SurfaceMesh
 from magicclay.mesh.attributes import resparsify_weights
+from magicclay.usd.bake import Appearance, BakeResult, plan_bake
 from magicclay.usd.primvars import PrimvarData, vt_array, vt_int_array
 from magicclay.usd.read import BLENDSHAPE_PREFIX, PRIMVAR_PREFIX, SKIN_WEIGHTS, SOURCE_INDEX, EditInput, flattened
 from magicclay.usd.skin import JOINT_INDICES, JOINT_WEIGHTS
@@ -39,10 +40,17 @@ class WriteSummary:
     transferred: list[str] = field(default_factory=list)
     blocked: list[str] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
+    bake: BakeResult | None = field(default=None, repr=False)
 
 
-def author_edit(stage: Usd.Stage, edit_input: EditInput, mesh: SurfaceMesh) -> WriteSummary:
-    """Author `mesh` over `edit_input.prim_path` into the stage's current edit target."""
+def author_edit(
+    stage: Usd.Stage, edit_input: EditInput, mesh: SurfaceMesh, appearance: Appearance | None = None, texture_stem: str = "texture"
+) -> WriteSummary:
+    """Author `mesh` over `edit_input.prim_path` into the stage's current edit target.
+
+    With `appearance`, the new faces' texcoords and colours come from `magicclay.usd.bake`
+    (textures named after `texture_stem` are left in `summary.bake` for the caller to write).
+    """
     layout = layout_output(edit_input, mesh)
     prim = stage.GetPrimAtPath(edit_input.prim_path)
     usd_mesh = UsdGeom.Mesh(prim)
@@ -59,9 +67,11 @@ def author_edit(stage: Usd.Stage, edit_input: EditInput, mesh: SurfaceMesh) -> W
     )
     context = _TransferContext(edit_input, mesh, layout)
     _author_normals(usd_mesh, context, summary)
+    bake = plan_bake(stage, edit_input, layout, appearance, texture_stem) if appearance is not None else None
+    baked = set(bake.primvars) if bake is not None else set()
     api = UsdGeom.PrimvarsAPI(prim)
     for name, primvar in edit_input.primvars.items():
-        if name in (JOINT_INDICES, JOINT_WEIGHTS, NORMALS) or primvar.interpolation == UsdGeom.Tokens.constant:
+        if name in (JOINT_INDICES, JOINT_WEIGHTS, NORMALS, *baked) or primvar.interpolation == UsdGeom.Tokens.constant:
             continue
         target = api.GetPrimvar(name)
         if not primvar.is_transferable:
@@ -75,6 +85,11 @@ def author_edit(stage: Usd.Stage, edit_input: EditInput, mesh: SurfaceMesh) -> W
         summary.transferred.append("skel:jointIndices/jointWeights")
     _author_blend_shapes(stage, context, summary)
     _author_subsets(stage, context)
+    if bake is not None:
+        bake.author(stage, edit_input.prim_path)
+        summary.transferred += sorted(baked)
+        summary.warnings += bake.warnings
+        summary.bake = bake
     return summary
 
 

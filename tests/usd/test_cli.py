@@ -25,7 +25,7 @@ def test_select_faces_then_edit_reads_it(tmp_path, capsys):
 
 def test_select_points_sphere_and_from_subset(tmp_path, capsys):
     stage_path, prim = spot_stage(tmp_path)
-    assert main(["select", str(stage_path), "--sphere", "0,0.45,0.75,0.35"]) == 0
+    assert main(["select", str(stage_path), "--sphere", "0,0.55,-0.45,0.3"]) == 0
     head = read_edit_input(stage_path, prim).selected_faces.sum()
     assert 50 < head < 1000
     assert main(["select", str(stage_path), "--from-subset", "magicclay_selection", "--layer", str(tmp_path / "copy.usda")]) == 0

@@ -14,7 +14,7 @@ from magicclay.usd.read import read_edit_input
 from magicclay.usd.selection import faces_in_sphere
 from tests.usd.helpers import spot_stage, split_selected
 
-HEAD = (np.array([0.0, 0.45, 0.75]), 0.35)
+HEAD = (np.array([0.0, 0.55, -0.45]), 0.3)
 
 
 def _points(path, prim):

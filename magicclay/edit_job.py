@@ -1,0 +1,214 @@
+"""`magicclay-usd edit` / `generate`: read → guidance → optimise → write, with a JSON report.
+
+The report is written for every run, also on failure (with `error` and `exit_code`).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from magicclay import __version__
+from magicclay.errors import InputError, MagicClayError
+from magicclay.hybrid.config import EditConfig, load_config
+from magicclay.hybrid.events import ProgressPrinter
+from magicclay.hybrid.normalize import Normalization
+from magicclay.mesh.weld import edge_statistics
+from magicclay.usd.atomic import stage_lock, write_bytes
+from magicclay.usd.history import history_folder, slugify
+from magicclay.usd.read import EditInput, mesh_to_device, read_edit_input
+from magicclay.usd.stage import open_stage
+
+REFERENCE_WEIGHTS = {"normal": 1.0, "opacity": 1.0}
+MESH_SUFFIXES = (".obj", ".ply", ".stl", ".off", ".glb", ".gltf")
+
+
+@dataclass
+class EditRequest:
+    """Everything the CLI parsed for one edit."""
+
+    stage: Path
+    prim: str | None = None
+    selection: str | None = None
+    prompt: str | None = None
+    model: Path | None = None
+    reference: Path | None = None
+    noise_sigma: float = 0.0
+    output: Path | None = None
+    report: Path | None = None
+    preview: Path | None = None
+    resume: bool = False
+    config: EditConfig = field(default_factory=EditConfig)
+    label: str | None = None
+
+    def check_guidance_options(self) -> None:
+        """Fail before any work when the guidance options cannot make a guidance."""
+        if self.reference is not None:
+            if self.prompt is not None:
+                raise InputError("pass either --reference or --prompt, not both")
+            if not self.reference.exists():
+                raise InputError(f"--reference {self.reference}: no such file")
+        elif self.prompt is None or self.model is None:
+            raise InputError("edit needs --reference FILE, or --prompt TEXT with --model DIR")
+        elif not self.model.is_dir():
+            raise InputError(f"--model {self.model}: not a folder")
+        if self.noise_sigma < 0:
+            raise InputError(f"--noise {self.noise_sigma}: must be >= 0")
+
+
+def build_config(config_file: Path | None, seed, device, iterations, resolution) -> EditConfig:
+    """The `--config` file with CLI flags on top; `--resolution R` sets the mesh render size and
+    caps the low-resolution SDF render at R."""
+    overrides: dict = {"seed": seed, "device": device}
+    config = load_config(config_file, **overrides)
+    nested: dict = {}
+    if iterations is not None:
+        nested["schedule"] = {"iterations": iterations}
+    if resolution is not None:
+        nested["render"] = {"mesh_resolution": resolution, "sdf_resolution": min(resolution, config.render.sdf_resolution)}
+    from magicclay.hybrid.config import apply_overrides
+
+    return apply_overrides(config, nested, where="options")
+
+
+def run_edit(request: EditRequest) -> dict:
+    """Run one edit end to end; returns the report (also written to `request.report`)."""
+    started = time.monotonic()
+    report: dict = {"tool_version": __version__, "stage": str(request.stage), "seed": request.config.seed}
+    try:
+        report.update(_edit(request))
+        report["seconds"] = round(time.monotonic() - started, 3)
+        _write_report(request.report, report)
+        return report
+    except MagicClayError as exc:
+        report.update({"error": str(exc), "exit_code": exc.exit_code, "seconds": round(time.monotonic() - started, 3)})
+        _write_report(request.report, report)
+        raise
+
+
+def _write_report(path: Path | None, report: dict) -> None:
+    if path is not None:
+        write_bytes(path, (json.dumps(report, indent=2, sort_keys=True) + "\n").encode())
+
+
+def _edit(request: EditRequest) -> dict:
+    from magicclay.hybrid.loop import resolve_device, run
+    from magicclay.usd.commit import commit_edit
+    from magicclay.usd.history import check_root_can_take_history
+
+    request.check_guidance_options()
+    stage = open_stage(request.stage)
+    root_path = request.output if request.output is not None else Path(stage.GetRootLayer().realPath or request.stage)
+    edit_input = read_edit_input(stage, request.prim, request.selection)
+    check_root_can_take_history(stage, edit_input.prim_path, request.output)
+    device = resolve_device(request.config.device)
+    guidance, provenance = _guidance(request, edit_input, device)
+    checkpoint = history_folder(root_path) / "checkpoints" / f"{_run_key(request, edit_input)}.pt"
+    with stage_lock(root_path):
+        result = run(edit_input, guidance, request.config, [ProgressPrinter()], checkpoint_path=checkpoint, resume=request.resume)
+        label = request.label or request.prompt or (request.reference.stem if request.reference else "edit")
+        committed = commit_edit(request.stage, edit_input, result.mesh, {**provenance, **_counts(edit_input, result.mesh)}, label, output=request.output)
+        checkpoint.unlink(missing_ok=True)
+    report = {
+        "edit_id": committed.edit_id,
+        "layer": str(committed.layer_path),
+        "root_layer": str(committed.root_path),
+        "prim": edit_input.prim_path,
+        **provenance,
+        "iterations": result.stats["iterations"],
+        **_counts(edit_input, result.mesh),
+        "faces_after": committed.summary.faces,
+        "frozen_max_abs_change": _frozen_change(edit_input, committed.root_path),
+        "non_manifold_edges": edge_statistics(result.mesh.faces.cpu())["non_manifold_edges"],
+        "device": result.stats["device"],
+        "optimize_seconds": round(result.stats["seconds"], 3),
+        "written": {"new_points": committed.summary.new_points, "new_faces": committed.summary.new_faces,
+                    "transferred": committed.summary.transferred, "blocked": committed.summary.blocked},
+        "warnings": committed.summary.warnings,
+        "final_losses": {k: v[-1] for k, v in result.history.terms.items()} if result.history.terms else {},
+    }
+    if request.preview is not None:
+        from magicclay.hybrid.preview import write_previews
+
+        before = edit_input.surface_mesh()
+        after = mesh_to_device(result.mesh, "cpu")
+        report["previews"] = [str(p) for p in write_previews(request.preview, before, after, result.history, edit_input.up_axis)]
+    return report
+
+
+def _counts(edit_input: EditInput, mesh) -> dict:
+    return {
+        "faces_before": int(len(edit_input.counts)),
+        "vertices_before": int(len(edit_input.welded_points)),
+        "vertices_after": int(mesh.num_vertices),
+        "triangles_after": int(mesh.num_faces),
+        "frozen_vertices": int(edit_input.frozen_welded().sum()),
+    }
+
+
+def _frozen_change(edit_input: EditInput, root_path: Path) -> float:
+    """max |Δ| over frozen points between the written stage and the input (must be 0.0)."""
+    from pxr import Usd, UsdGeom
+
+    stage = Usd.Stage.Open(str(root_path))
+    points = np.asarray(UsdGeom.Mesh(stage.GetPrimAtPath(edit_input.prim_path)).GetPointsAttr().Get(), dtype=np.float64)
+    frozen = edit_input.frozen_welded()[edit_input.point_to_welded]
+    return float(np.abs(points[: len(frozen)][frozen] - edit_input.points[frozen].astype(np.float64)).max(initial=0.0))
+
+
+def _run_key(request: EditRequest, edit_input: EditInput) -> str:
+    """Checkpoints belong to one exact run: same prim, selection, guidance and settings."""
+    key = json.dumps(
+        [edit_input.prim_path, request.selection, request.prompt, str(request.model), str(request.reference),
+         request.noise_sigma, request.config.to_dict(), int(edit_input.selected_faces.sum())],
+        sort_keys=True, default=str,
+    )
+    return hashlib.sha256(key.encode()).hexdigest()[:16]
+
+
+def _guidance(request: EditRequest, edit_input: EditInput, device):
+    if request.reference is not None:
+        return _reference_guidance(request, edit_input, device)
+    from magicclay.guidance.sds import HIGH_RES, LOW_RES_SDF, SDSGuidance, load_diffusion_model
+
+    model = load_diffusion_model(request.model, device, LOW_RES_SDF)
+    low = SDSGuidance(model, request.prompt, LOW_RES_SDF, seed=request.config.seed)
+    high = SDSGuidance(model, request.prompt, HIGH_RES, seed=request.config.seed + 1)
+    provenance = {"guidance": "sds", "prompt": request.prompt, "model": str(request.model), "seed": request.config.seed}
+    return (low, high), provenance
+
+
+def _reference_guidance(request: EditRequest, edit_input: EditInput, device):
+    from magicclay.guidance.reference import ReferenceGuidance
+    from magicclay.hybrid.renders import mesh_target_fn
+
+    vertices, faces = load_reference_mesh(request.reference, edit_input)
+    frame = Normalization.fit(torch.from_numpy(edit_input.welded_points))
+    target_fn = mesh_target_fn(frame.to_frame(torch.from_numpy(vertices)).to(device), torch.from_numpy(faces).to(device))
+    guidance = ReferenceGuidance(target_fn, weights=REFERENCE_WEIGHTS, noise_sigma=request.noise_sigma, seed=request.config.seed)
+    provenance = {"guidance": "reference", "reference": str(request.reference.resolve()), "seed": request.config.seed}
+    return guidance, provenance
+
+
+def load_reference_mesh(path: Path, edit_input: EditInput) -> tuple[np.ndarray, np.ndarray]:
+    """Target triangles in the edited prim's local space: a USD stage (placed by its world
+    transform) or a mesh file (taken to be in the prim's local space already)."""
+    if path.suffix.lower() in MESH_SUFFIXES:
+        import trimesh
+
+        try:
+            mesh = trimesh.load(str(path), force="mesh", process=True)
+        except (ValueError, OSError) as exc:
+            raise InputError(f"--reference {path}: cannot read mesh ({exc})") from None
+        return np.asarray(mesh.vertices, dtype=np.float32), np.asarray(mesh.faces, dtype=np.int64)
+    target = read_edit_input(path, None, require_selection=False)
+    to_local = target.local_to_world * edit_input.local_to_world.GetInverse()
+    homogeneous = np.concatenate([target.welded_points.astype(np.float64), np.ones((len(target.welded_points), 1))], axis=1)
+    placed = homogeneous @ np.asarray(to_local)
+    return placed[:, :3].astype(np.float32), target.point_to_welded[target.triangles]

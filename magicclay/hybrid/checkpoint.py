@@ -1,0 +1,86 @@
+"""Checkpoints: everything a run needs to continue bit-identically after SIGTERM or preemption.
+
+One file written atomically (temporary file + rename) with torch.save; loaded with
+weights_only=True, so a checkpoint cannot run code.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import torch
+
+from magicclay.errors import InputError
+from magicclay.mesh import SurfaceMesh
+
+FORMAT_VERSION = 1
+
+
+def _mesh_state(mesh: SurfaceMesh) -> dict:
+    return {
+        "vertices": mesh.vertices.detach().cpu(),
+        "faces": mesh.faces.cpu(),
+        "frozen": mesh.frozen.cpu(),
+        "vertex_attrs": {k: v.cpu() for k, v in mesh.vertex_attrs.items()},
+        "face_attrs": {k: v.cpu() for k, v in mesh.face_attrs.items()},
+    }
+
+
+def _mesh_from(state: dict, device) -> SurfaceMesh:
+    return SurfaceMesh(
+        vertices=state["vertices"].to(device),
+        faces=state["faces"].to(device),
+        frozen=state["frozen"].to(device),
+        vertex_attrs={k: v.to(device) for k, v in state["vertex_attrs"].items()},
+        face_attrs={k: v.to(device) for k, v in state["face_attrs"].items()},
+    )
+
+
+def save_checkpoint(path: Path, state, config) -> None:
+    payload = {
+        "format": FORMAT_VERSION,
+        "config": _plain(config.to_dict()),
+        "iteration": state.iteration,
+        "mesh": _mesh_state(state.mesh),
+        "field": state.field.state_dict(),
+        "optimizer": state.optimizer.state_dict(),
+        "generator": state.generator.get_state(),
+        "torch_rng": torch.get_rng_state(),
+        "history": state.history.state_dict(),
+    }
+    path.parent.mkdir(parents=True, exist_ok=True)
+    temp = path.with_name(f".{path.name}.partial")
+    torch.save(payload, temp)
+    os.replace(temp, path)
+
+
+def load_checkpoint(path: Path, state, config) -> None:
+    """Fill `state` (built with the same config) from `path`."""
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except (OSError, RuntimeError, EOFError) as exc:
+        raise InputError(f"{path}: unreadable checkpoint ({exc})") from None
+    if payload.get("format") != FORMAT_VERSION:
+        raise InputError(f"{path}: checkpoint format {payload.get('format')} is not {FORMAT_VERSION}")
+    if payload["config"] != _plain(config.to_dict()):
+        raise InputError(f"{path}: checkpoint was written with different settings; rerun without --resume")
+    device = state.mesh.device
+    state.iteration = payload["iteration"]
+    state.mesh = _mesh_from(payload["mesh"], device)
+    state.field.load_state_dict(payload["field"])
+    state.optimizer.load_state_dict(payload["optimizer"])
+    state.generator.set_state(payload["generator"])
+    torch.set_rng_state(payload["torch_rng"])
+    state.history.load_state_dict(payload["history"])
+
+
+def _plain(value):
+    """Tuples become lists so a saved config compares equal to a fresh one."""
+    if isinstance(value, dict):
+        return {k: _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    return value
+
+

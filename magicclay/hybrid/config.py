@@ -1,0 +1,159 @@
+"""`EditConfig`: every hyper-parameter of an edit in one typed value, paper defaults.
+
+Numbers come from DESIGN.md §2 (the authors' settings). A TOML file overrides any field by
+section, e.g.
+
+    [schedule]
+    iterations = 2000
+    [loss]
+    eikonal = 500.0
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from magicclay.errors import InputError
+
+
+@dataclass
+class ScheduleConfig:
+    iterations: int = 10_000
+    warmup_iterations: int = 300  # consistency-only: no guidance
+    roar_every: int = 100  # a ROAR round every N iterations after the warm-up
+    lr_tail_iterations: int = 500  # the mesh lr drops for the last N iterations
+    checkpoint_every: int = 500
+    sdf_fit_steps: int = 800
+
+
+@dataclass
+class RenderConfig:
+    mesh_resolution: int = 512  # mesh render and mesh-guided SDF render
+    sdf_resolution: int = 128  # low-resolution volume render of the SDF
+    volume_samples: int = 64  # samples per ray of the low-resolution volume render
+    guided_samples: int = 4  # samples around each mesh hit point
+    guided_spread: float = 0.1  # half-width of the interval around the hit distance
+    batch: int = 2  # cameras per iteration (4 needs ~56 GB on a GPU)
+    colors_per_face: int = 3  # MeshColors sub-triangles per face edge
+
+
+@dataclass
+class CameraConfig:
+    distance: tuple[float, float] = (2.0, 2.5)
+    fov_deg: tuple[float, float] = (40.0, 70.0)
+    elevation_deg: tuple[float, float] = (-10.0, 90.0)
+
+
+@dataclass
+class LossConfig:
+    guidance_low_res: float = 1.0
+    guidance_high_res: float = 1.0
+    eikonal: float = 1000.0
+    freeze: float = 1000.0
+    freeze_samples: int = 100_000
+    laplacian: float = 1.0
+    rgb_sdf_from_mesh: float = 0.1
+    rgb_mesh_from_sdf: float = 0.1
+    normal_sdf_from_mesh: float = 0.1
+    normal_mesh_from_sdf: float = 1.0
+    opacity_sdf_from_mesh: float = 1.0
+    opacity_bce: float = 0.1
+    normal_orientation: float = 0.1
+
+
+@dataclass
+class SDFOptimConfig:
+    grid_lr: float = 1e-2
+    mlp_lr: float = 1e-3
+    variance_lr: float = 1e-3
+    betas: tuple[float, float] = (0.9, 0.99)
+    eps: float = 1e-15
+
+
+@dataclass
+class MeshOptimConfig:
+    lr: float = 0.1
+    tail_lr: float = 0.05
+    betas: tuple[float, float] = (0.8, 0.8)
+
+
+@dataclass
+class RoarSettings:
+    extra_faces: int = 5000
+    max_splits: int = 4000
+    subdivisions: int = 3
+
+
+@dataclass
+class EditConfig:
+    """One edit's settings. `seed` drives every random choice (cameras, noise, timesteps)."""
+
+    seed: int = 0
+    device: str = "auto"
+    schedule: ScheduleConfig = field(default_factory=ScheduleConfig)
+    render: RenderConfig = field(default_factory=RenderConfig)
+    cameras: CameraConfig = field(default_factory=CameraConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    sdf_optim: SDFOptimConfig = field(default_factory=SDFOptimConfig)
+    mesh_optim: MeshOptimConfig = field(default_factory=MeshOptimConfig)
+    roar: RoarSettings = field(default_factory=RoarSettings)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def apply_overrides(config: EditConfig, overrides: dict[str, Any], where: str = "config") -> EditConfig:
+    """A copy of `config` with nested `overrides` applied; unknown keys are input errors."""
+    return _merge(config, overrides, where)
+
+
+def _merge(value, overrides: dict[str, Any], where: str):
+    if not dataclasses.is_dataclass(value):
+        raise InputError(f"{where}: is a value, not a section")
+    fields = {f.name: f for f in dataclasses.fields(value)}
+    changes = {}
+    for key, new in overrides.items():
+        if key not in fields:
+            raise InputError(f"{where}: unknown setting {key!r} (known: {', '.join(fields)})")
+        current = getattr(value, key)
+        if dataclasses.is_dataclass(current):
+            if not isinstance(new, dict):
+                raise InputError(f"{where}.{key}: expected a [section]")
+            changes[key] = _merge(current, new, f"{where}.{key}")
+        else:
+            changes[key] = _coerce(current, new, f"{where}.{key}")
+    return dataclasses.replace(value, **changes)
+
+
+def _coerce(current, new, where: str):
+    if isinstance(current, tuple):
+        if not isinstance(new, list) or len(new) != len(current):
+            raise InputError(f"{where}: expected a list of {len(current)} numbers")
+        return tuple(float(v) for v in new)
+    if isinstance(current, bool) or not isinstance(current, (int, float)):
+        if type(new) is not type(current):
+            raise InputError(f"{where}: expected {type(current).__name__}, got {new!r}")
+        return new
+    if not isinstance(new, (int, float)) or isinstance(new, bool):
+        raise InputError(f"{where}: expected a number, got {new!r}")
+    if isinstance(current, int) and not float(new).is_integer():
+        raise InputError(f"{where}: expected a whole number, got {new!r}")
+    return type(current)(new)
+
+
+def load_config(path: Path | None, **overrides: Any) -> EditConfig:
+    """Defaults, then the TOML file, then keyword overrides (CLI flags) on top."""
+    config = EditConfig()
+    if path is not None:
+        try:
+            data = tomllib.loads(Path(path).read_text())
+        except FileNotFoundError:
+            raise InputError(f"--config {path}: no such file") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise InputError(f"--config {path}: not valid TOML ({exc})") from None
+        config = apply_overrides(config, data, where=str(path))
+    return apply_overrides(config, {k: v for k, v in overrides.items() if v is not None}, where="options")

@@ -1,0 +1,82 @@
+"""Progress events of a run: what the loop reports, and the stderr printer the CLI uses."""
+
+from __future__ import annotations
+
+import sys
+import time
+from dataclasses import dataclass, field
+from typing import Callable, TextIO
+
+PRINT_EVERY_SECONDS = 2.0
+
+
+@dataclass
+class IterationEvent:
+    iteration: int  # 1-based
+    iterations: int
+    losses: dict[str, float]
+    faces: int
+    vertices: int
+    phase: str  # "fit", "warmup" or "guided"
+    remeshed: bool = False
+
+
+EventSink = Callable[[IterationEvent], None]
+
+
+@dataclass
+class LossHistory:
+    """Every iteration's loss terms, for the report and the loss plot."""
+
+    iterations: list[int] = field(default_factory=list)
+    terms: dict[str, list[float]] = field(default_factory=dict)
+    faces: list[int] = field(default_factory=list)
+
+    def __call__(self, event: IterationEvent) -> None:
+        self.iterations.append(event.iteration)
+        self.faces.append(event.faces)
+        for name, value in event.losses.items():
+            self.terms.setdefault(name, [float("nan")] * (len(self.iterations) - 1)).append(value)
+        for name, values in self.terms.items():
+            if len(values) < len(self.iterations):
+                values.append(float("nan"))
+
+    def state_dict(self) -> dict:
+        return {"iterations": self.iterations, "terms": self.terms, "faces": self.faces}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.iterations, self.terms, self.faces = list(state["iterations"]), dict(state["terms"]), list(state["faces"])
+
+
+class ProgressPrinter:
+    """One line every couple of seconds: iteration, losses, faces, speed, ETA."""
+
+    def __init__(self, stream: TextIO = sys.stderr, every_seconds: float = PRINT_EVERY_SECONDS):
+        self.stream, self.every = stream, every_seconds
+        self.started = time.monotonic()
+        self.first_iteration: int | None = None
+        self.last_print = 0.0
+
+    def __call__(self, event: IterationEvent) -> None:
+        now = time.monotonic()
+        if self.first_iteration is None:
+            self.first_iteration, self.started = event.iteration, now
+        done = event.iteration == event.iterations
+        if not done and now - self.last_print < self.every and not event.remeshed:
+            return
+        self.last_print = now
+        rate = (event.iteration - self.first_iteration + 1) / max(now - self.started, 1e-9)
+        eta = (event.iterations - event.iteration) / rate if rate > 0 else float("inf")
+        losses = "  ".join(f"{k} {v:.4g}" for k, v in event.losses.items())
+        self.stream.write(
+            f"[{event.phase}] iter {event.iteration}/{event.iterations}  {losses}  faces {event.faces}  "
+            f"{rate:.2f} it/s  ETA {_clock(eta)}\n"
+        )
+        self.stream.flush()
+
+
+def _clock(seconds: float) -> str:
+    if seconds == float("inf"):
+        return "?"
+    seconds = int(round(seconds))
+    return f"{seconds // 3600}:{seconds // 60 % 60:02d}:{seconds % 60:02d}"

@@ -1,0 +1,293 @@
+"""`run`: the MagicClay optimisation of one edit — read → fit → warm up → guided steps + ROAR.
+
+Data flows one way: the welded input mesh goes in, an edited `SurfaceMesh` in the input's
+coordinates (frozen rows restored bit-for-bit) and an appearance function come out.
+"""
+
+from __future__ import annotations
+
+import signal
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Callable, Iterable
+
+import torch
+
+from magicclay.errors import Interrupted, OptimizationError
+from magicclay.field.fit import FitConfig, fit_sdf, sample_surface
+from magicclay.field.sdf import SDFField
+from magicclay.guidance.protocol import Guidance
+from magicclay.hybrid import losses
+from magicclay.hybrid.checkpoint import load_checkpoint, save_checkpoint
+from magicclay.hybrid.config import EditConfig
+from magicclay.hybrid.events import EventSink, IterationEvent, LossHistory
+from magicclay.hybrid.normalize import Normalization
+from magicclay.hybrid.renders import RenderSet, render_all
+from magicclay.mesh import SurfaceMesh
+from magicclay.mesh.adjacency import build_adjacency
+from magicclay.mesh.optim import MeshAdamConfig, adam_step, init_state, strip_state
+from magicclay.mesh.roar import RoarConfig, cleanup_flipped_faces, roar_round
+from magicclay.render.camera import CameraRanges, sample_cameras
+
+# Per-iteration subsets of the freeze and Eikonal point pools: the full pools are drawn once,
+# each step samples this many (the paper's 100k points per step do not fit a CPU budget).
+FREEZE_POINTS_PER_STEP = 8192
+EIKONAL_POINTS_PER_STEP = 4096
+EIKONAL_NEAR_SIGMA = 0.05
+FIELD_BOX = 2.0
+
+
+@dataclass
+class EditResult:
+    """mesh: edited, input coordinates; appearance: points (N,3) local -> rgb (N,3) in [0,1]."""
+
+    mesh: SurfaceMesh
+    appearance: Callable[[torch.Tensor], torch.Tensor]
+    history: LossHistory
+    stats: dict = field(default_factory=dict)
+
+
+@dataclass
+class _State:
+    mesh: SurfaceMesh
+    field: SDFField
+    optimizer: torch.optim.Optimizer
+    generator: torch.Generator
+    iteration: int
+    history: LossHistory
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        from magicclay.errors import InputError
+
+        raise InputError("--device cuda: no CUDA device is available")
+    return torch.device(name)
+
+
+def run(
+    edit_input,
+    guidance: Guidance | tuple[Guidance, Guidance] | None,
+    config: EditConfig,
+    events: Iterable[EventSink] = (),
+    checkpoint_path: Path | None = None,
+    resume: bool = False,
+) -> EditResult:
+    """Optimise the selected region of `edit_input` (anything with `surface_mesh(device)` and
+    `up_axis`) toward `guidance`: one backend for both SDF renders, or a (low-res, high-res)
+    pair. Deterministic for a given `config.seed` on CPU."""
+    started = time.monotonic()
+    device = resolve_device(config.device)
+    sinks = list(events)
+    original = edit_input.surface_mesh(device)
+    if not (~original.frozen).any():
+        raise OptimizationError("the selection leaves no editable vertex (select a larger region)")
+    frame = Normalization.fit(original.vertices)
+    up_axis = getattr(edit_input, "up_axis", "Y")
+    if resume and checkpoint_path is not None and checkpoint_path.exists():
+        state = _resume(checkpoint_path, original, frame, config, device)
+    else:
+        state = _start(original, frame, config, device, sinks)
+    freeze_pool = _freeze_pool(state.mesh, config, state.generator)
+    stop = _StopFlag()
+    with stop.installed():
+        while state.iteration < config.schedule.iterations:
+            state.iteration += 1
+            event = _step(state, guidance, config, up_axis, freeze_pool)
+            state.history(event)
+            for sink in sinks:
+                sink(event)
+            due = config.schedule.checkpoint_every and state.iteration % config.schedule.checkpoint_every == 0
+            if checkpoint_path is not None and (due or stop.requested):
+                save_checkpoint(checkpoint_path, state, config)
+            if stop.requested:
+                raise Interrupted(f"interrupted at iteration {state.iteration}; checkpoint {checkpoint_path} (use --resume)")
+    return _finish(state, original, frame, started, device)
+
+
+def _start(original: SurfaceMesh, frame: Normalization, config: EditConfig, device, sinks) -> _State:
+    torch.manual_seed(config.seed)
+    generator = torch.Generator(device=device).manual_seed(config.seed)
+    mesh = replace(original, vertices=frame.to_frame(original.vertices))
+    fit_config = FitConfig(steps=config.schedule.sdf_fit_steps)
+    field_ = fit_sdf(mesh.vertices, mesh.faces, fit_config, generator)
+    groups = field_.param_groups(config.sdf_optim.grid_lr, config.sdf_optim.mlp_lr)
+    optimizer = torch.optim.Adam(groups, betas=config.sdf_optim.betas, eps=config.sdf_optim.eps)
+    return _State(init_state(mesh), field_, optimizer, generator, 0, LossHistory())
+
+
+def _resume(path: Path, original: SurfaceMesh, frame: Normalization, config: EditConfig, device) -> _State:
+    state = _start_shell(original, frame, config, device)
+    load_checkpoint(path, state, config)
+    return state
+
+
+def _start_shell(original: SurfaceMesh, frame: Normalization, config: EditConfig, device) -> _State:
+    """A state with the right structure for a checkpoint to fill (no SDF fit)."""
+    from magicclay.field.sdf import FieldConfig, SDFNetwork, SDFOf
+
+    generator = torch.Generator(device=device).manual_seed(config.seed)
+    bias = SDFOf(SDFNetwork(FieldConfig())).eval()
+    field_ = SDFField(FieldConfig(), bias=bias).to(device)
+    groups = field_.param_groups(config.sdf_optim.grid_lr, config.sdf_optim.mlp_lr)
+    optimizer = torch.optim.Adam(groups, betas=config.sdf_optim.betas, eps=config.sdf_optim.eps)
+    mesh = init_state(replace(original, vertices=frame.to_frame(original.vertices)))
+    return _State(mesh, field_, optimizer, generator, 0, LossHistory())
+
+
+def _freeze_pool(mesh: SurfaceMesh, config: EditConfig, generator: torch.Generator) -> torch.Tensor:
+    """Area-sampled points on fully frozen faces; they never move, so one pool serves the run."""
+    frozen_faces = mesh.faces[mesh.frozen[mesh.faces].all(dim=1)]
+    if len(frozen_faces) == 0:
+        return mesh.vertices.new_zeros((0, 3))
+    pool_generator = torch.Generator(device=mesh.device).manual_seed(config.seed + 1)
+    return sample_surface(mesh.vertices, frozen_faces, config.loss.freeze_samples, pool_generator)
+
+
+def _step(state: _State, guidance: Guidance | None, config: EditConfig, up_axis: str, freeze_pool: torch.Tensor) -> IterationEvent:
+    schedule = config.schedule
+    guided = guidance is not None and state.iteration > schedule.warmup_iterations
+    cameras = sample_cameras(config.render.batch, state.generator, _ranges(config), up_axis=up_axis)
+    vertices = state.mesh.vertices.detach().requires_grad_(True)
+    renders = render_all(vertices, state.mesh.faces, state.field, cameras, config.render)
+    terms = _loss_terms(state, renders, vertices, cameras, guidance if guided else None, config, freeze_pool)
+    total = sum(weight * value for weight, value in terms.values())
+    if not torch.isfinite(total):
+        raise OptimizationError(f"loss became {float(total)} at iteration {state.iteration}")
+    state.optimizer.zero_grad(set_to_none=True)
+    total.backward()
+    state.optimizer.step()
+    state.mesh = adam_step(state.mesh, vertices.grad, state.iteration, _mesh_adam(config, state.iteration))
+    state.mesh, _ = cleanup_flipped_faces(state.mesh)
+    remeshed = guided and (state.iteration - schedule.warmup_iterations) % schedule.roar_every == 0
+    if remeshed:
+        state.mesh, _ = roar_round(state.mesh, _sdf_fn(state.field), _roar_config(config, state))
+    return IterationEvent(
+        iteration=state.iteration,
+        iterations=schedule.iterations,
+        losses={"total": float(total), **{k: float(v) for k, (_, v) in terms.items()}},
+        faces=state.mesh.num_faces,
+        vertices=state.mesh.num_vertices,
+        phase="guided" if guided else "warmup",
+        remeshed=remeshed,
+    )
+
+
+def _loss_terms(state, renders: RenderSet, vertices, cameras, guidance, config: EditConfig, freeze_pool) -> dict:
+    """name -> (weight, value) for every active term."""
+    w = config.loss
+    low = config.render.sdf_resolution
+    mesh_low = {k: losses.downsample(v, low) for k, v in renders.mesh.items() if k in ("rgb", "normal", "opacity")}
+    sdf = renders.sdf_low
+    terms = {
+        "rgb_sdf": (w.rgb_sdf_from_mesh, losses.pull(sdf["rgb"], mesh_low["rgb"]) + losses.pull(renders.sdf_high["rgb"], renders.mesh["rgb"])),
+        "rgb_mesh": (w.rgb_mesh_from_sdf, losses.pull(mesh_low["rgb"], sdf["rgb"])),
+        "normal_sdf": (w.normal_sdf_from_mesh, losses.pull(sdf["normal"], mesh_low["normal"]) + losses.pull(renders.sdf_high["normal"], renders.mesh["normal"])),
+        "normal_mesh": (w.normal_mesh_from_sdf, losses.pull(mesh_low["normal"], sdf["normal"]) + losses.pull(renders.mesh["normal"], renders.sdf_high["normal"])),
+        "opacity_sdf": (w.opacity_sdf_from_mesh, losses.pull(sdf["opacity"], mesh_low["opacity"])),
+        "opacity_bce": (w.opacity_bce, losses.opacity_bce(sdf["opacity"])),
+        "orientation": (w.normal_orientation, losses.normal_orientation(sdf["normal"], sdf["opacity"], renders.sdf_low_directions)),
+        "eikonal": (w.eikonal, losses.eikonal(_eikonal_gradients(state, renders))),
+        "laplacian": (w.laplacian, losses.laplacian(vertices, build_adjacency(state.mesh.faces, state.mesh.num_vertices).edges, ~state.mesh.frozen)),
+    }
+    if len(freeze_pool):
+        pick = torch.randint(len(freeze_pool), (min(FREEZE_POINTS_PER_STEP, len(freeze_pool)),), generator=state.generator, device=freeze_pool.device)
+        terms["freeze"] = (w.freeze, losses.freeze(state.field.sdf(freeze_pool[pick])))
+    if guidance is not None:
+        low, high = guidance if isinstance(guidance, tuple) else (guidance, guidance)
+        terms["guidance_low"] = (w.guidance_low_res, low.loss(sdf, cameras, state.iteration).loss)
+        terms["guidance_high"] = (w.guidance_high_res, high.loss(renders.sdf_high, cameras, state.iteration).loss)
+    return terms
+
+
+def _eikonal_gradients(state: _State, renders: RenderSet) -> torch.Tensor:
+    """∇s at hit points jittered off the surface plus uniform points in the field box."""
+    hits = renders.hit_points
+    count = EIKONAL_POINTS_PER_STEP
+    gen = state.generator
+    near = hits[torch.randint(len(hits), (count,), generator=gen, device=hits.device)] if len(hits) else hits.new_zeros((0, 3))
+    near = near + EIKONAL_NEAR_SIGMA * torch.randn(near.shape, generator=gen, device=near.device)
+    uniform = (torch.rand((count, 3), generator=gen, device=hits.device) * 2 - 1) * FIELD_BOX
+    _, gradients = state.field.sdf_and_gradient(torch.cat([near, uniform]), create_graph=True)
+    return gradients
+
+
+def _sdf_fn(field_: SDFField):
+    def sdf_fn(points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        with torch.enable_grad():
+            sdf, grad = field_.sdf_and_gradient(points.detach(), create_graph=False)
+        return sdf.detach(), grad.detach()
+
+    return sdf_fn
+
+
+def _ranges(config: EditConfig) -> CameraRanges:
+    c = config.cameras
+    return CameraRanges(distance=c.distance, fov_y_deg=c.fov_deg, elevation_deg=c.elevation_deg)
+
+
+def _mesh_adam(config: EditConfig, iteration: int) -> MeshAdamConfig:
+    tail = iteration > config.schedule.iterations - config.schedule.lr_tail_iterations
+    lr = config.mesh_optim.tail_lr if tail else config.mesh_optim.lr
+    return MeshAdamConfig(lr=lr, betas=config.mesh_optim.betas)
+
+
+def _roar_config(config: EditConfig, state: _State) -> RoarConfig:
+    return RoarConfig(
+        subdivisions=config.roar.subdivisions,
+        max_splits=config.roar.max_splits,
+        extra_faces=config.roar.extra_faces,
+        max_faces=state.history.faces[0] + config.roar.extra_faces if state.history.faces else None,
+    )
+
+
+def _finish(state: _State, original: SurfaceMesh, frame: Normalization, started: float, device) -> EditResult:
+    mesh = strip_state(state.mesh)
+    local = frame.to_local(mesh.vertices.detach())
+    source = mesh.vertex_attrs["source_index"]
+    frozen = mesh.frozen & (source >= 0)
+    local[frozen] = original.vertices[source[frozen]]
+    field_ = state.field
+
+    def appearance(points: torch.Tensor) -> torch.Tensor:
+        with torch.no_grad():
+            return field_.rgb(frame.to_frame(points.to(device).float())).clamp(0.0, 1.0)
+
+    return EditResult(
+        mesh=replace(mesh, vertices=local),
+        appearance=appearance,
+        history=state.history,
+        stats={"seconds": time.monotonic() - started, "device": str(device), "iterations": state.iteration},
+    )
+
+
+class _StopFlag:
+    """SIGINT/SIGTERM ask the loop to checkpoint and stop after the current iteration."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self):
+        self.requested = False
+
+    def _handler(self, signum, frame):
+        self.requested = True
+
+    def installed(self):
+        import contextlib
+
+        @contextlib.contextmanager
+        def context():
+            try:
+                previous = {s: signal.signal(s, self._handler) for s in self.SIGNALS}
+            except ValueError:  # not the main thread: signals stay with the caller
+                previous = {}
+            try:
+                yield
+            finally:
+                for s, handler in previous.items():
+                    signal.signal(s, handler)
+
+        return context()

@@ -1,0 +1,514 @@
+"""Appearance of an edited mesh: xatlas charts, baked textures (OpenImageIO) and the material.
+
+Textured inputs: only the new triangles are unwrapped; their charts live in UDIM tile 1002
+(u in [1, 2)) while the original UVs keep addressing tile 1001, which is the original texture
+copied byte for byte (or converted texel for texel when the requested format differs), so no
+original texel is ever resampled. The texcoord primvar becomes indexed faceVarying: its value
+array keeps the original values as a prefix, frozen corners keep their indices, new corners
+index the appended chart values. Untextured inputs get the whole mesh unwrapped into a new
+single-tile texture and material, or a vertex `displayColor`. See docs/usd-textures.md.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import OpenImageIO as oiio
+import torch
+import torch.nn.functional as F
+import xatlas
+from pxr import Ar, Sdf, Tf, Usd, UsdGeom, UsdShade, Vt
+
+from magicclay.errors import InputError
+from magicclay.render.raster import interpolate, rasterize
+from magicclay.usd.assets import define_textured_material
+from magicclay.usd.atomic import temporary_path, write_bytes
+from magicclay.usd.primvars import PrimvarData, vt_int_array
+from magicclay.usd.read import EditInput, flattened, triangulate
+from magicclay.usd.transfer import OutputLayout
+
+TEXTURE_FORMATS = ("png", "exr")
+COLOR_MODES = ("texture", "displaycolor")
+UDIM_PATTERN = "<UDIM>"
+UDIM_ORIGINAL = 1001
+UDIM_NEW = 1002
+# Tile 1002 is tile 1001 shifted one unit along u.
+NEW_TILE_U_OFFSET = 1.0
+DEFAULT_RESOLUTION = 1024
+# Texture samples per texel along each axis: the appearance field is averaged over them.
+SUPERSAMPLE = 2
+# Texels of colour grown outward from every chart so bilinear and mip lookups at chart
+# borders never reach the background; xatlas keeps at least this gap between charts.
+DILATION_TEXELS = 4
+CHART_PADDING_TEXELS = DILATION_TEXELS
+# OpenImageIO 3.x colour-space names (aliases "sRGB" / "linear" map onto them).
+OIIO_SRGB = "srgb_rec709_scene"
+OIIO_LINEAR = "lin_rec709_scene"
+SRGB, LINEAR = "srgb", "linear"
+FORMAT_ENCODING = {"png": SRGB, "exr": LINEAR}
+FORMAT_PIXEL_TYPE = {"png": "uint8", "exr": "half"}
+OIIO_COLOR_SPACE = {SRGB: OIIO_SRGB, LINEAR: OIIO_LINEAR}
+# UsdUVTexture.sourceColorSpace for a file of each encoding ("raw": no decoding, values are linear).
+SOURCE_COLOR_SPACE = {SRGB: "sRGB", LINEAR: "raw"}
+EIGHT_BIT = ("uint8",)
+DISPLAY_COLOR = "displayColor"
+BAKED_TEXCOORD = "st"
+SPARE_TEXCOORD = "magicclay_st"
+LOOKS_SCOPE = "MagicClayLooks"
+UNIT_INTERVAL_INCLUSIVE = (0.0, 1.0)
+# texCoord2f and float2 primvars both hold GfVec2f.
+TEXCOORD_CPP_TYPE = "GfVec2f"
+
+ColorFn = Callable[[torch.Tensor], torch.Tensor]
+
+
+@dataclass(frozen=True)
+class Appearance:
+    """What to bake onto the edit.
+
+    color_fn: (N, 3) float32 points in the mesh's local space, on `device` -> (N, 3) linear
+    RGB in [0, 1] (values outside are clamped). texture_format: "png" (8-bit sRGB) or "exr"
+    (half, linear). texture_resolution: texels per side of a baked tile; None takes the
+    original texture's width (textured inputs) or DEFAULT_RESOLUTION. colors: "texture" or
+    "displaycolor" (untextured inputs only: a vertex displayColor instead of a texture).
+    """
+
+    color_fn: ColorFn
+    texture_format: str = "png"
+    texture_resolution: int | None = None
+    colors: str = "texture"
+    supersample: int = SUPERSAMPLE
+    device: str | torch.device = "cpu"
+
+    def __post_init__(self):
+        if self.texture_format not in TEXTURE_FORMATS:
+            raise ValueError(f"texture_format must be one of {TEXTURE_FORMATS}, got {self.texture_format!r}")
+        if self.colors not in COLOR_MODES:
+            raise ValueError(f"colors must be one of {COLOR_MODES}, got {self.colors!r}")
+
+
+@dataclass
+class Charts:
+    """A UV atlas of triangles: values (U, 2) float32 in [0, 1]², indices (M, 3) int64 into
+    values, point (U,) int64: the mesh point each UV vertex sits on (xatlas splits at seams)."""
+
+    values: np.ndarray
+    indices: np.ndarray
+    point: np.ndarray
+
+
+@dataclass
+class TextureFile:
+    """A texture to write beside the edit layer: `data` copied verbatim, or `texels` encoded.
+
+    texels (H, W, 3) float32 with row 0 at v = 0 (USD's st origin is the bottom-left corner),
+    in `encoding` (linear or sRGB-encoded values in [0, 1]).
+    """
+
+    name: str
+    format: str
+    data: bytes | None = None
+    texels: np.ndarray | None = None
+    encoding: str = LINEAR
+
+    def write(self, folder: Path) -> Path:
+        path = folder / self.name
+        if self.data is not None:
+            write_bytes(path, self.data)
+        else:
+            write_texture(path, self.texels, self.format, self.encoding)
+        return path
+
+
+@dataclass
+class BakeResult:
+    """USD opinions to author and textures to write for one edit."""
+
+    primvars: dict[str, PrimvarData] = field(default_factory=dict)
+    textures: list[TextureFile] = field(default_factory=list)
+    texture_shader: str | None = None
+    texture_file: str | None = None
+    source_color_space: str | None = None
+    new_material: str | None = None
+    warnings: list[str] = field(default_factory=list)
+
+    @property
+    def file_names(self) -> list[str]:
+        return [t.name for t in self.textures]
+
+    def write(self, folder: Path) -> list[Path]:
+        """Write every texture into `folder` (the edit layer's folder), each atomically."""
+        return [texture.write(folder) for texture in self.textures]
+
+    def author(self, stage: Usd.Stage, mesh_path: str) -> None:
+        """Author primvars and material opinions into the stage's edit target."""
+        api = UsdGeom.PrimvarsAPI(stage.GetPrimAtPath(mesh_path))
+        for name, data in self.primvars.items():
+            primvar = api.CreatePrimvar(name, data.type_name, data.interpolation)
+            primvar.Set(data.type_name.type.pythonClass.FromNumpy(np.ascontiguousarray(data.values)))
+            if data.indices is not None:
+                primvar.SetIndices(vt_int_array(data.indices))
+            elif primvar.IsIndexed():
+                primvar.BlockIndices()
+        if self.new_material is not None:
+            self._define_material(stage, mesh_path)
+        elif self.texture_shader is not None:
+            self._retarget_texture(stage)
+
+    def _retarget_texture(self, stage: Usd.Stage) -> None:
+        shader = UsdShade.Shader(stage.GetPrimAtPath(self.texture_shader))
+        shader.GetInput("file").Set(Sdf.AssetPath(self.texture_file))
+        shader.CreateInput("sourceColorSpace", Sdf.ValueTypeNames.Token).Set(self.source_color_space)
+
+    def _define_material(self, stage: Usd.Stage, mesh_path: str) -> None:
+        material = define_textured_material(stage, self.new_material, self.texture_file)
+        texcoord = next(iter(self.primvars))
+        UsdShade.Shader(stage.GetPrimAtPath(f"{self.new_material}/StReader")).GetInput("varname").Set(texcoord)
+        texture = UsdShade.Shader(stage.GetPrimAtPath(f"{self.new_material}/DiffuseTexture"))
+        texture.GetInput("sourceColorSpace").Set(self.source_color_space)
+        UsdShade.MaterialBindingAPI.Apply(stage.GetPrimAtPath(mesh_path)).Bind(material)
+
+
+# --------------------------------------------------------------------------- unwrapping
+
+
+def unwrap(points: np.ndarray, triangles: np.ndarray, resolution: int) -> Charts:
+    """xatlas charts of `triangles` ((M, 3) int64 into points (N, 3) float32), packed for a
+    `resolution`² tile. Face order and each face's corner order are kept: xatlas corner k of
+    face m sits on point triangles[m, k]."""
+    used, local = np.unique(triangles, return_inverse=True)
+    local = local.reshape(-1, 3).astype(np.uint32)
+    atlas = xatlas.Atlas()
+    atlas.add_mesh(np.ascontiguousarray(points[used], dtype=np.float32), local)
+    pack = xatlas.PackOptions()
+    pack.resolution = resolution
+    pack.padding = CHART_PADDING_TEXELS
+    pack.bilinear = True
+    atlas.generate(xatlas.ChartOptions(), pack)
+    if atlas.atlas_count != 1:
+        raise RuntimeError(f"xatlas packed the charts into {atlas.atlas_count} atlases; expected one tile")
+    vmapping, indices, uvs = atlas[0]
+    if not np.array_equal(vmapping[indices], local):
+        raise RuntimeError("xatlas reordered face corners")
+    return Charts(values=uvs.astype(np.float32), indices=indices.astype(np.int64), point=used[vmapping.astype(np.int64)])
+
+
+# --------------------------------------------------------------------------- baking
+
+
+def bake_texels(color_fn: ColorFn, points: torch.Tensor, uv: torch.Tensor, triangles: torch.Tensor,
+                resolution: int, supersample: int = SUPERSAMPLE) -> torch.Tensor:
+    """Rasterize charts in UV space and fill texels from the appearance field.
+
+    points (U, 3) float32 and uv (U, 2) float in [0, 1]² per chart vertex, triangles (M, 3)
+    int64, all on one device. Returns (R, R, 3) float32 linear RGB, row 0 at v = 0, every
+    texel filled: covered texels average `color_fn` over their covered supersamples, the
+    next DILATION_TEXELS rings copy their neighbours, the rest of the tile takes the mean.
+    """
+    size = resolution * supersample
+    clip = torch.cat([uv.float() * 2.0 - 1.0, torch.zeros_like(uv[:, :1]), torch.ones_like(uv[:, :1])], dim=1)
+    rast = rasterize(clip[None].float(), triangles, (size, size))
+    covered = rast[0, ..., 3] > 0
+    positions = interpolate(points[None].float(), rast, triangles)[0]
+    colors = torch.zeros(size, size, 3, dtype=torch.float32, device=points.device)
+    colors[covered] = color_fn(positions[covered].contiguous()).float().clamp(0.0, 1.0)
+    weight = covered.float()[None, None]
+    summed = F.avg_pool2d((colors * covered[..., None]).permute(2, 0, 1)[None], supersample)
+    coverage = F.avg_pool2d(weight, supersample)
+    texels = (summed / coverage.clamp_min(torch.finfo(torch.float32).tiny))[0].permute(1, 2, 0)
+    return dilate(texels, coverage[0, 0] > 0)
+
+
+def dilate(texels: torch.Tensor, filled: torch.Tensor, steps: int = DILATION_TEXELS) -> torch.Tensor:
+    """Grow filled texels outward `steps` rings (each empty texel takes the mean of its filled
+    8-neighbours), then give the remaining background the mean filled colour.
+
+    texels (H, W, C) float, filled (H, W) bool. Returns a new (H, W, C) tensor."""
+    out, filled = texels.clone(), filled.clone()
+    kernel = torch.ones(1, 1, 3, 3, dtype=texels.dtype, device=texels.device)
+    for _ in range(steps):
+        mask = filled[None, None].to(texels.dtype)
+        count = F.conv2d(mask, kernel, padding=1)[0, 0]
+        sums = F.conv2d((out * filled[..., None]).permute(2, 0, 1)[:, None], kernel, padding=1)[:, 0].permute(1, 2, 0)
+        grow = ~filled & (count > 0)
+        out[grow] = sums[grow] / count[grow, None]
+        filled = filled | grow
+    if filled.any():
+        out[~filled] = out[filled].mean(dim=0)
+    return out
+
+
+# --------------------------------------------------------------------------- image files
+
+
+def write_texture(path: Path, texels: np.ndarray, texture_format: str, encoding: str = LINEAR) -> None:
+    """Write (H, W, 3) float32 texels (row 0 at v = 0, values in `encoding`) to `path` atomically:
+    PNG as 8-bit sRGB, EXR as half linear, with oiio:ColorSpace set and checked on read-back."""
+    target = FORMAT_ENCODING[texture_format]
+    buffer = oiio.ImageBuf(np.ascontiguousarray(np.clip(texels[::-1], 0.0, None), dtype=np.float32))
+    if encoding != target:
+        buffer = oiio.ImageBufAlgo.colorconvert(buffer, OIIO_COLOR_SPACE[encoding], OIIO_COLOR_SPACE[target])
+    buffer.specmod().attribute("oiio:ColorSpace", OIIO_COLOR_SPACE[target])
+    with temporary_path(path) as temp:
+        if not buffer.write(str(temp), FORMAT_PIXEL_TYPE[texture_format]):
+            raise OSError(f"{path}: OpenImageIO could not write the texture: {buffer.geterror()}")
+        check_texture(temp, texture_format)
+        os.replace(temp, path)
+
+
+def check_texture(path: Path, texture_format: str) -> None:
+    """Raise OSError unless `path` reads back with the bit depth and colour space of `texture_format`."""
+    image = oiio.ImageInput.open(str(path))
+    if image is None:
+        raise OSError(f"{path}: OpenImageIO cannot open the texture: {oiio.geterror()}")
+    spec = image.spec()
+    image.close()
+    space = spec.get_string_attribute("oiio:ColorSpace")
+    expected = OIIO_COLOR_SPACE[FORMAT_ENCODING[texture_format]]
+    if str(spec.format) != FORMAT_PIXEL_TYPE[texture_format] or not oiio.ColorConfig().equivalent(space, expected):
+        raise OSError(f"{path}: reads back as {spec.format} {space!r}, expected {FORMAT_PIXEL_TYPE[texture_format]} {expected!r}")
+
+
+def read_texels(path: str | Path) -> tuple[np.ndarray, str]:
+    """(H, W, C) float32 values as stored (row 0 at v = 0) and the pixel type of an image file."""
+    buffer = oiio.ImageBuf(str(path))
+    pixels = buffer.get_pixels(oiio.FLOAT)
+    if pixels is None or buffer.has_error:
+        raise OSError(f"{path}: OpenImageIO cannot read the texture: {buffer.geterror()}")
+    return np.ascontiguousarray(pixels[::-1]), str(buffer.spec().format)
+
+
+def asset_bytes(resolved_path: str) -> bytes:
+    """The bytes of a resolved asset (plain file or a file inside a .usdz package)."""
+    asset = Ar.GetResolver().OpenAsset(Ar.ResolvedPath(resolved_path))
+    if asset is None:
+        raise OSError(f"{resolved_path}: cannot open the texture asset")
+    return asset.GetBuffer()
+
+
+# --------------------------------------------------------------------------- textured inputs
+
+
+@dataclass
+class TextureBinding:
+    """The diffuse UsdUVTexture of the bound material and the texcoord primvar it reads."""
+
+    shader_path: str
+    primvar: str
+    authored_file: str
+    resolved_file: str
+    source_color_space: str
+
+
+def find_diffuse_texture(stage: Usd.Stage, material_path: str | None) -> TextureBinding | None:
+    """The UsdUVTexture feeding UsdPreviewSurface.diffuseColor through a UsdPrimvarReader_float2."""
+    if material_path is None:
+        return None
+    surface = UsdShade.Material(stage.GetPrimAtPath(material_path)).ComputeSurfaceSource()[0]
+    texture = _connected_shader(surface, "diffuseColor") if surface else None
+    if texture is None or texture.GetIdAttr().Get() != "UsdUVTexture":
+        return None
+    reader = _connected_shader(texture, "st")
+    if reader is None or reader.GetIdAttr().Get() != "UsdPrimvarReader_float2":
+        return None
+    varname, file_path = reader.GetInput("varname").Get(), texture.GetInput("file").Get()
+    if not varname or file_path is None:
+        return None
+    space = texture.GetInput("sourceColorSpace")
+    return TextureBinding(
+        shader_path=str(texture.GetPath()),
+        primvar=str(varname),
+        authored_file=file_path.path,
+        resolved_file=file_path.resolvedPath,
+        source_color_space=str(space.Get()) if space and space.Get() else "auto",
+    )
+
+
+def _connected_shader(shader: UsdShade.Shader, input_name: str) -> UsdShade.Shader | None:
+    shader_input = shader.GetInput(input_name)
+    if not shader_input:
+        return None
+    sources, _ = shader_input.GetConnectedSources()
+    return UsdShade.Shader(sources[0].source.GetPrim()) if sources else None
+
+
+def corner_value_ids(primvar: PrimvarData, edit_input: EditInput) -> np.ndarray:
+    """(C,) the value each input face-vertex looks up, for faceVarying or vertex data."""
+    if primvar.interpolation == UsdGeom.Tokens.faceVarying:
+        return primvar.indices if primvar.indices is not None else np.arange(len(edit_input.indices))
+    per_point = primvar.indices if primvar.indices is not None else np.arange(len(edit_input.points))
+    return per_point[edit_input.indices]
+
+
+def extended_texcoords(primvar: PrimvarData, edit_input: EditInput, layout: OutputLayout, charts: Charts) -> PrimvarData:
+    """Indexed faceVarying texcoords over the output: values = original values followed by the
+    chart values moved into tile 1002; kept corners keep their value ids, new corners index
+    the appended values (the xatlas indices, offset)."""
+    ids = corner_value_ids(primvar, edit_input)
+    kept = layout.corner_source >= 0
+    indices = np.empty(len(layout.corner_source), dtype=np.int64)
+    indices[kept] = ids[layout.corner_source[kept]]
+    indices[~kept] = len(primvar.values) + charts.indices.ravel()
+    shifted = charts.values + np.array([NEW_TILE_U_OFFSET, 0.0], dtype=np.float32)
+    values = np.concatenate([primvar.values, shifted.astype(primvar.values.dtype)])
+    return PrimvarData(primvar.name, primvar.type_name, UsdGeom.Tokens.faceVarying, 1, values, indices)
+
+
+def _usable_texcoord(primvar: PrimvarData | None) -> bool:
+    return (
+        primvar is not None
+        and primvar.type_name.scalarType.cppTypeName == TEXCOORD_CPP_TYPE
+        and primvar.element_size == 1
+        and primvar.interpolation in (UsdGeom.Tokens.faceVarying, UsdGeom.Tokens.vertex, UsdGeom.Tokens.varying)
+    )
+
+
+def _frozen_outside_tile(primvar: PrimvarData, edit_input: EditInput, layout: OutputLayout) -> int:
+    """Kept corners whose UVs leave tile 1001 ([0, 1]²): under UDIM they look up no tile."""
+    ids = corner_value_ids(primvar, edit_input)[layout.corner_source[layout.corner_source >= 0]]
+    uv = primvar.values[ids]
+    low, high = UNIT_INTERVAL_INCLUSIVE
+    return int(((uv < low) | (uv > high)).any(axis=1).sum())
+
+
+def _original_tile(binding: TextureBinding, name: str, texture_format: str) -> tuple[TextureFile, int]:
+    """Tile 1001: the original file's bytes when it already has the target format and encoding,
+    else its texels converted (never resampled). Also returns the tile's width."""
+    data = asset_bytes(binding.resolved_file)
+    suffix = Path(binding.authored_file).suffix
+    with tempfile.TemporaryDirectory() as folder:
+        local = Path(folder) / f"original{suffix}"
+        local.write_bytes(data)
+        texels, pixel_type = read_texels(local)
+    encoding = _source_encoding(binding.source_color_space, pixel_type)
+    width = texels.shape[1]
+    same_format = suffix.lower().lstrip(".") == texture_format and encoding == FORMAT_ENCODING[texture_format]
+    if same_format:
+        return TextureFile(name=name, format=texture_format, data=data), width
+    return TextureFile(name=name, format=texture_format, texels=texels[..., :3], encoding=encoding), width
+
+
+def _source_encoding(source_color_space: str, pixel_type: str) -> str:
+    """UsdUVTexture's sourceColorSpace: 'auto' decodes 8-bit files as sRGB, others as linear."""
+    if source_color_space == "sRGB":
+        return SRGB
+    if source_color_space == "raw":
+        return LINEAR
+    return SRGB if pixel_type in EIGHT_BIT else LINEAR
+
+
+def bake_textured(edit_input: EditInput, layout: OutputLayout, binding: TextureBinding,
+                  appearance: Appearance, stem: str) -> BakeResult:
+    """New triangles' charts baked into tile 1002 beside a copy of the original as tile 1001."""
+    primvar = edit_input.primvars[binding.primvar]
+    fmt = appearance.texture_format
+    tile_name = f"{stem}.{UDIM_PATTERN}.{fmt}"
+    original, width = _original_tile(binding, tile_name.replace(UDIM_PATTERN, str(UDIM_ORIGINAL)), fmt)
+    resolution = appearance.texture_resolution or width
+    result = BakeResult(texture_shader=binding.shader_path, texture_file=f"./{tile_name}",
+                        source_color_space=SOURCE_COLOR_SPACE[FORMAT_ENCODING[fmt]])
+    if original.data is None:
+        result.warnings.append(f"tile {UDIM_ORIGINAL} is {binding.authored_file} converted texel for texel to {fmt}")
+    outside = _frozen_outside_tile(primvar, edit_input, layout)
+    if outside:
+        result.warnings.append(f"{outside} kept corners of {binding.primvar} lie outside [0,1]²; under UDIM they sample no tile")
+    result.textures.append(original)
+    if len(layout.new_triangles):
+        charts = unwrap(layout.points, layout.new_triangles, resolution)
+        texels = _bake_charts(appearance, layout.points, charts, resolution)
+        result.textures.append(TextureFile(name=tile_name.replace(UDIM_PATTERN, str(UDIM_NEW)), format=fmt, texels=texels))
+        result.primvars[binding.primvar] = extended_texcoords(primvar, edit_input, layout, charts)
+    return result
+
+
+def _bake_charts(appearance: Appearance, points: np.ndarray, charts: Charts, resolution: int) -> np.ndarray:
+    device = torch.device(appearance.device)
+    texels = bake_texels(
+        appearance.color_fn,
+        torch.from_numpy(points[charts.point]).to(device),
+        torch.from_numpy(charts.values).to(device),
+        torch.from_numpy(charts.indices).to(device),
+        resolution,
+        appearance.supersample,
+    )
+    return texels.cpu().numpy()
+
+
+# --------------------------------------------------------------------------- untextured inputs
+
+
+def bake_untextured(edit_input: EditInput, layout: OutputLayout, appearance: Appearance, stem: str) -> BakeResult:
+    """A new material and texture over a whole-mesh unwrap, or a vertex displayColor."""
+    if appearance.colors == "displaycolor":
+        return bake_display_color(edit_input, layout, appearance)
+    if (layout.counts != 3).any():
+        result = bake_display_color(edit_input, layout, appearance)
+        result.warnings.append("polygons with more than 3 corners cannot take a triangle atlas; baked displayColor instead")
+        return result
+    fmt = appearance.texture_format
+    resolution = appearance.texture_resolution or DEFAULT_RESOLUTION
+    triangles, _, _ = triangulate(layout.counts, layout.indices)
+    charts = unwrap(layout.points, triangles, resolution)
+    name = SPARE_TEXCOORD if BAKED_TEXCOORD in edit_input.primvars else BAKED_TEXCOORD
+    texcoord = PrimvarData(name, Sdf.ValueTypeNames.TexCoord2fArray, UsdGeom.Tokens.faceVarying, 1, charts.values, charts.indices.ravel())
+    file_name = f"{stem}.{fmt}"
+    texels = _bake_charts(appearance, layout.points, charts, resolution)
+    result = BakeResult(
+        primvars={name: texcoord},
+        textures=[TextureFile(name=file_name, format=fmt, texels=texels)],
+        texture_file=f"./{file_name}",
+        source_color_space=SOURCE_COLOR_SPACE[FORMAT_ENCODING[fmt]],
+        new_material=_material_path(edit_input.prim_path, stem),
+    )
+    if edit_input.material_binding is not None:
+        result.warnings.append(f"{edit_input.material_binding} has no diffuse texture; bound a new baked material instead")
+    return result
+
+
+def _material_path(mesh_path: str, stem: str) -> str:
+    root = Sdf.Path(mesh_path).GetPrefixes()[0]
+    return str(root.AppendChild(LOOKS_SCOPE).AppendChild(Tf.MakeValidIdentifier(stem)))
+
+
+def bake_display_color(edit_input: EditInput, layout: OutputLayout, appearance: Appearance) -> BakeResult:
+    """Vertex displayColor from the field: on every point, or only on new points when the input
+    already has a vertex displayColor (its values on kept points stay)."""
+    result = BakeResult()
+    existing = edit_input.primvars.get(DISPLAY_COLOR)
+    new = layout.point_source < 0
+    if existing is not None and existing.interpolation not in (UsdGeom.Tokens.vertex, UsdGeom.Tokens.varying):
+        result.warnings.append(f"displayColor is {existing.interpolation}; kept as authored, not baked")
+        return result
+    targets = new if existing is not None else np.ones(len(layout.points), dtype=bool)
+    colors = np.zeros((len(layout.points), 3), dtype=np.float32)
+    if existing is not None:
+        colors[~new] = flattened(existing).reshape(-1, 3)[layout.point_source[~new]]
+    if targets.any():
+        device = torch.device(appearance.device)
+        field_colors = appearance.color_fn(torch.from_numpy(layout.points[targets]).to(device))
+        colors[targets] = field_colors.float().clamp(0.0, 1.0).cpu().numpy()
+    interpolation = existing.interpolation if existing is not None else UsdGeom.Tokens.vertex
+    result.primvars[DISPLAY_COLOR] = PrimvarData(DISPLAY_COLOR, Sdf.ValueTypeNames.Color3fArray, interpolation, 1, colors, None)
+    return result
+
+
+# --------------------------------------------------------------------------- entry point
+
+
+def plan_bake(stage: Usd.Stage, edit_input: EditInput, layout: OutputLayout, appearance: Appearance, stem: str) -> BakeResult:
+    """Everything the edit `stem` (its edit id) needs for its appearance; nothing is written yet.
+
+    Textured inputs (a diffuse UsdUVTexture reading a usable float2 texcoord primvar) get UDIM
+    tiles; anything else is treated as untextured.
+    """
+    binding = find_diffuse_texture(stage, edit_input.material_binding)
+    if binding is not None and UDIM_PATTERN in binding.authored_file:
+        raise InputError(f"{binding.shader_path}: the texture is already a UDIM set; adding tiles to it is not supported")
+    if binding is not None and _usable_texcoord(edit_input.primvars.get(binding.primvar)) and binding.resolved_file:
+        return bake_textured(edit_input, layout, binding, appearance, stem)
+    return bake_untextured(edit_input, layout, appearance, stem)

@@ -1,0 +1,41 @@
+"""EditConfig defaults are the paper's, and TOML / CLI overrides are typed and checked."""
+
+from __future__ import annotations
+
+import pytest
+
+from magicclay.errors import InputError
+from magicclay.hybrid.config import EditConfig, load_config
+
+
+def test_defaults_follow_the_design_card():
+    config = EditConfig()
+    assert config.loss.eikonal == 1000.0 and config.loss.freeze == 1000.0
+    assert config.schedule.warmup_iterations == 300 and config.schedule.roar_every == 100
+    assert config.sdf_optim.betas == (0.9, 0.99) and config.sdf_optim.eps == 1e-15
+    assert config.mesh_optim.lr == 0.1 and config.mesh_optim.tail_lr == 0.05
+    assert config.render.mesh_resolution == 512 and config.render.sdf_resolution == 128
+
+
+def test_toml_then_flags(tmp_path):
+    path = tmp_path / "edit.toml"
+    path.write_text("seed = 3\n[schedule]\niterations = 50\n[cameras]\nfov_deg = [30, 60]\n")
+    config = load_config(path, seed=7)
+    assert config.seed == 7 and config.schedule.iterations == 50 and config.cameras.fov_deg == (30.0, 60.0)
+
+
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ("[schedule]\niterationz = 5\n", "unknown setting 'iterationz'"),
+        ("[schedule]\niterations = 2.5\n", "expected a whole number"),
+        ("[loss]\neikonal = 'big'\n", "expected a number"),
+        ("schedule = 4\n", "expected a [section]"),
+        ("[schedule\n", "not valid TOML"),
+    ],
+)
+def test_bad_config_names_the_setting(tmp_path, text, message):
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    with pytest.raises(InputError, match=message.replace("[", r"\[")):
+        load_config(path)
