@@ -1,0 +1,482 @@
+"""Score Distillation Sampling (DreamFusion) over diffusers text-to-image models.
+
+Backbones: Stable Diffusion 1.5 / 2.x (latent space; the render is VAE-encoded) and
+DeepFloyd IF stage I (64² pixel space, T5 text encoder). Weights come only from a local
+diffusers-format folder, loaded offline and only from safetensors.
+
+Per call: encode the render to x0 (with gradient), draw t and ε from the guidance's own
+generator, run the UNet on x_t = √ᾱ x0 + √(1−ᾱ) ε twice (unconditional and prompted) in
+one batch, combine with classifier-free guidance into ε̂ and form
+g = w(t)(ε̂ − ε). The loss is built so that its gradient w.r.t. x0 is exactly g / B.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import math
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from magicclay.errors import InputError
+from magicclay.guidance.protocol import GuidanceOutput
+
+if TYPE_CHECKING:
+    from magicclay.render.camera import Cameras
+
+STABLE_DIFFUSION = "stable_diffusion"
+DEEPFLOYD_IF = "deepfloyd_if"
+# model_index.json `_class_name` → backbone. IF super-resolution stages are not text-to-image.
+PIPELINE_CLASSES = {
+    "StableDiffusionPipeline": STABLE_DIFFUSION,
+    "IFPipeline": DEEPFLOYD_IF,
+}
+WEIGHT_COMPONENTS = {
+    STABLE_DIFFUSION: ("unet", "vae", "text_encoder"),
+    DEEPFLOYD_IF: ("unet", "text_encoder"),
+}
+PICKLE_SUFFIXES = (".bin", ".ckpt", ".pt", ".pth", ".pkl")
+# Both Stable Diffusion (CLIP's context) and the IF pipeline pad prompts to 77 tokens.
+PROMPT_TOKENS = 77
+SAFETENSORS_SUFFIX = ".safetensors"
+HALF_VARIANT = "fp16"
+
+WEIGHTINGS = ("sds", "fantasia3d", "dreamfusion", "uniform")
+LATENT_MODES = ("vae", "rgb_as_latents")
+VIEW_NAMES = ("front", "side", "back", "overhead")
+FRONT, SIDE, BACK, OVERHEAD = range(len(VIEW_NAMES))
+
+
+@dataclass(frozen=True)
+class SDSConfig:
+    """Every SDS hyper-parameter. Defaults are the low-res SDF term of DESIGN.md §2.
+
+    Timesteps are fractions of the model's training steps: t is drawn uniformly from
+    [min_step_fraction, max(step)] where max(step) goes linearly from max_step_fraction at
+    `anneal_start_step` to max_step_fraction_end at `anneal_end_step`.
+    `weighting`: "sds"/"fantasia3d" w = √ᾱ(1−ᾱ) (threestudio calls it "fantasia3d"),
+    "dreamfusion" w = 1−ᾱ (σ_t², the DreamFusion paper), "uniform" w = 1.
+    `grad_clip`: elementwise clamp of g to [−grad_clip, grad_clip] (None: off).
+    `latent_mode` (Stable Diffusion): "vae" encodes renders["rgb"] resized to
+    `encode_resolution` (None: the model's native size, 512 for SD 1.5); "rgb_as_latents"
+    bilinearly resizes renders["latent"] (B,H,W,4) straight to the latent size (64² for SD
+    1.5), skipping the encoder. DeepFloyd IF always works on rgb resized to 64².
+    View-dependent prompts append ", {front|side|back|overhead} view"; azimuth
+    `front_azimuth_deg` faces the front of the object.
+    """
+
+    guidance_scale: float = 100.0
+    min_step_fraction: float = 0.02
+    max_step_fraction: float = 0.5
+    max_step_fraction_end: float = 0.5
+    anneal_start_step: int = 0
+    anneal_end_step: int = 5000
+    weighting: str = "sds"
+    grad_clip: float | None = None
+    latent_mode: str = "vae"
+    encode_resolution: int | None = None
+    negative_prompt: str = ""
+    view_dependent_prompt: bool = True
+    front_azimuth_deg: float = 0.0
+    front_half_width_deg: float = 45.0
+    back_half_width_deg: float = 45.0
+    overhead_elevation_deg: float = 60.0
+    half_precision_on_cuda: bool = True
+
+    def __post_init__(self):
+        if self.weighting not in WEIGHTINGS:
+            raise InputError(f"SDS weighting {self.weighting!r} not in {WEIGHTINGS}")
+        if self.latent_mode not in LATENT_MODES:
+            raise InputError(f"SDS latent_mode {self.latent_mode!r} not in {LATENT_MODES}")
+        fractions = (self.min_step_fraction, self.max_step_fraction, self.max_step_fraction_end)
+        if not all(0.0 <= f <= 1.0 for f in fractions) or self.min_step_fraction > min(fractions[1:]):
+            raise InputError(f"SDS timestep fractions must satisfy 0 <= min <= max <= 1: {fractions}")
+
+
+# The two guidance terms of DESIGN.md §2: SDS on the 128² SDF render, and on the 512²
+# mesh-guided render with the max timestep annealed from 0.98 to 0.5 by step 5000.
+LOW_RES_SDF = SDSConfig()
+HIGH_RES = SDSConfig(guidance_scale=7.5, max_step_fraction=0.98, max_step_fraction_end=0.5)
+
+
+def sds_config(overrides: dict[str, Any], base: SDSConfig = LOW_RES_SDF) -> SDSConfig:
+    """`base` with `overrides` (e.g. a TOML table) applied; unknown keys raise InputError."""
+    try:
+        return replace(base, **overrides)
+    except TypeError as error:
+        raise InputError(f"SDS config: {error}") from None
+
+
+def max_step_fraction(config: SDSConfig, step: int) -> float:
+    """Upper timestep fraction at `step` (linear annealing, constant outside the ramp)."""
+    span = max(config.anneal_end_step - config.anneal_start_step, 1)
+    progress = min(max((step - config.anneal_start_step) / span, 0.0), 1.0)
+    return config.max_step_fraction + progress * (config.max_step_fraction_end - config.max_step_fraction)
+
+
+def timestep_bounds(config: SDSConfig, step: int, num_train_timesteps: int) -> tuple[int, int]:
+    """Inclusive integer timestep range [low, high] at `step`."""
+    # round, not int: HIGH_RES at step 500 gives 0.932 * 1000 = 931.9999999999999.
+    low = round(config.min_step_fraction * num_train_timesteps)
+    high = round(max_step_fraction(config, step) * num_train_timesteps)
+    return low, max(low, min(high, num_train_timesteps - 1))
+
+
+def sds_weight(alphas_cumprod_t: Tensor, weighting: str) -> Tensor:
+    """w(t) from ᾱ_t. alphas_cumprod_t: (B,) float → (B,) float, same dtype/device."""
+    if weighting in ("sds", "fantasia3d"):
+        return alphas_cumprod_t.sqrt() * (1.0 - alphas_cumprod_t)
+    if weighting == "dreamfusion":
+        return 1.0 - alphas_cumprod_t
+    if weighting == "uniform":
+        return torch.ones_like(alphas_cumprod_t)
+    raise InputError(f"SDS weighting {weighting!r} not in {WEIGHTINGS}")
+
+
+def classifier_free_guidance(eps_uncond: Tensor, eps_cond: Tensor, scale: float) -> Tensor:
+    """ε̂ = ε_u + scale·(ε_c − ε_u). Both (B,C,H,W); returns (B,C,H,W)."""
+    return eps_uncond + scale * (eps_cond - eps_uncond)
+
+
+def epsilon_from_prediction(
+    prediction: Tensor, noisy: Tensor, alphas_cumprod_t: Tensor, prediction_type: str
+) -> Tensor:
+    """Noise estimate from a UNet output. prediction, noisy: (B,C,H,W); alphas_cumprod_t: (B,).
+
+    "epsilon" is returned as is; "v_prediction" (SD 2.x 768-v) uses v = √ᾱ ε − √(1−ᾱ) x0
+    and x_t = √ᾱ x0 + √(1−ᾱ) ε, hence ε = √ᾱ v + √(1−ᾱ) x_t.
+    """
+    if prediction_type == "epsilon":
+        return prediction
+    if prediction_type == "v_prediction":
+        alpha = alphas_cumprod_t.view(-1, 1, 1, 1)
+        return alpha.sqrt() * prediction + (1.0 - alpha).sqrt() * noisy
+    raise InputError(f"unsupported diffusion prediction_type {prediction_type!r}")
+
+
+def sds_target_loss(x0: Tensor, gradient: Tensor) -> Tensor:
+    """0.5·‖x0 − sg(x0 − g)‖² / B: a scalar whose gradient w.r.t. x0 (B,...) is g / B.
+
+    The value is 0.5·‖g‖²/B, a useful magnitude to log; the gradient never flows through g.
+    """
+    target = (x0 - gradient).detach()
+    return 0.5 * F.mse_loss(x0, target, reduction="sum") / x0.shape[0]
+
+
+def view_indices(elevation: Tensor, azimuth: Tensor, config: SDSConfig) -> Tensor:
+    """Index into VIEW_NAMES per camera. elevation, azimuth: (B,) radians → (B,) int64."""
+    offset = azimuth - math.radians(config.front_azimuth_deg)
+    wrapped = torch.remainder(offset + math.pi, 2 * math.pi) - math.pi  # in [−π, π)
+    distance = wrapped.abs()
+    views = torch.full_like(distance, SIDE, dtype=torch.long)
+    views[distance <= math.radians(config.front_half_width_deg)] = FRONT
+    views[distance >= math.pi - math.radians(config.back_half_width_deg)] = BACK
+    views[elevation > math.radians(config.overhead_elevation_deg)] = OVERHEAD
+    return views
+
+
+@dataclass
+class DiffusionModel:
+    """The loaded pieces of a diffusers text-to-image folder (vae is None for IF)."""
+
+    backbone: str
+    folder: Path
+    unet: Any
+    vae: Any | None
+    tokenizer: Any
+    text_encoder: Any
+    scheduler: Any
+    dtype: torch.dtype
+
+
+def _read_model_index(folder: Path) -> dict:
+    index_file = folder / "model_index.json"
+    if not index_file.is_file():
+        raise InputError(f"{folder}: not a diffusers-format folder (no model_index.json)")
+    try:
+        return json.loads(index_file.read_text())
+    except json.JSONDecodeError as error:
+        raise InputError(f"{index_file}: unreadable ({error})") from None
+
+
+def detect_backbone(folder: str | Path) -> str:
+    """STABLE_DIFFUSION or DEEPFLOYD_IF from model_index.json; InputError otherwise."""
+    folder = Path(folder)
+    pipeline_class = _read_model_index(folder).get("_class_name", "")
+    if pipeline_class not in PIPELINE_CLASSES:
+        raise InputError(
+            f"{folder}: pipeline {pipeline_class!r} is not supported for SDS "
+            f"(expected one of {', '.join(PIPELINE_CLASSES)})"
+        )
+    return PIPELINE_CLASSES[pipeline_class]
+
+
+def _weights_variant(folder: Path, component: str) -> str | None:
+    """None for plain safetensors, "fp16" for a half-only export; refuses pickle-only."""
+    directory = folder / component
+    files = [p.name for p in directory.iterdir()] if directory.is_dir() else []
+    safetensors = [name for name in files if name.endswith(SAFETENSORS_SUFFIX)]
+    if not safetensors:
+        if any(name.endswith(PICKLE_SUFFIXES) for name in files):
+            raise InputError(
+                f"{folder}: {component}/ has only pickle weights (.bin/.ckpt/.pt); "
+                "refusing to unpickle, convert them to safetensors"
+            )
+        raise InputError(f"{folder}: {component}/ has no safetensors weights")
+    plain = [name for name in safetensors if f".{HALF_VARIANT}." not in name]
+    return None if plain else HALF_VARIANT
+
+
+def _first_line(error: Exception) -> str:
+    lines = str(error).strip().splitlines()
+    return lines[0] if lines else type(error).__name__
+
+
+def _load_tokenizer(folder: Path):
+    from transformers import AutoTokenizer
+
+    try:
+        return AutoTokenizer.from_pretrained(folder, subfolder="tokenizer", local_files_only=True)
+    except ImportError as error:
+        # A sentencepiece-only T5 tokenizer (IF's spiece.model) needs an optional package.
+        raise InputError(f"{folder}: cannot load tokenizer/ ({_first_line(error)})") from None
+
+
+def _model_dtype(device: torch.device, config: SDSConfig) -> torch.dtype:
+    half = device.type == "cuda" and config.half_precision_on_cuda
+    return torch.float16 if half else torch.float32
+
+
+def _load_module(cls, folder: Path, name: str, device: torch.device, dtype: torch.dtype, **options):
+    """One weighted component, offline and from safetensors only, frozen in eval mode."""
+    try:
+        module = cls.from_pretrained(
+            folder,
+            subfolder=name,
+            local_files_only=True,
+            use_safetensors=True,
+            variant=_weights_variant(folder, name),
+            torch_dtype=dtype,
+            **options,
+        )
+    except (OSError, ValueError) as error:
+        raise InputError(f"{folder}: cannot load {name}/ ({_first_line(error)})") from None
+    return module.to(device).eval().requires_grad_(False)
+
+
+def load_diffusion_model(folder: str | Path, device: str | torch.device, config: SDSConfig) -> DiffusionModel:
+    """Load a local diffusers folder offline, safetensors only, frozen and in eval mode.
+
+    fp16 on CUDA unless `config.half_precision_on_cuda` is off, float32 otherwise. Raises
+    InputError for a missing folder, an unsupported pipeline, pickle-only weights or an
+    unloadable component, before any weights are read where it can.
+    """
+    try:
+        from diffusers import AutoencoderKL, DDPMScheduler, UNet2DConditionModel
+        from transformers import CLIPTextModel, T5EncoderModel
+    except ImportError as error:
+        raise InputError(f"SDS needs the 'sds' extra (pip install 'magicclay-usd[sds]'): {error}") from None
+
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise InputError(f"{folder}: no such model folder (need a local diffusers-format directory)")
+    backbone = detect_backbone(folder)
+    for name in WEIGHT_COMPONENTS[backbone]:
+        _weights_variant(folder, name)  # refuse pickle-only folders before loading anything
+    device = torch.device(device)
+    dtype = _model_dtype(device, config)
+    # diffusers warns on every load when asked for accelerate's low-memory path without it.
+    lean = {"low_cpu_mem_usage": importlib.util.find_spec("accelerate") is not None}
+    encoder_class = CLIPTextModel if backbone == STABLE_DIFFUSION else T5EncoderModel
+    with_vae = backbone == STABLE_DIFFUSION
+    return DiffusionModel(
+        backbone=backbone,
+        folder=folder,
+        unet=_load_module(UNet2DConditionModel, folder, "unet", device, dtype, **lean),
+        vae=_load_module(AutoencoderKL, folder, "vae", device, dtype, **lean) if with_vae else None,
+        tokenizer=_load_tokenizer(folder),
+        text_encoder=_load_module(encoder_class, folder, "text_encoder", device, dtype),
+        # Only the noise schedule matters for SDS; every diffusers scheduler config carries it.
+        scheduler=DDPMScheduler.from_pretrained(folder, subfolder="scheduler", local_files_only=True),
+        dtype=dtype,
+    )
+
+
+@torch.no_grad()
+def encode_prompts(model: DiffusionModel, prompts: list[str]) -> Tensor:
+    """Text-encoder states for each prompt: (len(prompts), L, D) in the model's dtype."""
+    tokens = model.tokenizer(
+        prompts,
+        padding="max_length",
+        max_length=PROMPT_TOKENS,
+        truncation=True,
+        return_tensors="pt",
+    )
+    device = model.text_encoder.device
+    mask = tokens.attention_mask.to(device) if model.backbone == DEEPFLOYD_IF else None
+    return model.text_encoder(tokens.input_ids.to(device), attention_mask=mask).last_hidden_state
+
+
+class SDSGuidance:
+    """SDS guidance over a loaded DiffusionModel (see `from_pretrained`).
+
+    The prompt embeddings (unconditional + one per view direction) are computed once and
+    the guidance keeps no reference to the text encoder, so after `from_pretrained` it is
+    freed (IF's T5 is several GB). Several guidances may share one loaded model (e.g. the
+    low-res and high-res terms). Randomness (t, ε, the VAE posterior sample) comes only
+    from this object's generator, seeded by `seed`, so a run is reproducible and
+    `state_dict()` / `load_state_dict()` resume it exactly.
+    """
+
+    name = "sds"
+
+    def __init__(self, model: DiffusionModel, prompt: str, config: SDSConfig = LOW_RES_SDF, seed: int = 0):
+        self.prompt = prompt
+        self.config = config
+        self.seed = seed
+        # Keep no reference to the text encoder once the prompts are embedded (below).
+        self.model = replace(model, text_encoder=None)
+        self.device = model.unet.device
+        self.generator = torch.Generator(self.device).manual_seed(seed)
+        self.alphas_cumprod = model.scheduler.alphas_cumprod.to(self.device, torch.float32)
+        self.resolution_hint = self._native_resolution()
+        view_prompts = [f"{prompt}, {view} view" for view in VIEW_NAMES]
+        states = encode_prompts(model, [config.negative_prompt, prompt] + view_prompts)
+        self.uncond_embedding, self.plain_embedding = states[:1], states[1:2]
+        self.view_embeddings = states[2:]  # (len(VIEW_NAMES), L, D)
+
+    @classmethod
+    def from_pretrained(
+        cls,
+        folder: str | Path,
+        prompt: str,
+        config: SDSConfig | dict | None = None,
+        seed: int = 0,
+        device: str | torch.device = "cpu",
+    ) -> "SDSGuidance":
+        """Load `folder` (see `load_diffusion_model`) and prepare guidance for `prompt`.
+        `config` may be an SDSConfig or a dict of overrides on LOW_RES_SDF."""
+        if config is None or isinstance(config, dict):
+            config = sds_config(config or {})
+        return cls(load_diffusion_model(folder, device, config), prompt, config, seed)
+
+    def _native_resolution(self) -> int:
+        sample_size = self.model.unet.config.sample_size
+        if self.model.vae is None:
+            return sample_size
+        return sample_size * self._vae_scale_factor()
+
+    def _vae_scale_factor(self) -> int:
+        return 2 ** (len(self.model.vae.config.block_out_channels) - 1)
+
+    def describe(self) -> dict[str, Any]:
+        return {
+            "kind": self.name,
+            "backbone": self.model.backbone,
+            "model": str(self.model.folder),
+            "prompt": self.prompt,
+            "seed": self.seed,
+            "dtype": str(self.model.dtype).removeprefix("torch."),
+            "config": asdict(self.config),
+        }
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"generator": self.generator.get_state()}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.generator.set_state(state["generator"])
+
+    def model_input(self, renders: dict[str, Tensor]) -> Tensor:
+        """x0 the diffusion model sees, differentiable w.r.t. the renders: (B,C,h,w) float32.
+
+        SD: 4-channel latents scaled by the VAE's scaling_factor; IF: rgb in [−1, 1] at 64².
+        """
+        sample_size = self.model.unet.config.sample_size
+        if self.model.backbone == DEEPFLOYD_IF:
+            return _resize(_render(renders, "rgb"), sample_size) * 2.0 - 1.0
+        if self.config.latent_mode == "rgb_as_latents":
+            return _resize(_render(renders, "latent"), sample_size)
+        resolution = self.config.encode_resolution or self.resolution_hint
+        pixels = _resize(_render(renders, "rgb"), resolution) * 2.0 - 1.0
+        posterior = self.model.vae.encode(pixels.to(self.model.dtype)).latent_dist
+        return posterior.sample(self.generator).float() * self.model.vae.config.scaling_factor
+
+    def text_embeddings(self, cameras: Cameras | None, batch: int) -> Tensor:
+        """(2B, L, D): B unconditional states then B prompted (view-dependent) states."""
+        if self.config.view_dependent_prompt and cameras is not None:
+            views = view_indices(cameras.elevation, cameras.azimuth, self.config)
+            cond = self.view_embeddings[views.to(self.device)]
+        else:
+            cond = self.plain_embedding.expand(batch, -1, -1)
+        return torch.cat([self.uncond_embedding.expand(batch, -1, -1), cond]).to(self.device)
+
+    def sample_timesteps(self, batch: int, step: int) -> Tensor:
+        """(B,) int64 timesteps drawn from the annealed range at `step`."""
+        total = self.model.scheduler.config.num_train_timesteps
+        low, high = timestep_bounds(self.config, step, total)
+        return torch.randint(low, high + 1, (batch,), generator=self.generator, device=self.device)
+
+    @torch.no_grad()
+    def predict_noise(self, noisy: Tensor, timesteps: Tensor, embeddings: Tensor) -> tuple[Tensor, Tensor]:
+        """(ε_uncond, ε_cond), each (B,C,h,w) float32, from one UNet call on the doubled batch."""
+        unet = self.model.unet
+        doubled = torch.cat([noisy, noisy]).to(self.model.dtype)
+        prediction = unet(doubled, torch.cat([timesteps, timesteps]), encoder_hidden_states=embeddings).sample
+        # IF also predicts a variance in the extra channels; SDS needs only the noise.
+        prediction = prediction[:, : unet.config.in_channels].float()
+        alphas = self.alphas_cumprod[timesteps].repeat(2)
+        prediction_type = self.model.scheduler.config.prediction_type
+        eps = epsilon_from_prediction(prediction, torch.cat([noisy, noisy]), alphas, prediction_type)
+        return eps.chunk(2)
+
+    def sds_gradient(self, x0: Tensor, timesteps: Tensor, noise: Tensor, embeddings: Tensor) -> Tensor:
+        """g = w(t)(ε̂ − ε), clipped and with non-finite entries zeroed: (B,C,h,w) float32."""
+        noisy = self.model.scheduler.add_noise(x0.detach(), noise, timesteps)
+        eps_uncond, eps_cond = self.predict_noise(noisy, timesteps, embeddings)
+        eps_hat = classifier_free_guidance(eps_uncond, eps_cond, self.config.guidance_scale)
+        weight = sds_weight(self.alphas_cumprod[timesteps], self.config.weighting).view(-1, 1, 1, 1)
+        gradient = torch.nan_to_num(weight * (eps_hat - noise), nan=0.0, posinf=0.0, neginf=0.0)
+        if self.config.grad_clip is not None:
+            gradient = gradient.clamp(-self.config.grad_clip, self.config.grad_clip)
+        return gradient
+
+    def loss(self, renders: dict[str, Tensor], cameras: Cameras, step: int) -> GuidanceOutput:
+        """SDS loss on renders["rgb"] (or renders["latent"] in rgb_as_latents mode), (B,H,W,C).
+
+        `cameras` (B views) picks the view-dependent prompts; None uses the plain prompt.
+        The loss value is 0.5·‖g‖²/B; its gradient w.r.t. x0 is g/B.
+        """
+        x0 = self.model_input(renders)
+        batch = x0.shape[0]
+        timesteps = self.sample_timesteps(batch, step)
+        noise = torch.randn(x0.shape, generator=self.generator, device=self.device)
+        gradient = self.sds_gradient(x0, timesteps, noise, self.text_embeddings(cameras, batch))
+        loss = sds_target_loss(x0, gradient)
+        terms = {
+            "sds": float(loss.detach()),
+            "sds_grad_norm": float(gradient.norm()),
+            "sds_timestep": float(timesteps.float().mean()),
+        }
+        return GuidanceOutput(loss=loss, terms=terms)
+
+
+def _render(renders: dict[str, Tensor], key: str) -> Tensor:
+    if key not in renders:
+        raise InputError(f"SDS guidance needs a {key!r} render, got {sorted(renders)}")
+    return renders[key]
+
+
+def _resize(images: Tensor, size: int) -> Tensor:
+    """(B,H,W,C) → (B,C,size,size), bilinear (area-weighted when shrinking)."""
+    channels_first = images.permute(0, 3, 1, 2)
+    if channels_first.shape[-2:] == (size, size):
+        return channels_first
+    shrinking = channels_first.shape[-1] > size
+    return F.interpolate(
+        channels_first, (size, size), mode="bilinear", align_corners=False, antialias=shrinking
+    )
