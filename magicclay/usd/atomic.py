@@ -13,6 +13,15 @@ from pxr import Sdf
 from magicclay.errors import InputError
 
 
+_DEFAULT_FILE_MODE = 0o666
+
+
+def _current_umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 def check_writable_folder(folder: Path, option: str = "output") -> None:
     """Fail before any work when `folder` (or its nearest existing parent) cannot take new files."""
     probe = folder
@@ -29,6 +38,7 @@ def temporary_path(final: Path):
     handle, name = tempfile.mkstemp(prefix=f".{final.stem}.", suffix=final.suffix, dir=final.parent)
     os.close(handle)
     temp = Path(name)
+    temp.chmod(_DEFAULT_FILE_MODE & ~_current_umask())  # mkstemp's 0600 would hide files from the farm
     try:
         yield temp
     finally:

@@ -22,13 +22,13 @@ import OpenImageIO as oiio
 import torch
 import torch.nn.functional as F
 import xatlas
-from pxr import Ar, Sdf, Tf, Usd, UsdGeom, UsdShade, Vt
+from pxr import Ar, Sdf, Tf, Usd, UsdGeom, UsdShade
 
 from magicclay.errors import InputError
 from magicclay.render.raster import interpolate, rasterize
 from magicclay.usd.assets import define_textured_material
 from magicclay.usd.atomic import temporary_path, write_bytes
-from magicclay.usd.primvars import PrimvarData, vt_int_array
+from magicclay.usd.primvars import PrimvarData, vt_array, vt_int_array
 from magicclay.usd.read import EditInput, flattened, triangulate
 from magicclay.usd.transfer import OutputLayout
 
@@ -40,12 +40,18 @@ UDIM_NEW = 1002
 # Tile 1002 is tile 1001 shifted one unit along u.
 NEW_TILE_U_OFFSET = 1.0
 DEFAULT_RESOLUTION = 1024
+# Tile 1002 defaults to the original's texel density over the new faces' area; xatlas fills
+# roughly this fraction of a tile, and tiles stay powers of two in this range.
+PACKING_EFFICIENCY = 0.5
+MIN_TILE_RESOLUTION = 64
 # Texture samples per texel along each axis: the appearance field is averaged over them.
 SUPERSAMPLE = 2
 # Texels of colour grown outward from every chart so bilinear and mip lookups at chart
 # borders never reach the background; xatlas keeps at least this gap between charts.
 DILATION_TEXELS = 4
 CHART_PADDING_TEXELS = DILATION_TEXELS
+# Points per appearance-field call: bounds the memory a neural field needs at large tiles.
+FIELD_CHUNK = 1 << 18
 # OpenImageIO 3.x colour-space names (aliases "sRGB" / "linear" map onto them).
 OIIO_SRGB = "srgb_rec709_scene"
 OIIO_LINEAR = "lin_rec709_scene"
@@ -73,8 +79,8 @@ class Appearance:
 
     color_fn: (N, 3) float32 points in the mesh's local space, on `device` -> (N, 3) linear
     RGB in [0, 1] (values outside are clamped). texture_format: "png" (8-bit sRGB) or "exr"
-    (half, linear). texture_resolution: texels per side of a baked tile; None takes the
-    original texture's width (textured inputs) or DEFAULT_RESOLUTION. colors: "texture" or
+    (half, linear). texture_resolution: texels per side of a baked tile; None matches the
+    original texture's texel density (textured inputs) or takes DEFAULT_RESOLUTION. colors: "texture" or
     "displaycolor" (untextured inputs only: a vertex displayColor instead of a texture).
     """
 
@@ -90,6 +96,8 @@ class Appearance:
             raise ValueError(f"texture_format must be one of {TEXTURE_FORMATS}, got {self.texture_format!r}")
         if self.colors not in COLOR_MODES:
             raise ValueError(f"colors must be one of {COLOR_MODES}, got {self.colors!r}")
+        if (self.texture_resolution is not None and self.texture_resolution < 1) or self.supersample < 1:
+            raise ValueError(f"texture_resolution and supersample must be positive, got {self.texture_resolution}, {self.supersample}")
 
 
 @dataclass
@@ -150,7 +158,7 @@ class BakeResult:
         api = UsdGeom.PrimvarsAPI(stage.GetPrimAtPath(mesh_path))
         for name, data in self.primvars.items():
             primvar = api.CreatePrimvar(name, data.type_name, data.interpolation)
-            primvar.Set(data.type_name.type.pythonClass.FromNumpy(np.ascontiguousarray(data.values)))
+            primvar.Set(vt_array(data.type_name, data.values))
             if data.indices is not None:
                 primvar.SetIndices(vt_int_array(data.indices))
             elif primvar.IsIndexed():
@@ -167,6 +175,7 @@ class BakeResult:
 
     def _define_material(self, stage: Usd.Stage, mesh_path: str) -> None:
         material = define_textured_material(stage, self.new_material, self.texture_file)
+        # StReader and DiffuseTexture are the shader children define_textured_material creates.
         texcoord = next(iter(self.primvars))
         UsdShade.Shader(stage.GetPrimAtPath(f"{self.new_material}/StReader")).GetInput("varname").Set(texcoord)
         texture = UsdShade.Shader(stage.GetPrimAtPath(f"{self.new_material}/DiffuseTexture"))
@@ -216,12 +225,18 @@ def bake_texels(color_fn: ColorFn, points: torch.Tensor, uv: torch.Tensor, trian
     covered = rast[0, ..., 3] > 0
     positions = interpolate(points[None].float(), rast, triangles)[0]
     colors = torch.zeros(size, size, 3, dtype=torch.float32, device=points.device)
-    colors[covered] = color_fn(positions[covered].contiguous()).float().clamp(0.0, 1.0)
+    colors[covered] = evaluate_field(color_fn, positions[covered])
     weight = covered.float()[None, None]
     summed = F.avg_pool2d((colors * covered[..., None]).permute(2, 0, 1)[None], supersample)
     coverage = F.avg_pool2d(weight, supersample)
     texels = (summed / coverage.clamp_min(torch.finfo(torch.float32).tiny))[0].permute(1, 2, 0)
     return dilate(texels, coverage[0, 0] > 0)
+
+
+def evaluate_field(color_fn: ColorFn, points: torch.Tensor) -> torch.Tensor:
+    """(N, 3) float32 colours in [0, 1] of (N, 3) points, FIELD_CHUNK points per call."""
+    chunks = [color_fn(chunk.contiguous().float()).float().clamp(0.0, 1.0) for chunk in points.split(FIELD_CHUNK)]
+    return torch.cat(chunks) if chunks else points.new_zeros(0, 3)
 
 
 def dilate(texels: torch.Tensor, filled: torch.Tensor, steps: int = DILATION_TEXELS) -> torch.Tensor:
@@ -274,13 +289,13 @@ def check_texture(path: Path, texture_format: str) -> None:
         raise OSError(f"{path}: reads back as {spec.format} {space!r}, expected {FORMAT_PIXEL_TYPE[texture_format]} {expected!r}")
 
 
-def read_texels(path: str | Path) -> tuple[np.ndarray, str]:
-    """(H, W, C) float32 values as stored (row 0 at v = 0) and the pixel type of an image file."""
+def read_texels(path: str | Path) -> tuple[np.ndarray, oiio.ImageSpec]:
+    """(H, W, C) float32 values as stored (row 0 at v = 0) and the spec of an image file."""
     buffer = oiio.ImageBuf(str(path))
     pixels = buffer.get_pixels(oiio.FLOAT)
     if pixels is None or buffer.has_error:
         raise OSError(f"{path}: OpenImageIO cannot read the texture: {buffer.geterror()}")
-    return np.ascontiguousarray(pixels[::-1]), str(buffer.spec().format)
+    return np.ascontiguousarray(pixels[::-1]), buffer.spec()
 
 
 def asset_bytes(resolved_path: str) -> bytes:
@@ -316,8 +331,8 @@ def find_diffuse_texture(stage: Usd.Stage, material_path: str | None) -> Texture
     reader = _connected_shader(texture, "st")
     if reader is None or reader.GetIdAttr().Get() != "UsdPrimvarReader_float2":
         return None
-    varname, file_path = reader.GetInput("varname").Get(), texture.GetInput("file").Get()
-    if not varname or file_path is None:
+    varname, file_path = _varname(reader), texture.GetInput("file").Get()
+    if varname is None or file_path is None:
         return None
     space = texture.GetInput("sourceColorSpace")
     return TextureBinding(
@@ -327,6 +342,24 @@ def find_diffuse_texture(stage: Usd.Stage, material_path: str | None) -> Texture
         resolved_file=file_path.resolvedPath,
         source_color_space=str(space.Get()) if space and space.Get() else "auto",
     )
+
+
+def other_textures(stage: Usd.Stage, material_path: str, binding: TextureBinding) -> list[str]:
+    """Paths of the material's other UsdUVTextures that read the same texcoord primvar."""
+    found = []
+    for prim in Usd.PrimRange(stage.GetPrimAtPath(material_path)):
+        shader = UsdShade.Shader(prim)
+        if not shader or shader.GetIdAttr().Get() != "UsdUVTexture" or str(prim.GetPath()) == binding.shader_path:
+            continue
+        reader = _connected_shader(shader, "st")
+        if reader is not None and _varname(reader) == binding.primvar:
+            found.append(str(prim.GetPath()))
+    return found
+
+
+def _varname(reader: UsdShade.Shader) -> str | None:
+    varname = reader.GetInput("varname")
+    return str(varname.Get()) if varname and varname.Get() else None
 
 
 def _connected_shader(shader: UsdShade.Shader, input_name: str) -> UsdShade.Shader | None:
@@ -376,40 +409,68 @@ def _frozen_outside_tile(primvar: PrimvarData, edit_input: EditInput, layout: Ou
     return int(((uv < low) | (uv > high)).any(axis=1).sum())
 
 
-def _original_tile(binding: TextureBinding, name: str, texture_format: str) -> tuple[TextureFile, int]:
+def _original_tile(binding: TextureBinding, name: str, texture_format: str) -> tuple[TextureFile, tuple[int, int]]:
     """Tile 1001: the original file's bytes when it already has the target format and encoding,
-    else its texels converted (never resampled). Also returns the tile's width."""
+    else its texels converted (never resampled). Also returns the tile's (height, width)."""
     data = asset_bytes(binding.resolved_file)
     suffix = Path(binding.authored_file).suffix
     with tempfile.TemporaryDirectory() as folder:
         local = Path(folder) / f"original{suffix}"
         local.write_bytes(data)
-        texels, pixel_type = read_texels(local)
-    encoding = _source_encoding(binding.source_color_space, pixel_type)
-    width = texels.shape[1]
+        texels, spec = read_texels(local)
+    encoding = _source_encoding(binding.source_color_space, spec)
+    size = texels.shape[:2]
     same_format = suffix.lower().lstrip(".") == texture_format and encoding == FORMAT_ENCODING[texture_format]
     if same_format:
-        return TextureFile(name=name, format=texture_format, data=data), width
-    return TextureFile(name=name, format=texture_format, texels=texels[..., :3], encoding=encoding), width
+        return TextureFile(name=name, format=texture_format, data=data), size
+    return TextureFile(name=name, format=texture_format, texels=texels[..., :3], encoding=encoding), size
 
 
-def _source_encoding(source_color_space: str, pixel_type: str) -> str:
-    """UsdUVTexture's sourceColorSpace: 'auto' decodes 8-bit files as sRGB, others as linear."""
+def matched_resolution(uv: np.ndarray, corners: np.ndarray, new_corners: np.ndarray, size: tuple[int, int]) -> int:
+    """Tile side that gives new triangles the original texture's texel density.
+
+    uv (T, 3, 2) and corners (T, 3, 3): the input triangles in UV and 3-D; new_corners
+    (M, 3, 3); size: the original texture's (height, width). Density is texels per unit of
+    surface area; the side is a power of two in [MIN_TILE_RESOLUTION, max(width, MIN)].
+    """
+    texel_area = _triangle_areas(uv * np.array([size[1], size[0]])).sum()
+    density = texel_area / max(_triangle_areas(corners).sum(), np.finfo(np.float64).tiny)
+    needed = np.sqrt(density * _triangle_areas(new_corners).sum() / PACKING_EFFICIENCY)
+    side = 2 ** int(np.ceil(np.log2(max(needed, MIN_TILE_RESOLUTION))))
+    return int(min(side, max(size[1], MIN_TILE_RESOLUTION)))
+
+
+def _triangle_areas(corners: np.ndarray) -> np.ndarray:
+    """(T,) areas of (T, 3, D) triangles, D = 2 or 3."""
+    corners = corners.astype(np.float64)
+    a, b = corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]
+    if corners.shape[-1] == 2:
+        return 0.5 * np.abs(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0])
+    return 0.5 * np.linalg.norm(np.cross(a, b), axis=1)
+
+
+def _source_encoding(source_color_space: str, spec: oiio.ImageSpec) -> str:
+    """How a UsdUVTexture decodes its file: as authored, or for 'auto' as the file declares
+    (oiio:ColorSpace), else 8-bit files as sRGB and deeper ones as linear."""
     if source_color_space == "sRGB":
         return SRGB
     if source_color_space == "raw":
         return LINEAR
-    return SRGB if pixel_type in EIGHT_BIT else LINEAR
+    declared = spec.get_string_attribute("oiio:ColorSpace")
+    config = oiio.ColorConfig()
+    for encoding, name in OIIO_COLOR_SPACE.items():
+        if declared and config.equivalent(declared, name):
+            return encoding
+    return SRGB if str(spec.format) in EIGHT_BIT else LINEAR
 
 
-def bake_textured(edit_input: EditInput, layout: OutputLayout, binding: TextureBinding,
+def bake_textured(stage: Usd.Stage, edit_input: EditInput, layout: OutputLayout, binding: TextureBinding,
                   appearance: Appearance, stem: str) -> BakeResult:
     """New triangles' charts baked into tile 1002 beside a copy of the original as tile 1001."""
     primvar = edit_input.primvars[binding.primvar]
     fmt = appearance.texture_format
     tile_name = f"{stem}.{UDIM_PATTERN}.{fmt}"
-    original, width = _original_tile(binding, tile_name.replace(UDIM_PATTERN, str(UDIM_ORIGINAL)), fmt)
-    resolution = appearance.texture_resolution or width
+    original, (height, width) = _original_tile(binding, tile_name.replace(UDIM_PATTERN, str(UDIM_ORIGINAL)), fmt)
     result = BakeResult(texture_shader=binding.shader_path, texture_file=f"./{tile_name}",
                         source_color_space=SOURCE_COLOR_SPACE[FORMAT_ENCODING[fmt]])
     if original.data is None:
@@ -418,7 +479,16 @@ def bake_textured(edit_input: EditInput, layout: OutputLayout, binding: TextureB
     if outside:
         result.warnings.append(f"{outside} kept corners of {binding.primvar} lie outside [0,1]²; under UDIM they sample no tile")
     result.textures.append(original)
+    result.warnings += [
+        f"{path} also reads {binding.primvar}; its lookups on the new faces (tile {UDIM_NEW}) are not baked"
+        for path in other_textures(stage, edit_input.material_binding, binding)
+    ]
+    if appearance.colors == "displaycolor":
+        result.warnings.append("the input is textured: colors=displaycolor ignored, the new faces are baked into the texture")
     if len(layout.new_triangles):
+        uv = primvar.values[corner_value_ids(primvar, edit_input)[edit_input.tri_corner]]
+        corners, new_corners = edit_input.points[edit_input.triangles], layout.points[layout.new_triangles]
+        resolution = appearance.texture_resolution or matched_resolution(uv, corners, new_corners, (height, width))
         charts = unwrap(layout.points, layout.new_triangles, resolution)
         texels = _bake_charts(appearance, layout.points, charts, resolution)
         result.textures.append(TextureFile(name=tile_name.replace(UDIM_PATTERN, str(UDIM_NEW)), format=fmt, texels=texels))
@@ -490,8 +560,7 @@ def bake_display_color(edit_input: EditInput, layout: OutputLayout, appearance: 
         colors[~new] = flattened(existing).reshape(-1, 3)[layout.point_source[~new]]
     if targets.any():
         device = torch.device(appearance.device)
-        field_colors = appearance.color_fn(torch.from_numpy(layout.points[targets]).to(device))
-        colors[targets] = field_colors.float().clamp(0.0, 1.0).cpu().numpy()
+        colors[targets] = evaluate_field(appearance.color_fn, torch.from_numpy(layout.points[targets]).to(device)).cpu().numpy()
     interpolation = existing.interpolation if existing is not None else UsdGeom.Tokens.vertex
     result.primvars[DISPLAY_COLOR] = PrimvarData(DISPLAY_COLOR, Sdf.ValueTypeNames.Color3fArray, interpolation, 1, colors, None)
     return result
@@ -510,5 +579,5 @@ def plan_bake(stage: Usd.Stage, edit_input: EditInput, layout: OutputLayout, app
     if binding is not None and UDIM_PATTERN in binding.authored_file:
         raise InputError(f"{binding.shader_path}: the texture is already a UDIM set; adding tiles to it is not supported")
     if binding is not None and _usable_texcoord(edit_input.primvars.get(binding.primvar)) and binding.resolved_file:
-        return bake_textured(edit_input, layout, binding, appearance, stem)
+        return bake_textured(stage, edit_input, layout, binding, appearance, stem)
     return bake_untextured(edit_input, layout, appearance, stem)

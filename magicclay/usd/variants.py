@@ -162,6 +162,8 @@ PLACEHOLDER_RGB = (0.3, 0.3, 0.3)
 LETTERBOX_RGB = (0.0, 0.0, 0.0)
 LABEL_RGB = (1.0, 1.0, 1.0)
 PREVIEW_SUFFIX = ".png"
+# What `edit --preview` writes, in reading order; other PNGs follow by name.
+PREVIEW_ORDER = ("before.png", "after.png", "density.png", "losses.png")
 
 
 def contact_sheet_path(stage_path: Path) -> Path:
@@ -169,8 +171,9 @@ def contact_sheet_path(stage_path: Path) -> Path:
 
 
 def preview_columns(candidates: list[Candidate]) -> tuple[list[str], list[str]]:
-    """Sorted union of the preview PNG names of all candidates (at most MAX_COLUMNS), and warnings."""
-    names = sorted({p.name for c in candidates if c.preview_dir.is_dir() for p in c.preview_dir.glob(f"*{PREVIEW_SUFFIX}")})
+    """The union of the candidates' preview PNG names in PREVIEW_ORDER (at most MAX_COLUMNS), and warnings."""
+    found = {p.name for c in candidates for p in _previews_of(c)}
+    names = sorted(found, key=lambda name: (PREVIEW_ORDER.index(name) if name in PREVIEW_ORDER else len(PREVIEW_ORDER), name))
     warnings = [f"{c.preview_dir}: no preview images; placeholder tiles" for c in candidates if not _previews_of(c)]
     if len(names) > MAX_COLUMNS:
         warnings.append(f"{len(names)} preview names; the contact sheet shows the first {MAX_COLUMNS}")
@@ -225,6 +228,6 @@ def _tile(image_path: Path | None, tile: int, label: str):
         fitted = oiio.ImageBufAlgo.fit(oiio.ImageBufAlgo.channels(source, channels), fillmode="letterbox", roi=roi)
         # `fit` keeps only the letterboxed data window; the bands (and the label) need pixels too.
         image = oiio.ImageBufAlgo.fill(LETTERBOX_RGB, roi=roi)
-        oiio.ImageBufAlgo.paste(image, fitted.roi.xbegin, fitted.roi.ybegin, 0, 0, fitted)
+        oiio.ImageBufAlgo.paste(image, 0, 0, 0, 0, fitted)  # lands at its own data-window origin
     oiio.ImageBufAlgo.render_text(image, LABEL_MARGIN, LABEL_MARGIN + LABEL_PIXELS, label, LABEL_PIXELS, textcolor=LABEL_RGB)
     return image, problem

@@ -2,7 +2,8 @@
 
 Rules (docs/usd.md): vertex/varying primvars keep their values on surviving input points and
 take the mesh's interpolated attribute columns on new points; faceVarying data is kept on
-unselected polygons and interpolated from the parent triangle on new ones; uniform data is
+unselected polygons and interpolated from the parent triangle on new ones (with an
+`appearance`, texcoords get baked UDIM charts instead, see bake.py); uniform data is
 inherited from the parent polygon; constant data is left alone; normals are recomputed where
 the surface changed; skin weights are re-sparsified to the input's influence count; anything
 we cannot move is blocked, with a warning.

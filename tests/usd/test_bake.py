@@ -1,0 +1,380 @@
+"""Baked appearance through an edit: UDIM tiles on Spot, new materials, displayColor, skinning, blend shapes."""
+
+from __future__ import annotations
+
+import numpy as np
+import OpenImageIO as oiio
+import pytest
+import torch
+from pxr import Sdf, Usd, UsdGeom, UsdShade, UsdSkel, Vt
+
+from magicclay.render.raster import texture
+from magicclay.usd.assets import build_stage, load_obj
+from magicclay.usd.bake import MIN_TILE_RESOLUTION, PACKING_EFFICIENCY, Appearance, asset_bytes, bake_texels, dilate, matched_resolution, read_texels, unwrap
+from magicclay.usd.commit import commit_edit
+from magicclay.usd.read import read_edit_input
+from magicclay.usd.selection import faces_in_sphere
+from magicclay.usd.skin import skinned_points
+from magicclay.usd.validate import check_mesh, validation_errors
+from tests.conftest import shared_data
+from tests.usd.helpers import CESIUM_MAN, quad_stage, spot_stage, split_selected
+
+TILE_RESOLUTION = 256
+SAMPLES_PER_FACE = 16
+MIN_FIELD_PSNR_DB = 30.0
+# A field with another phase must score far below the bar, or the PSNR test proves nothing.
+MAX_WRONG_FIELD_PSNR_DB = 20.0
+SPOT_REGION_RADIUS = 0.2
+FIELD_FREQUENCY = 3.0
+FIELD_PHASE = (0.0, 1.0, 2.0)
+SKIN_TIMES = (1.0, 24.0, 48.0)
+TORSO_CENTRE = np.array([0.0, 0.0, 1.0])
+TORSO_RADIUS = 0.15
+WEIGHT_SUM_TOLERANCE = 1e-5
+
+
+def color_field(points: torch.Tensor, phase: tuple[float, ...] = FIELD_PHASE) -> torch.Tensor:
+    """A smooth colour field of position, inside [0.1, 0.9]."""
+    return 0.5 + 0.4 * torch.sin(FIELD_FREQUENCY * points + torch.tensor(phase, device=points.device))
+
+
+def select(edit_input, centre, radius):
+    chosen = faces_in_sphere(edit_input.points, edit_input.counts, edit_input.indices, centre, radius)
+    edit_input.selected_faces[:] = False
+    edit_input.selected_faces[chosen] = True
+    return edit_input
+
+
+def linear_texels(path) -> tuple[np.ndarray, oiio.ImageSpec]:
+    """Texels decoded to linear (row 0 at v = 0) and the file's spec, as OpenImageIO reads them."""
+    spec = oiio.ImageBuf(str(path)).spec()
+    # Convert a float copy: colorconvert keeps the buffer's pixel type, so 8-bit would requantize.
+    buffer = oiio.ImageBuf(oiio.ImageBuf(str(path)).get_pixels(oiio.FLOAT))
+    if oiio.ColorConfig().equivalent(spec.get_string_attribute("oiio:ColorSpace"), "srgb_rec709_scene"):
+        buffer = oiio.ImageBufAlgo.colorconvert(buffer, "srgb_rec709_scene", "lin_rec709_scene")
+    return np.ascontiguousarray(buffer.get_pixels(oiio.FLOAT)[::-1]), spec
+
+
+def sample(texels: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """Bilinear lookups of (N, 2) uv in [0, 1]² (USD st convention)."""
+    tex = torch.from_numpy(texels[..., :3])[None]
+    return texture(tex, torch.from_numpy(uv.astype(np.float32))[None, None], boundary_mode="clamp")[0, 0].numpy()
+
+
+def psnr(a: np.ndarray, b: np.ndarray) -> float:
+    return float(10.0 * np.log10(1.0 / np.mean((a - b) ** 2)))
+
+
+def random_barycentrics(count: int, generator: np.random.Generator) -> np.ndarray:
+    """(count, SAMPLES_PER_FACE, 3) uniform points in a triangle."""
+    r = generator.random((count, SAMPLES_PER_FACE, 2))
+    flip = r.sum(-1) > 1.0
+    r[flip] = 1.0 - r[flip]
+    return np.concatenate([1.0 - r.sum(-1, keepdims=True), r], axis=-1)
+
+
+def texcoords(stage: Usd.Stage, mesh_path: str, name: str = "st"):
+    mesh = UsdGeom.Mesh(stage.GetPrimAtPath(mesh_path))
+    primvar = UsdGeom.PrimvarsAPI(mesh).GetPrimvar(name)
+    return mesh, np.asarray(primvar.Get()), np.asarray(primvar.GetIndices()), primvar
+
+
+def tile_paths(stage: Usd.Stage, shader_path: str) -> dict[str, str]:
+    attr = stage.GetPrimAtPath(shader_path).GetAttribute("inputs:file")
+    layer = attr.GetPropertyStack(Usd.TimeCode.Default())[0].layer
+    authored = attr.Get().path
+    return {tile: path for path, tile in UsdShade.UdimUtils.ResolveUdimTilePaths(authored, layer)} or {"": layer.ComputeAbsolutePath(authored)}
+
+
+def field_psnr_on_faces(stage, mesh_path, faces_mask, texels, uv_offset, phase=FIELD_PHASE, name="st") -> float:
+    """PSNR of the texture sampled at random points of the masked triangles vs the field there."""
+    mesh, values, indices, _ = texcoords(stage, mesh_path, name)
+    points = np.asarray(mesh.GetPointsAttr().Get())
+    corners = np.asarray(mesh.GetFaceVertexIndicesAttr().Get()).reshape(-1, 3)[faces_mask]
+    uv_corners = values[indices.reshape(-1, 3)[faces_mask]] - np.asarray(uv_offset, dtype=np.float32)
+    weights = random_barycentrics(len(corners), np.random.default_rng(0))
+    positions = np.einsum("fsk,fkc->fsc", weights, points[corners]).reshape(-1, 3)
+    uv = np.einsum("fsk,fkc->fsc", weights, uv_corners).reshape(-1, 2)
+    expected = color_field(torch.from_numpy(positions.astype(np.float32)), phase).numpy()
+    return psnr(sample(texels, uv), expected)
+
+
+@pytest.fixture(scope="module")
+def spot_baked(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("spot-bake")
+    stage_path, prim = spot_stage(folder)
+    edit_input = read_edit_input(stage_path, prim, require_selection=False)
+    select(edit_input, edit_input.points[0], SPOT_REGION_RADIUS)
+    original = Usd.Stage.Open(str(stage_path))
+    before = {"st": texcoords(original, prim)[1:3], "errors": validation_errors(original)}
+    edited = split_selected(edit_input.surface_mesh(), edit_input.selected_triangles)
+    committed = commit_edit(stage_path, edit_input, edited, {"guidance": "none"}, "bake", appearance=Appearance(color_field))
+    return edit_input, committed, before, Usd.Stage.Open(str(committed.root_path))
+
+
+def test_new_faces_sample_the_field_from_tile_1002(spot_baked):
+    edit_input, committed, before, stage = spot_baked
+    _, values, indices, _ = texcoords(stage, edit_input.prim_path)
+    new_faces = (indices.reshape(-1, 3) >= len(before["st"][0])).all(axis=1)
+    assert new_faces.sum() == committed.summary.new_faces == 3 * edit_input.selected_faces.sum()
+    new_uv = values[indices.reshape(-1, 3)[new_faces]]
+    assert new_uv[..., 0].min() >= 1.0 and new_uv[..., 0].max() < 2.0 and new_uv[..., 1].min() >= 0.0
+    tiles = tile_paths(stage, "/Spot/Materials/Surface/DiffuseTexture")
+    texels, _ = linear_texels(tiles["1002"])
+    assert field_psnr_on_faces(stage, edit_input.prim_path, new_faces, texels, (1.0, 0.0)) >= MIN_FIELD_PSNR_DB
+    wrong_phase = (2.0, 0.0, 1.0)
+    assert field_psnr_on_faces(stage, edit_input.prim_path, new_faces, texels, (1.0, 0.0), wrong_phase) < MAX_WRONG_FIELD_PSNR_DB
+
+
+def test_frozen_faces_keep_st_bits_and_original_texels(spot_baked):
+    edit_input, committed, before, stage = spot_baked
+    old_values, old_indices = before["st"]
+    _, values, indices, primvar = texcoords(stage, edit_input.prim_path)
+    assert primvar.GetInterpolation() == UsdGeom.Tokens.faceVarying
+    assert values[: len(old_values)].tobytes() == old_values.tobytes()
+    kept_corners = np.repeat(~edit_input.selected_faces, edit_input.counts)
+    kept_output = indices < len(old_values)
+    assert indices[kept_output].tobytes() == old_indices[kept_corners].astype(indices.dtype).tobytes()
+    tiles = tile_paths(stage, "/Spot/Materials/Surface/DiffuseTexture")
+    original = shared_data("spot", "spot_texture.png")
+    assert open(tiles["1001"], "rb").read() == original.read_bytes()
+    uv = values[indices[kept_output]]
+    np.testing.assert_array_equal(sample(linear_texels(tiles["1001"])[0], uv), sample(linear_texels(original)[0], uv))
+
+
+def test_textures_and_material_validate(spot_baked):
+    edit_input, committed, before, stage = spot_baked
+    tiles = tile_paths(stage, "/Spot/Materials/Surface/DiffuseTexture")
+    assert sorted(tiles) == ["1001", "1002"]
+    for path in tiles.values():
+        spec = linear_texels(path)[1]
+        assert str(spec.format) == "uint8" and spec.get_string_attribute("oiio:ColorSpace") == "srgb_rec709_scene"
+    shader = UsdShade.Shader(stage.GetPrimAtPath("/Spot/Materials/Surface/DiffuseTexture"))
+    assert shader.GetInput("file").Get().path == f"./{committed.edit_id}.<UDIM>.png"
+    assert shader.GetInput("sourceColorSpace").Get() == "sRGB"
+    varname = UsdShade.Shader(stage.GetPrimAtPath("/Spot/Materials/Surface/StReader")).GetInput("varname")
+    assert varname.GetTypeName() == Sdf.ValueTypeNames.String and varname.Get() == "st"
+    assert check_mesh(stage, edit_input.prim_path, baseline_errors=before["errors"]) == []
+
+
+def test_untextured_mesh_gets_a_baked_exr_material(tmp_path):
+    points, faces, _ = load_obj(shared_data("spot", "spot_triangulated.obj"))
+    stage_path, prim = build_stage(tmp_path / "plain.usda", points, faces, name="Plain")
+    edit_input = select(read_edit_input(stage_path, prim, require_selection=False), points[0], SPOT_REGION_RADIUS)
+    edited = split_selected(edit_input.surface_mesh(), edit_input.selected_triangles)
+    appearance = Appearance(color_field, texture_format="exr", texture_resolution=TILE_RESOLUTION)
+    committed = commit_edit(stage_path, edit_input, edited, {}, "bake", appearance=appearance)
+    stage = Usd.Stage.Open(str(committed.root_path))
+    material, _ = UsdShade.MaterialBindingAPI(stage.GetPrimAtPath(prim)).ComputeBoundMaterial()
+    texture_path = f"{material.GetPath()}/DiffuseTexture"
+    assert UsdShade.Shader(stage.GetPrimAtPath(texture_path)).GetInput("sourceColorSpace").Get() == "raw"
+    (path,) = tile_paths(stage, texture_path).values()
+    texels, spec = linear_texels(path)
+    assert str(spec.format) == "half" and spec.get_string_attribute("oiio:ColorSpace") == "lin_rec709_scene"
+    every_face = np.ones(len(UsdGeom.Mesh(stage.GetPrimAtPath(prim)).GetFaceVertexCountsAttr().Get()), dtype=bool)
+    assert field_psnr_on_faces(stage, prim, every_face, texels, (0.0, 0.0)) >= MIN_FIELD_PSNR_DB
+    assert check_mesh(stage, prim) == []
+
+
+def test_displaycolor_on_quads(tmp_path):
+    stage_path, prim = quad_stage(tmp_path)
+    edit_input = read_edit_input(stage_path, prim, require_selection=False)
+    edit_input.selected_faces[:] = False
+    edit_input.selected_faces[[5, 6]] = True
+    edited = split_selected(edit_input.surface_mesh(), edit_input.selected_triangles)
+    committed = commit_edit(stage_path, edit_input, edited, {}, "paint", appearance=Appearance(color_field, colors="displaycolor"))
+    stage = Usd.Stage.Open(str(committed.root_path))
+    mesh = UsdGeom.Mesh(stage.GetPrimAtPath(prim))
+    display = UsdGeom.PrimvarsAPI(mesh).GetPrimvar("displayColor")
+    assert display.GetInterpolation() == UsdGeom.Tokens.vertex
+    points = torch.from_numpy(np.array(mesh.GetPointsAttr().Get()))
+    np.testing.assert_allclose(np.asarray(display.Get()), color_field(points).numpy(), atol=1e-6)
+    assert committed.summary.bake.textures == [] and check_mesh(stage, prim) == []
+
+
+def test_unwrap_keeps_faces_and_corners():
+    points = np.random.default_rng(0).random((40, 3)).astype(np.float32)
+    triangles = np.random.default_rng(1).integers(0, 40, (30, 3))
+    triangles = triangles[(triangles[:, 0] != triangles[:, 1]) & (triangles[:, 1] != triangles[:, 2]) & (triangles[:, 0] != triangles[:, 2])]
+    charts = unwrap(points, triangles, TILE_RESOLUTION)
+    np.testing.assert_array_equal(charts.point[charts.indices], triangles)
+    assert charts.values.min() >= 0.0 and charts.values.max() <= 1.0
+
+
+def test_dilate_grows_rings_and_fills_background():
+    texels = torch.zeros(9, 9, 3)
+    filled = torch.zeros(9, 9, dtype=torch.bool)
+    texels[4, 4], filled[4, 4] = torch.tensor([1.0, 0.5, 0.25]), True
+    texels[0, 0], filled[0, 0] = torch.tensor([0.0, 0.0, 0.0]), True
+    out = dilate(texels, filled, steps=1)
+    torch.testing.assert_close(out[3:6, 3:6], texels[4, 4].expand(3, 3, 3))
+    torch.testing.assert_close(out[1, 1], texels[0, 0])
+    # Background takes the mean over filled texels: 9 grown around the centre, 4 around the corner.
+    torch.testing.assert_close(out[8, 8], texels[4, 4] * 9 / 13)
+
+
+@pytest.fixture(scope="module")
+def cesium_baked(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("cesium-bake")
+    source = shared_data(*CESIUM_MAN)
+    edit_input = select(read_edit_input(source, require_selection=False), TORSO_CENTRE, TORSO_RADIUS)
+    edited = split_selected(edit_input.surface_mesh(), edit_input.selected_triangles)
+    appearance = Appearance(color_field, texture_resolution=TILE_RESOLUTION)
+    committed = commit_edit(source, edit_input, edited, {}, "torso", output=folder / "shot.usda", appearance=appearance)
+    return source, edit_input, committed
+
+
+def test_cesium_torso_bake_keeps_skinning(cesium_baked):
+    source, edit_input, committed = cesium_baked
+    before, after = Usd.Stage.Open(str(source)), Usd.Stage.Open(str(committed.root_path))
+    frozen = edit_input.frozen_welded()[edit_input.point_to_welded]
+    assert frozen.sum() < len(frozen)
+    for a, b in zip(skinned_points(before, edit_input.prim_path, SKIN_TIMES), skinned_points(after, edit_input.prim_path, SKIN_TIMES)):
+        assert a[frozen].tobytes() == b[: len(a)][frozen].tobytes()
+    binding = UsdSkel.BindingAPI(after.GetPrimAtPath(edit_input.prim_path))
+    k = edit_input.skin.influences
+    weights = np.asarray(binding.GetJointWeightsPrimvar().Get()).reshape(-1, k)
+    indices = np.asarray(binding.GetJointIndicesPrimvar().Get())
+    np.testing.assert_allclose(weights.sum(axis=1), 1.0, atol=WEIGHT_SUM_TOLERANCE)
+    assert indices.min() >= 0 and indices.max() < len(edit_input.skin.joints)
+    assert check_mesh(after, edit_input.prim_path, baseline_errors=validation_errors(before)) == []
+
+
+def test_cesium_vertex_st_becomes_indexed_facevarying(cesium_baked, tmp_path):
+    source, edit_input, committed = cesium_baked
+    after = Usd.Stage.Open(str(committed.root_path))
+    _, values, indices, primvar = texcoords(after, edit_input.prim_path)
+    old = edit_input.primvars["st"].values
+    assert primvar.GetInterpolation() == UsdGeom.Tokens.faceVarying
+    kept = np.repeat(~edit_input.selected_faces, edit_input.counts)
+    kept_output = indices < len(old)
+    assert values[: len(old)].tobytes() == old.tobytes()
+    np.testing.assert_array_equal(indices[kept_output], edit_input.indices[kept])
+    shader = _diffuse_shader(after, edit_input.material_binding)
+    tiles = tile_paths(after, shader)
+    assert sorted(tiles) == ["1001", "1002"]
+    jpeg = tmp_path / "original.jpg"
+    original_stage = Usd.Stage.Open(str(source))
+    jpeg.write_bytes(asset_bytes(original_stage.GetPrimAtPath(shader).GetAttribute("inputs:file").Get().resolvedPath))
+    converted, spec = read_texels(tiles["1001"])
+    assert str(spec.format) == "uint8"
+    np.testing.assert_array_equal(converted, read_texels(jpeg)[0])
+
+
+def _diffuse_shader(stage, material_path):
+    surface = UsdShade.Material(stage.GetPrimAtPath(material_path)).ComputeSurfaceSource()[0]
+    sources, _ = surface.GetInput("diffuseColor").GetConnectedSources()
+    return str(sources[0].source.GetPrim().GetPath())
+
+
+BLEND_GRID = 4
+BLEND_MOVED_POINTS = np.array([5, 6, 9, 10, 15])
+BLEND_SELECTED_FACES = [8, 9, 10, 11, 0]
+
+
+def blend_shape_stage(folder):
+    """A triangulated grid under a SkelRoot with one sparse BlendShape child of the mesh."""
+    xs, ys = np.meshgrid(np.arange(BLEND_GRID, dtype=np.float32), np.arange(BLEND_GRID, dtype=np.float32))
+    points = np.stack([xs.ravel(), ys.ravel(), np.zeros(BLEND_GRID**2, np.float32)], axis=1)
+    corner = (np.arange(BLEND_GRID - 1)[:, None] * BLEND_GRID + np.arange(BLEND_GRID - 1)[None]).ravel()
+    quads = np.stack([corner, corner + 1, corner + BLEND_GRID + 1, corner + BLEND_GRID], axis=1)
+    triangles = np.concatenate([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]])
+    path, prim = build_stage(folder / "blend.usda", points, triangles, name="Face")
+    asset = Usd.Stage.Open(str(path.with_name("blend.asset.usdc")))
+    asset.GetPrimAtPath("/Face").SetTypeName("SkelRoot")
+    shape = UsdSkel.BlendShape.Define(asset, f"{prim}/Smile")
+    offsets = np.random.default_rng(0).normal(size=(len(BLEND_MOVED_POINTS), 3)).astype(np.float32)
+    shape.CreateOffsetsAttr(Vt.Vec3fArray.FromNumpy(offsets))
+    shape.CreatePointIndicesAttr(Vt.IntArray(BLEND_MOVED_POINTS.tolist()))
+    binding = UsdSkel.BindingAPI.Apply(asset.GetPrimAtPath(prim))
+    binding.CreateBlendShapesAttr(["smile"])
+    binding.CreateBlendShapeTargetsRel().AddTarget(shape.GetPath())
+    asset.GetRootLayer().Save()
+    return path, prim, str(shape.GetPath())
+
+
+def dense_offsets(stage: Usd.Stage, shape_path: str, num_points: int) -> np.ndarray:
+    shape = UsdSkel.BlendShape(stage.GetPrimAtPath(shape_path))
+    dense = np.zeros((num_points, 3), dtype=np.float32)
+    dense[np.asarray(shape.GetPointIndicesAttr().Get())] = np.asarray(shape.GetOffsetsAttr().Get())
+    return dense
+
+
+def test_blend_shape_follows_the_split(tmp_path):
+    stage_path, prim, shape_path = blend_shape_stage(tmp_path)
+    edit_input = read_edit_input(stage_path, prim, require_selection=False)
+    edit_input.selected_faces[:] = False
+    edit_input.selected_faces[BLEND_SELECTED_FACES] = True
+    before = dense_offsets(Usd.Stage.Open(str(stage_path)), shape_path, len(edit_input.points))
+    committed = commit_edit(stage_path, edit_input, split_selected(edit_input.surface_mesh(), edit_input.selected_triangles), {}, "split")
+    stage = Usd.Stage.Open(str(committed.root_path))
+    mesh = UsdGeom.Mesh(stage.GetPrimAtPath(prim))
+    num_points = len(mesh.GetPointsAttr().Get())
+    shape = UsdSkel.BlendShape(stage.GetPrimAtPath(shape_path))
+    point_indices = np.asarray(shape.GetPointIndicesAttr().Get())
+    assert UsdSkel.BlendShape.ValidatePointIndices(Vt.IntArray(point_indices.tolist()), num_points)[0]
+    assert len(np.unique(point_indices)) == len(point_indices) == len(shape.GetOffsetsAttr().Get())
+    after = dense_offsets(stage, shape_path, num_points)
+    assert after[: len(before)].tobytes() == before.tobytes()
+    # Each new point is the centroid of a split triangle: its offset is the mean of the parent's.
+    triangles = np.asarray(mesh.GetFaceVertexIndicesAttr().Get()).reshape(-1, 3)
+    centre = triangles.max(axis=1)
+    around = triangles[centre >= len(before)]
+    parents_sum = np.zeros((num_points, 3))
+    np.add.at(parents_sum, around.max(axis=1), before[np.sort(around, axis=1)[:, :2]].sum(axis=1))
+    new = np.arange(len(before), num_points)
+    assert len(new) == len(BLEND_SELECTED_FACES) and np.abs(parents_sum[new]).max() > 0
+    np.testing.assert_allclose(after[new], parents_sum[new] / 6.0, atol=1e-6)
+    assert check_mesh(stage, prim) == []
+
+
+def test_matched_resolution_keeps_texel_density():
+    # A unit square mapped onto a whole 512² texture: 512² texels per unit area. New faces of
+    # area 1/8 need 512² / 8 / PACKING_EFFICIENCY texels, i.e. a 256² tile.
+    square = np.array([[[0, 0, 0], [1, 0, 0], [1, 1, 0]], [[0, 0, 0], [1, 1, 0], [0, 1, 0]]], dtype=np.float32)
+    new = square[:1] * np.float32(0.5)
+    assert PACKING_EFFICIENCY == 0.5
+    assert matched_resolution(square[..., :2], square, new, (512, 512)) == 256
+    assert matched_resolution(square[..., :2], square, square * 100, (512, 512)) == 512
+    assert matched_resolution(square[..., :2], square, new * 0.01, (512, 512)) == MIN_TILE_RESOLUTION
+
+
+def _small_charts():
+    points, faces, _ = load_obj(shared_data("spot", "spot_triangulated.obj"))
+    charts = unwrap(points, faces[:CUDA_FACES], TILE_RESOLUTION)
+    return torch.from_numpy(points[charts.point]), torch.from_numpy(charts.values), torch.from_numpy(charts.indices)
+
+
+CUDA_FACES = 200
+
+
+@pytest.mark.cuda
+def test_bake_texels_on_cuda_matches_cpu():
+    points, uv, triangles = _small_charts()
+    cpu = bake_texels(color_field, points, uv, triangles, TILE_RESOLUTION)
+    cuda = bake_texels(color_field, points.cuda(), uv.cuda(), triangles.cuda(), TILE_RESOLUTION)
+    assert cuda.device.type == "cuda"
+    # Texels on chart borders may differ where the two rasterizers break coverage ties differently.
+    close = (cuda.cpu() - cpu).abs().amax(dim=-1) < 1e-4
+    assert close.float().mean() > 0.99
+
+
+# Half floats keep 11 significant bits: relative error below 2^-11 on decoded texels.
+HALF_RELATIVE_ERROR = 2.0**-11
+
+
+def test_exr_over_an_srgb_texture_converts_tile_1001_texel_for_texel(tmp_path):
+    stage_path, prim = spot_stage(tmp_path)
+    edit_input = select(read_edit_input(stage_path, prim, require_selection=False), np.zeros(3), SPOT_REGION_RADIUS)
+    edited = split_selected(edit_input.surface_mesh(), edit_input.selected_triangles)
+    appearance = Appearance(color_field, texture_format="exr", texture_resolution=MIN_TILE_RESOLUTION)
+    committed = commit_edit(stage_path, edit_input, edited, {}, "exr", appearance=appearance)
+    assert any("converted texel for texel" in w for w in committed.summary.warnings)
+    stage = Usd.Stage.Open(str(committed.root_path))
+    shader = UsdShade.Shader(stage.GetPrimAtPath("/Spot/Materials/Surface/DiffuseTexture"))
+    assert shader.GetInput("sourceColorSpace").Get() == "raw"
+    tiles = tile_paths(stage, str(shader.GetPath()))
+    converted, spec = linear_texels(tiles["1001"])
+    original, original_spec = linear_texels(shared_data("spot", "spot_texture.png"))
+    assert str(spec.format) == "half" and (spec.width, spec.height) == (original_spec.width, original_spec.height)
+    np.testing.assert_allclose(converted, original[..., :3], rtol=HALF_RELATIVE_ERROR, atol=1e-7)
