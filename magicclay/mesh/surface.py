@@ -50,3 +50,18 @@ class SurfaceMesh:
         for name, column in self.face_attrs.items():
             if column.shape[0] != self.num_faces:
                 raise ValueError(f"face attribute {name!r} has {column.shape[0]} rows, mesh has {self.num_faces} faces")
+
+    def fully_frozen_faces(self) -> torch.Tensor:
+        """(F,) bool: faces whose three vertices are frozen; topology updates never touch them."""
+        return self.frozen[self.faces].all(dim=1)
+
+
+def frozen_from_selection(faces: torch.Tensor, selected: torch.Tensor, num_vertices: int) -> torch.Tensor:
+    """(V,) bool frozen mask from an editable face selection.
+
+    faces: (F, 3) int64; selected: (F,) bool, True on faces the user may edit. Every vertex
+    touching an unselected face is frozen, so the unselected faces can never change.
+    """
+    frozen = torch.zeros(num_vertices, dtype=torch.bool, device=faces.device)
+    frozen[faces[~selected].reshape(-1)] = True
+    return frozen
