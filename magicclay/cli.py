@@ -178,7 +178,7 @@ def _run_collect(args) -> int:
     return EXIT_OK
 
 
-def _add_edit_options(p, stage_help: str) -> None:
+def _add_edit_options(p) -> None:
     p.add_argument("--prompt", help="text prompt (sds guidance, needs --model)")
     p.add_argument("--model", type=Path, help="local diffusers-format folder (safetensors weights)")
     p.add_argument("--reference", type=Path, help="target mesh or USD stage to sculpt toward (reference guidance)")
@@ -191,6 +191,9 @@ def _add_edit_options(p, stage_help: str) -> None:
     p.add_argument("--json", type=Path, metavar="REPORT", help="write the JSON report here (also on failure)")
     p.add_argument("--preview", type=Path, metavar="DIR", help="write before/after turntables and a loss plot here")
     p.add_argument("--resume", action="store_true", help="continue from the checkpoint of an interrupted identical run")
+    p.add_argument("--texture-format", choices=("png", "exr"), default="png", help="baked texture: 8-bit sRGB PNG or half linear EXR")
+    p.add_argument("--texture-resolution", type=int, help="texels per side of the baked tile (default: the original's density)")
+    p.add_argument("--colors", choices=("texture", "displaycolor"), default="texture", help="untextured inputs: bake a texture or author displayColor")
 
 
 def _add_edit(sub) -> None:
@@ -199,7 +202,7 @@ def _add_edit(sub) -> None:
     p.add_argument("--prim")
     p.add_argument("--selection", help="GeomSubset or vertex primvar naming the region (default: family magicclay:selection)")
     p.add_argument("--output", type=Path, metavar="ROOT.usda", help="write a new shot layer here; the input stays untouched")
-    _add_edit_options(p, "stage")
+    _add_edit_options(p)
     p.set_defaults(run=_run_edit)
 
 
@@ -216,6 +219,9 @@ def _request(args, stage: Path, **extra):
         preview=args.preview,
         resume=args.resume,
         config=build_config(args.config, args.seed, args.device, args.iterations, args.resolution),
+        texture_format=args.texture_format,
+        texture_resolution=args.texture_resolution,
+        colors=args.colors,
         **extra,
     )
 
@@ -234,7 +240,7 @@ def _add_generate(sub) -> None:
     p = sub.add_parser("generate", help="text/reference-to-3D: a primitive, all selected, through the same edit path")
     p.add_argument("--output", type=Path, required=True, metavar="STAGE.usda")
     p.add_argument("--primitive", choices=("sphere", "cube"), default="sphere")
-    _add_edit_options(p, "output")
+    _add_edit_options(p)
     p.set_defaults(run=_run_generate)
 
 
@@ -254,7 +260,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="magicclay-usd", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=f"magicclay-usd {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
-    for add in (_add_inspect, _add_select, _add_history, _add_revert, _add_bench, _add_demo, _add_collect):
+    for add in (_add_inspect, _add_select, _add_edit, _add_generate, _add_history, _add_revert, _add_collect, _add_bench, _add_demo):
         add(sub)
     return parser
 

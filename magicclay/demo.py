@@ -1,7 +1,8 @@
-"""`magicclay-usd demo`: the bundled Spot stage, its head selected, and what the pipeline can show today.
+"""`magicclay-usd demo`: the bundled Spot, its head selected, sculpted toward Spot-with-a-horn.
 
-The optimizer (issue 5) is not wired in yet, so the demo stops after selection and inspection
-and says so; it never prints a result it did not compute.
+The embedded default guidance is reference guidance toward a concept model built here: the
+bundled Spot plus a cone growing from its forehead (overlapping meshes render exactly like
+their union, which is all the reference renders need).
 """
 
 from __future__ import annotations
@@ -10,29 +11,92 @@ import json
 from pathlib import Path
 
 import numpy as np
+import trimesh
 
 from magicclay.errors import EXIT_OK
-from magicclay.usd.assets import build_spot_stage
-from magicclay.usd.atomic import write_bytes
-from magicclay.usd.inspect import format_report, inspect_stage
+from magicclay.usd.assets import build_spot_stage, bundled_spot, load_obj
+from magicclay.usd.atomic import temporary_path, write_bytes
 from magicclay.usd.read import read_edit_input
 from magicclay.usd.select_cmd import select_faces
 from magicclay.usd.selection import faces_in_sphere
-from magicclay.usd.stage import open_stage
 
-# Spot's head in its own (Y-up) coordinates: a ball around the snout and ears.
+# Spot's head in its own (Y-up) coordinates: a ball around the face and the top of the head.
 HEAD_CENTRE = np.array([0.0, 0.55, -0.45])
 HEAD_RADIUS = 0.3
+# The horn of the concept model: base inside the forehead, pointing up and forward.
+HORN_BASE = np.array([0.0, 0.74, -0.42])
+HORN_AXIS = np.array([0.0, 0.8, -0.6])
+HORN_RADIUS = 0.09
+HORN_HEIGHT = 0.35
+HORN_SECTIONS = 24
+DEMO_ITERATIONS = 300
+DEMO_RESOLUTION = 96
+# A CPU-sized run of the paper's schedule: a smaller field and fit, a shorter warm-up and
+# more frequent remeshing, so two cores finish in minutes.
+DEMO_SETTINGS = {
+    "schedule": {"warmup_iterations": 40, "roar_every": 20, "checkpoint_every": 100, "lr_tail_iterations": 50},
+    "sdf": {"levels": 12, "log2_table_size": 16, "fit_steps": 200, "fit_batch": 4096, "fit_pool": 1 << 15},
+    "render": {"volume_samples": 32, "sdf_resolution": 64},
+    "loss": {"freeze_samples": 20_000},
+}
 
 
-def run_demo(out: Path) -> int:
+def horn_mesh(base=HORN_BASE, axis=HORN_AXIS, radius=HORN_RADIUS, height=HORN_HEIGHT) -> trimesh.Trimesh:
+    """A closed cone with its base centre at `base`, pointing along `axis`."""
+    cone = trimesh.creation.cone(radius=radius, height=height, sections=HORN_SECTIONS)
+    direction = np.asarray(axis, dtype=float) / np.linalg.norm(axis)
+    cone.apply_transform(trimesh.geometry.align_vectors([0, 0, 1], direction))
+    cone.apply_translation(base)
+    return cone
+
+
+def spot_with_horn() -> tuple[np.ndarray, np.ndarray]:
+    """(points, faces) of the bundled Spot together with the horn."""
+    obj, _ = bundled_spot()
+    points, faces, _ = load_obj(obj)
+    horn = horn_mesh()
+    vertices = np.concatenate([points, np.asarray(horn.vertices, dtype=np.float32)])
+    return vertices, np.concatenate([faces, np.asarray(horn.faces) + len(points)])
+
+
+def write_target(path: Path) -> Path:
+    vertices, faces = spot_with_horn()
+    with temporary_path(path) as temp:
+        trimesh.Trimesh(vertices, faces, process=False).export(str(temp))
+        temp.replace(path)
+    return path
+
+
+def build_demo_stage(out: Path) -> tuple[Path, str, int]:
+    """The Spot shot stage with its head selected; returns (stage, prim, selected faces)."""
     stage_path, prim = build_spot_stage(out / "spot.usda")
     edit_input = read_edit_input(stage_path, prim, require_selection=False)
     faces = faces_in_sphere(edit_input.points, edit_input.counts, edit_input.indices, HEAD_CENTRE, HEAD_RADIUS)
     select_faces(stage_path, prim, faces=faces)
-    report = inspect_stage(open_stage(stage_path))
-    write_bytes(out / "inspect.json", json.dumps(report, indent=2).encode())
-    print(format_report(report))
-    print(f"\nwrote {stage_path} with {len(faces)} head faces selected; report in {out / 'inspect.json'}")
-    print("the optimizer is not part of this build yet: no edit was run")
+    return stage_path, prim, len(faces)
+
+
+def run_demo(out: Path, iterations: int = DEMO_ITERATIONS, resolution: int = DEMO_RESOLUTION) -> int:
+    from magicclay.edit_job import EditRequest, build_config, run_edit
+    from magicclay.hybrid.config import apply_overrides
+
+    out.mkdir(parents=True, exist_ok=True)
+    stage_path, prim, selected = build_demo_stage(out)
+    target = write_target(out / "spot_with_horn.obj")
+    config = apply_overrides(build_config(None, seed=0, device="auto", iterations=iterations, resolution=resolution), DEMO_SETTINGS)
+    request = EditRequest(
+        stage=stage_path,
+        prim=prim,
+        reference=target,
+        report=out / "report.json",
+        preview=out / "previews",
+        config=config,
+        label="horn",
+    )
+    report = run_edit(request)
+    print(f"demo: {selected} head faces of {prim} edited toward {target.name}")
+    print(f"demo: {report['edit_id']} {report['faces_before']} -> {report['faces_after']} faces, "
+          f"frozen max change {report['frozen_max_abs_change']}, {report['seconds']:.0f} s on {report['device']}")
+    print(f"demo: stage {stage_path}, previews in {out / 'previews'}, report {out / 'report.json'}")
+    write_bytes(out / "summary.json", json.dumps({"stage": str(stage_path), "report": str(out / "report.json")}).encode())
     return EXIT_OK

@@ -46,6 +46,9 @@ class EditRequest:
     resume: bool = False
     config: EditConfig = field(default_factory=EditConfig)
     label: str | None = None
+    texture_format: str = "png"
+    texture_resolution: int | None = None
+    colors: str = "texture"
 
     def check_guidance_options(self) -> None:
         """Fail before any work when the guidance options cannot make a guidance."""
@@ -85,6 +88,7 @@ def run_edit(request: EditRequest) -> dict:
         report.update(_edit(request))
         report["seconds"] = round(time.monotonic() - started, 3)
         _write_report(request.report, report)
+        _write_report(Path(report["layer"]).with_suffix(".json"), report)  # beside the layer, for usdview
         return report
     except MagicClayError as exc:
         report.update({"error": str(exc), "exit_code": exc.exit_code, "seconds": round(time.monotonic() - started, 3)})
@@ -99,6 +103,7 @@ def _write_report(path: Path | None, report: dict) -> None:
 
 def _edit(request: EditRequest) -> dict:
     from magicclay.hybrid.loop import resolve_device, run
+    from magicclay.usd.bake import Appearance
     from magicclay.usd.commit import commit_edit
     from magicclay.usd.history import check_root_can_take_history
 
@@ -108,12 +113,21 @@ def _edit(request: EditRequest) -> dict:
     edit_input = read_edit_input(stage, request.prim, request.selection)
     check_root_can_take_history(stage, edit_input.prim_path, request.output)
     device = resolve_device(request.config.device)
-    guidance, provenance = _guidance(request, edit_input, device)
+    guidance, provenance = build_guidance(request, edit_input, device)
     checkpoint = history_folder(root_path) / "checkpoints" / f"{_run_key(request, edit_input)}.pt"
     with stage_lock(root_path):
         result = run(edit_input, guidance, request.config, [ProgressPrinter()], checkpoint_path=checkpoint, resume=request.resume)
         label = request.label or request.prompt or (request.reference.stem if request.reference else "edit")
-        committed = commit_edit(request.stage, edit_input, result.mesh, {**provenance, **_counts(edit_input, result.mesh)}, label, output=request.output)
+        appearance = Appearance(
+            color_fn=result.appearance,
+            texture_format=request.texture_format,
+            texture_resolution=request.texture_resolution,
+            colors=request.colors,
+        )
+        committed = commit_edit(
+            request.stage, edit_input, result.mesh, {**provenance, **_counts(edit_input, result.mesh)}, label,
+            output=request.output, appearance=appearance,
+        )
         checkpoint.unlink(missing_ok=True)
     report = {
         "edit_id": committed.edit_id,
@@ -130,6 +144,7 @@ def _edit(request: EditRequest) -> dict:
         "optimize_seconds": round(result.stats["seconds"], 3),
         "written": {"new_points": committed.summary.new_points, "new_faces": committed.summary.new_faces,
                     "transferred": committed.summary.transferred, "blocked": committed.summary.blocked},
+        "textures": list(committed.summary.bake.file_names) if committed.summary.bake else [],
         "warnings": committed.summary.warnings,
         "final_losses": {k: v[-1] for k, v in result.history.terms.items()} if result.history.terms else {},
     }
@@ -172,7 +187,7 @@ def _run_key(request: EditRequest, edit_input: EditInput) -> str:
     return hashlib.sha256(key.encode()).hexdigest()[:16]
 
 
-def _guidance(request: EditRequest, edit_input: EditInput, device):
+def build_guidance(request: EditRequest, edit_input: EditInput, device):
     if request.reference is not None:
         return _reference_guidance(request, edit_input, device)
     from magicclay.guidance.sds import HIGH_RES, LOW_RES_SDF, SDSGuidance, load_diffusion_model
@@ -185,13 +200,15 @@ def _guidance(request: EditRequest, edit_input: EditInput, device):
 
 
 def _reference_guidance(request: EditRequest, edit_input: EditInput, device):
-    from magicclay.guidance.reference import ReferenceGuidance
+    from magicclay.guidance.reference import IMAGE_SUM, ReferenceGuidance
     from magicclay.hybrid.renders import mesh_target_fn
 
     vertices, faces = load_reference_mesh(request.reference, edit_input)
     frame = Normalization.fit(torch.from_numpy(edit_input.welded_points))
     target_fn = mesh_target_fn(frame.to_frame(torch.from_numpy(vertices)).to(device), torch.from_numpy(faces).to(device))
-    guidance = ReferenceGuidance(target_fn, weights=REFERENCE_WEIGHTS, noise_sigma=request.noise_sigma, seed=request.config.seed)
+    guidance = ReferenceGuidance(
+        target_fn, weights=REFERENCE_WEIGHTS, noise_sigma=request.noise_sigma, seed=request.config.seed, reduction=IMAGE_SUM
+    )
     provenance = {"guidance": "reference", "reference": str(request.reference.resolve()), "seed": request.config.seed}
     return guidance, provenance
 

@@ -24,6 +24,11 @@ if TYPE_CHECKING:
 
 DEFAULT_WEIGHTS = {"rgb": 1.0, "normal": 1.0, "opacity": 1.0}
 DEFAULT_RESOLUTION = 128
+# "mean": mean over every pixel and channel. "image_sum": summed over each image's pixels and
+# channels, mean over the batch — the scale of the SDS target loss (0.5‖g‖²/B), so the two
+# kinds of guidance weigh alike against the Eikonal and consistency terms.
+MEAN, IMAGE_SUM = "mean", "image_sum"
+REDUCTIONS = (MEAN, IMAGE_SUM)
 # Views whose matrices agree to this many decimals share a noise pattern, so float
 # round-off in re-created cameras does not change the target.
 VIEW_KEY_DECIMALS = 4
@@ -77,7 +82,11 @@ class ReferenceGuidance:
         noise_sigma: float = 0.0,
         seed: int = 0,
         resolution_hint: int = DEFAULT_RESOLUTION,
+        reduction: str = MEAN,
     ):
+        if reduction not in REDUCTIONS:
+            raise InputError(f"reference reduction {reduction!r} not in {REDUCTIONS}")
+        self.reduction = reduction
         if noise_sigma < 0.0:
             raise InputError(f"reference noise_sigma must be >= 0, got {noise_sigma}")
         self.target_fn = target_fn
@@ -96,6 +105,7 @@ class ReferenceGuidance:
             "noise_sigma": self.noise_sigma,
             "seed": self.seed,
             "resolution_hint": self.resolution_hint,
+            "reduction": self.reduction,
         }
 
     def state_dict(self) -> dict[str, Any]:
@@ -131,8 +141,9 @@ class ReferenceGuidance:
         targets = self.targets(cameras, height)
         terms, total = {}, 0.0
         for key, weight in self.weights.items():
-            error = F.mse_loss(renders[key], targets[key].to(renders[key]))
-            terms[f"reference_{key}"] = float(error.detach())
+            squared = (renders[key] - targets[key].to(renders[key])).square()
+            error = squared.mean() if self.reduction == MEAN else squared.sum() / squared.shape[0]
+            terms[f"reference_{key}"] = float(squared.detach().mean())
             total = total + weight * error
         terms["reference"] = float(total.detach())
         return GuidanceOutput(loss=total, terms=terms)

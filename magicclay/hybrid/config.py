@@ -27,7 +27,18 @@ class ScheduleConfig:
     roar_every: int = 100  # a ROAR round every N iterations after the warm-up
     lr_tail_iterations: int = 500  # the mesh lr drops for the last N iterations
     checkpoint_every: int = 500
-    sdf_fit_steps: int = 800
+
+
+@dataclass
+class FieldSettings:
+    """Hash grid of the SDF/appearance field and its initial fit to the input mesh."""
+
+    levels: int = 16
+    log2_table_size: int = 19
+    hidden_dim: int = 64
+    fit_steps: int = 800
+    fit_batch: int = 1 << 14  # volume and near-surface samples per fit step (as many on the surface)
+    fit_pool: int = 1 << 17  # signed-distance samples computed once before the fit
 
 
 @dataclass
@@ -35,8 +46,10 @@ class RenderConfig:
     mesh_resolution: int = 512  # mesh render and mesh-guided SDF render
     sdf_resolution: int = 128  # low-resolution volume render of the SDF
     volume_samples: int = 64  # samples per ray of the low-resolution volume render
-    guided_samples: int = 4  # samples around each mesh hit point
-    guided_spread: float = 0.1  # half-width of the interval around the hit distance
+    volume_prune: bool = True  # evaluate with gradients only the intervals that carry weight
+    volume_bound_radius: float = 1.0  # rays are sampled inside this sphere (the shape fits in 0.7)
+    guided_intervals: int = 2  # intervals around each mesh hit: [t-spread, t], [t, t+spread]
+    guided_spread: float = 0.1
     batch: int = 2  # cameras per iteration (4 needs ~56 GB on a GPU)
     colors_per_face: int = 3  # MeshColors sub-triangles per face edge
 
@@ -95,6 +108,7 @@ class EditConfig:
     seed: int = 0
     device: str = "auto"
     schedule: ScheduleConfig = field(default_factory=ScheduleConfig)
+    sdf: FieldSettings = field(default_factory=FieldSettings)
     render: RenderConfig = field(default_factory=RenderConfig)
     cameras: CameraConfig = field(default_factory=CameraConfig)
     loss: LossConfig = field(default_factory=LossConfig)

@@ -65,7 +65,9 @@ class ProgressPrinter:
         if not done and now - self.last_print < self.every and not event.remeshed:
             return
         self.last_print = now
-        rate = (event.iteration - self.first_iteration + 1) / max(now - self.started, 1e-9)
+        elapsed = now - self.started
+        steps = event.iteration - self.first_iteration
+        rate = steps / elapsed if steps and elapsed > 0 else 0.0
         eta = (event.iterations - event.iteration) / rate if rate > 0 else float("inf")
         losses = "  ".join(f"{k} {v:.4g}" for k, v in event.losses.items())
         self.stream.write(

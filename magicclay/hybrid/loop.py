@@ -16,7 +16,8 @@ import torch
 
 from magicclay.errors import Interrupted, OptimizationError
 from magicclay.field.fit import FitConfig, fit_sdf, sample_surface
-from magicclay.field.sdf import SDFField
+from magicclay.field.hashgrid import HashGridConfig
+from magicclay.field.sdf import FieldConfig, SDFField, SDFNetwork, SDFOf
 from magicclay.guidance.protocol import Guidance
 from magicclay.hybrid import losses
 from magicclay.hybrid.checkpoint import load_checkpoint, save_checkpoint
@@ -30,12 +31,9 @@ from magicclay.mesh.optim import MeshAdamConfig, adam_step, init_state, strip_st
 from magicclay.mesh.roar import RoarConfig, cleanup_flipped_faces, roar_round
 from magicclay.render.camera import CameraRanges, sample_cameras
 
-# Per-iteration subsets of the freeze and Eikonal point pools: the full pools are drawn once,
-# each step samples this many (the paper's 100k points per step do not fit a CPU budget).
+# Per-iteration subset of the freeze point pool: the pool is drawn once, each step samples
+# this many (the paper's 100k points per step do not fit a CPU budget).
 FREEZE_POINTS_PER_STEP = 8192
-EIKONAL_POINTS_PER_STEP = 4096
-EIKONAL_NEAR_SIGMA = 0.05
-FIELD_BOX = 2.0
 
 
 @dataclass
@@ -112,11 +110,20 @@ def _start(original: SurfaceMesh, frame: Normalization, config: EditConfig, devi
     torch.manual_seed(config.seed)
     generator = torch.Generator(device=device).manual_seed(config.seed)
     mesh = replace(original, vertices=frame.to_frame(original.vertices))
-    fit_config = FitConfig(steps=config.schedule.sdf_fit_steps)
-    field_ = fit_sdf(mesh.vertices, mesh.faces, fit_config, generator)
+    field_ = fit_sdf(mesh.vertices, mesh.faces, _fit_config(config), generator)
     groups = field_.param_groups(config.sdf_optim.grid_lr, config.sdf_optim.mlp_lr)
     optimizer = torch.optim.Adam(groups, betas=config.sdf_optim.betas, eps=config.sdf_optim.eps)
     return _State(init_state(mesh), field_, optimizer, generator, 0, LossHistory())
+
+
+def _field_config(config: EditConfig) -> FieldConfig:
+    f = config.sdf
+    return FieldConfig(grid=HashGridConfig(levels=f.levels, log2_table_size=f.log2_table_size), hidden_dim=f.hidden_dim)
+
+
+def _fit_config(config: EditConfig) -> FitConfig:
+    f = config.sdf
+    return FitConfig(field=_field_config(config), steps=f.fit_steps, surface_batch=f.fit_batch, pool_batch=f.fit_batch, pool_size=f.fit_pool)
 
 
 def _resume(path: Path, original: SurfaceMesh, frame: Normalization, config: EditConfig, device) -> _State:
@@ -127,11 +134,9 @@ def _resume(path: Path, original: SurfaceMesh, frame: Normalization, config: Edi
 
 def _start_shell(original: SurfaceMesh, frame: Normalization, config: EditConfig, device) -> _State:
     """A state with the right structure for a checkpoint to fill (no SDF fit)."""
-    from magicclay.field.sdf import FieldConfig, SDFNetwork, SDFOf
-
     generator = torch.Generator(device=device).manual_seed(config.seed)
-    bias = SDFOf(SDFNetwork(FieldConfig())).eval()
-    field_ = SDFField(FieldConfig(), bias=bias).to(device)
+    bias = SDFOf(SDFNetwork(_field_config(config))).eval()
+    field_ = SDFField(_field_config(config), bias=bias).to(device)
     groups = field_.param_groups(config.sdf_optim.grid_lr, config.sdf_optim.mlp_lr)
     optimizer = torch.optim.Adam(groups, betas=config.sdf_optim.betas, eps=config.sdf_optim.eps)
     mesh = init_state(replace(original, vertices=frame.to_frame(original.vertices)))
@@ -168,7 +173,7 @@ def _step(state: _State, guidance: Guidance | None, config: EditConfig, up_axis:
     return IterationEvent(
         iteration=state.iteration,
         iterations=schedule.iterations,
-        losses={"total": float(total), **{k: float(v) for k, (_, v) in terms.items()}},
+        losses={"total": total.item(), **{k: v.item() for k, (_, v) in terms.items()}},
         faces=state.mesh.num_faces,
         vertices=state.mesh.num_vertices,
         phase="guided" if guided else "warmup",
@@ -190,7 +195,7 @@ def _loss_terms(state, renders: RenderSet, vertices, cameras, guidance, config: 
         "opacity_sdf": (w.opacity_sdf_from_mesh, losses.pull(sdf["opacity"], mesh_low["opacity"])),
         "opacity_bce": (w.opacity_bce, losses.opacity_bce(sdf["opacity"])),
         "orientation": (w.normal_orientation, losses.normal_orientation(sdf["normal"], sdf["opacity"], renders.sdf_low_directions)),
-        "eikonal": (w.eikonal, losses.eikonal(_eikonal_gradients(state, renders))),
+        "eikonal": (w.eikonal, losses.eikonal(_eikonal_gradients(renders))),
         "laplacian": (w.laplacian, losses.laplacian(vertices, build_adjacency(state.mesh.faces, state.mesh.num_vertices).edges, ~state.mesh.frozen)),
     }
     if len(freeze_pool):
@@ -203,16 +208,11 @@ def _loss_terms(state, renders: RenderSet, vertices, cameras, guidance, config: 
     return terms
 
 
-def _eikonal_gradients(state: _State, renders: RenderSet) -> torch.Tensor:
-    """∇s at hit points jittered off the surface plus uniform points in the field box."""
-    hits = renders.hit_points
-    count = EIKONAL_POINTS_PER_STEP
-    gen = state.generator
-    near = hits[torch.randint(len(hits), (count,), generator=gen, device=hits.device)] if len(hits) else hits.new_zeros((0, 3))
-    near = near + EIKONAL_NEAR_SIGMA * torch.randn(near.shape, generator=gen, device=near.device)
-    uniform = (torch.rand((count, 3), generator=gen, device=hits.device) * 2 - 1) * FIELD_BOX
-    _, gradients = state.field.sdf_and_gradient(torch.cat([near, uniform]), create_graph=True)
-    return gradients
+def _eikonal_gradients(renders: RenderSet) -> torch.Tensor:
+    """∇s at the rendered samples that carry weight: the band around the surface that the
+    renders see. Empty space is left to the frozen bias SDF (its gradients there are not unit,
+    and forcing them would drown every other term)."""
+    return torch.cat([renders.sdf_low["sdf_gradient"], renders.sdf_high["sdf_gradient"]])
 
 
 def _sdf_fn(field_: SDFField):

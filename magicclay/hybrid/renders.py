@@ -11,7 +11,7 @@ from magicclay.field.sdf import SDFField
 from magicclay.hybrid.config import RenderConfig
 from magicclay.render.camera import Cameras
 from magicclay.render.mesh_renderer import render_mesh
-from magicclay.render.volume import render_mesh_guided, render_volume
+from magicclay.render.volume import DEFAULT_PRUNE_WEIGHT, MeshGuidedConfig, render_mesh_guided, render_volume
 
 
 @dataclass
@@ -26,10 +26,12 @@ class RenderSet:
 def render_all(vertices: torch.Tensor, faces: torch.Tensor, field: SDFField, cameras: Cameras, config: RenderConfig) -> RenderSet:
     mesh = render_mesh(vertices, faces, cameras, config.mesh_resolution, color_fn=field.rgb)
     covered = mesh["face_id"] >= 0
-    sdf_low = render_volume(field, cameras, config.sdf_resolution, samples=config.volume_samples)
-    sdf_high = render_mesh_guided(
-        field, cameras, mesh["depth"].detach(), covered, spread=config.guided_spread, samples=config.guided_samples
+    sdf_low = render_volume(
+        field, cameras, config.sdf_resolution, samples_per_ray=config.volume_samples,
+        bound_radius=config.volume_bound_radius, prune_weight=DEFAULT_PRUNE_WEIGHT if config.volume_prune else None,
     )
+    guided = MeshGuidedConfig(intervals=config.guided_intervals, spread=config.guided_spread)
+    sdf_high = render_mesh_guided(field, cameras, mesh["depth"].detach(), covered, guided)
     _, directions = cameras.rays(config.sdf_resolution, config.sdf_resolution)
     return RenderSet(
         mesh=mesh,

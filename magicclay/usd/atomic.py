@@ -64,6 +64,7 @@ def stage_lock(root_layer_path: Path, wait: bool = True):
     """Advisory lock on a stage's root layer for the whole read-optimise-write of an edit."""
     lock_path = root_layer_path.with_name(f".{root_layer_path.name}.magicclay.lock")
     check_writable_folder(lock_path.parent, "stage")
+    lock_path.parent.mkdir(parents=True, exist_ok=True)
     with open(lock_path, "a+") as handle:
         flags = fcntl.LOCK_EX if wait else fcntl.LOCK_EX | fcntl.LOCK_NB
         try:

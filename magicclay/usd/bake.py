@@ -37,8 +37,8 @@ COLOR_MODES = ("texture", "displaycolor")
 UDIM_PATTERN = "<UDIM>"
 UDIM_ORIGINAL = 1001
 UDIM_NEW = 1002
+UDIM_DIGITS = 4
 # Tile 1002 is tile 1001 shifted one unit along u.
-NEW_TILE_U_OFFSET = 1.0
 DEFAULT_RESOLUTION = 1024
 # Tile 1002 defaults to the original's texel density over the new faces' area; xatlas fills
 # roughly this fraction of a tile, and tiles stay powers of two in this range.
@@ -378,16 +378,17 @@ def corner_value_ids(primvar: PrimvarData, edit_input: EditInput) -> np.ndarray:
     return per_point[edit_input.indices]
 
 
-def extended_texcoords(primvar: PrimvarData, edit_input: EditInput, layout: OutputLayout, charts: Charts) -> PrimvarData:
+def extended_texcoords(primvar: PrimvarData, edit_input: EditInput, layout: OutputLayout, charts: Charts,
+                       new_tile: int = UDIM_NEW) -> PrimvarData:
     """Indexed faceVarying texcoords over the output: values = original values followed by the
-    chart values moved into tile 1002; kept corners keep their value ids, new corners index
-    the appended values (the xatlas indices, offset)."""
+    chart values moved into UDIM tile `new_tile`; kept corners keep their value ids, new
+    corners index the appended values (the xatlas indices, offset)."""
     ids = corner_value_ids(primvar, edit_input)
     kept = layout.corner_source >= 0
     indices = np.empty(len(layout.corner_source), dtype=np.int64)
     indices[kept] = ids[layout.corner_source[kept]]
     indices[~kept] = len(primvar.values) + charts.indices.ravel()
-    shifted = charts.values + np.array([NEW_TILE_U_OFFSET, 0.0], dtype=np.float32)
+    shifted = charts.values + np.array([float(new_tile - UDIM_ORIGINAL), 0.0], dtype=np.float32)
     values = np.concatenate([primvar.values, shifted.astype(primvar.values.dtype)])
     return PrimvarData(primvar.name, primvar.type_name, UsdGeom.Tokens.faceVarying, 1, values, indices)
 
@@ -409,10 +410,28 @@ def _frozen_outside_tile(primvar: PrimvarData, edit_input: EditInput, layout: Ou
     return int(((uv < low) | (uv > high)).any(axis=1).sum())
 
 
-def _original_tile(binding: TextureBinding, name: str, texture_format: str) -> tuple[TextureFile, tuple[int, int]]:
-    """Tile 1001: the original file's bytes when it already has the target format and encoding,
-    else its texels converted (never resampled). Also returns the tile's (height, width)."""
-    data = asset_bytes(binding.resolved_file)
+def existing_tiles(stage: Usd.Stage, binding: TextureBinding) -> dict[int, str]:
+    """UDIM number -> absolute path of every tile of a `<UDIM>` texture (an earlier edit's)."""
+    file_input = UsdShade.Shader(stage.GetPrimAtPath(binding.shader_path)).GetInput("file")
+    layer = file_input.GetAttr().GetPropertyStack(Usd.TimeCode.Default())[0].layer
+    folder, name = os.path.split(layer.ComputeAbsolutePath(binding.authored_file))
+    head, tail = name.split(UDIM_PATTERN, 1)
+    tiles = {}
+    for entry in os.listdir(folder) if os.path.isdir(folder) else []:
+        number = entry[len(head): len(entry) - len(tail)] if entry.startswith(head) and entry.endswith(tail) else ""
+        if len(number) == UDIM_DIGITS and number.isdigit():
+            tiles[int(number)] = os.path.join(folder, entry)
+    if not tiles:
+        raise InputError(f"{binding.shader_path}: no tile of {binding.authored_file} exists")
+    return tiles
+
+
+def _original_tile(binding: TextureBinding, name: str, texture_format: str,
+                   resolved_file: str | None = None) -> tuple[TextureFile, tuple[int, int]]:
+    """A tile of the original texture (`resolved_file`, default the binding's file): its bytes
+    when it already has the target format and encoding, else its texels converted (never
+    resampled). Also returns the tile's (height, width)."""
+    data = asset_bytes(resolved_file or binding.resolved_file)
     suffix = Path(binding.authored_file).suffix
     with tempfile.TemporaryDirectory() as folder:
         local = Path(folder) / f"original{suffix}"
@@ -470,15 +489,21 @@ def bake_textured(stage: Usd.Stage, edit_input: EditInput, layout: OutputLayout,
     primvar = edit_input.primvars[binding.primvar]
     fmt = appearance.texture_format
     tile_name = f"{stem}.{UDIM_PATTERN}.{fmt}"
-    original, (height, width) = _original_tile(binding, tile_name.replace(UDIM_PATTERN, str(UDIM_ORIGINAL)), fmt)
     result = BakeResult(texture_shader=binding.shader_path, texture_file=f"./{tile_name}",
                         source_color_space=SOURCE_COLOR_SPACE[FORMAT_ENCODING[fmt]])
-    if original.data is None:
-        result.warnings.append(f"tile {UDIM_ORIGINAL} is {binding.authored_file} converted texel for texel to {fmt}")
-    outside = _frozen_outside_tile(primvar, edit_input, layout)
+    is_udim = UDIM_PATTERN in binding.authored_file
+    sources = existing_tiles(stage, binding) if is_udim else {UDIM_ORIGINAL: binding.resolved_file}
+    sizes = {}
+    for tile, source in sorted(sources.items()):
+        copied, sizes[tile] = _original_tile(binding, tile_name.replace(UDIM_PATTERN, str(tile)), fmt, source)
+        if copied.data is None:
+            result.warnings.append(f"tile {tile} is {source} converted texel for texel to {fmt}")
+        result.textures.append(copied)
+    height, width = sizes[UDIM_ORIGINAL] if UDIM_ORIGINAL in sizes else next(iter(sizes.values()))
+    new_tile = max(sources) + 1
+    outside = 0 if is_udim else _frozen_outside_tile(primvar, edit_input, layout)
     if outside:
         result.warnings.append(f"{outside} kept corners of {binding.primvar} lie outside [0,1]²; under UDIM they sample no tile")
-    result.textures.append(original)
     result.warnings += [
         f"{path} also reads {binding.primvar}; its lookups on the new faces (tile {UDIM_NEW}) are not baked"
         for path in other_textures(stage, edit_input.material_binding, binding)
@@ -491,8 +516,8 @@ def bake_textured(stage: Usd.Stage, edit_input: EditInput, layout: OutputLayout,
         resolution = appearance.texture_resolution or matched_resolution(uv, corners, new_corners, (height, width))
         charts = unwrap(layout.points, layout.new_triangles, resolution)
         texels = _bake_charts(appearance, layout.points, charts, resolution)
-        result.textures.append(TextureFile(name=tile_name.replace(UDIM_PATTERN, str(UDIM_NEW)), format=fmt, texels=texels))
-        result.primvars[binding.primvar] = extended_texcoords(primvar, edit_input, layout, charts)
+        result.textures.append(TextureFile(name=tile_name.replace(UDIM_PATTERN, str(new_tile)), format=fmt, texels=texels))
+        result.primvars[binding.primvar] = extended_texcoords(primvar, edit_input, layout, charts, new_tile)
     return result
 
 
@@ -576,8 +601,7 @@ def plan_bake(stage: Usd.Stage, edit_input: EditInput, layout: OutputLayout, app
     tiles; anything else is treated as untextured.
     """
     binding = find_diffuse_texture(stage, edit_input.material_binding)
-    if binding is not None and UDIM_PATTERN in binding.authored_file:
-        raise InputError(f"{binding.shader_path}: the texture is already a UDIM set; adding tiles to it is not supported")
-    if binding is not None and _usable_texcoord(edit_input.primvars.get(binding.primvar)) and binding.resolved_file:
+    usable = binding is not None and _usable_texcoord(edit_input.primvars.get(binding.primvar))
+    if usable and (binding.resolved_file or UDIM_PATTERN in binding.authored_file):
         return bake_textured(stage, edit_input, layout, binding, appearance, stem)
     return bake_untextured(edit_input, layout, appearance, stem)

@@ -18,6 +18,9 @@ def primvar_problems(mesh: UsdGeom.Mesh) -> list[str]:
     """Every composed primvar (and `normals`, and subsets) whose size disagrees with the topology."""
     sizes = mesh_sizes(mesh)
     problems = []
+    indices = np.asarray(mesh.GetFaceVertexIndicesAttr().Get() or [], dtype=np.int64)
+    if indices.size and (indices.min() < 0 or indices.max() >= sizes.points):
+        problems.append(f"{mesh.GetPath()}: faceVertexIndices reach {indices.max()} but there are {sizes.points} points")
     for primvar in UsdGeom.PrimvarsAPI(mesh.GetPrim()).GetPrimvarsWithValues():
         problems += [f"{mesh.GetPath()}: {p}" for p in read_primvar(primvar).check(sizes)]
     normals = mesh.GetNormalsAttr().Get()

@@ -15,7 +15,7 @@ from __future__ import annotations
 import json
 import os
 import re
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 from pxr import Sdf, Usd
@@ -32,7 +32,7 @@ CANDIDATE_PATTERN = re.compile(r"^seed-(\d+)\.usd[ac]?$")
 
 @dataclass
 class Candidate:
-    """One wedge result: the shot layer of seed `seed` and what the edit wrote beside it."""
+    """One wedge result: the shot layer of seed `seed`, and its edit report if one was written."""
 
     seed: int
     root_layer: Path
@@ -53,7 +53,6 @@ class CollectResult:
     model_path: str
     mesh_path: str
     variants: list[str]
-    skipped: list[str] = field(default_factory=list)
 
 
 def find_candidates(folder: Path) -> tuple[list[Candidate], list[str]]:
@@ -133,7 +132,11 @@ def _author_variants(output: Path, first: Usd.Stage, candidates: list[Candidate]
     record = {
         **notes,
         "variant_set": VARIANT_SET,
-        "candidates": [{"variant": c.variant_name, "seed": c.seed, "layer": os.path.relpath(c.root_layer, output.parent)} for c in candidates],
+        "candidates": [
+            {"variant": c.variant_name, "seed": c.seed, "layer": os.path.relpath(c.root_layer, output.parent),
+             "edit_id": (c.report or {}).get("edit_id")}
+            for c in candidates
+        ],
     }
     layer.customLayerData = {HISTORY_KEY: json.dumps(record, sort_keys=True)}
     return layer
@@ -152,8 +155,11 @@ def _check_variants(written: Path, candidates: list[Candidate], model_path: Sdf.
             raise InputError(f"{candidate.root_layer}: variant {candidate.variant_name} does not compose to a valid mesh: {problems[0]}")
 
 
-# Contact sheet: one row per candidate, one column per preview image name.
+# Contact sheet: one row per candidate, one column per preview image name. Rows are
+# TILE_PIXELS tall; a column is as wide as its widest preview at that height (turntables are
+# strips of views), between one and MAX_TILE_ASPECT tile heights.
 TILE_PIXELS = 256
+MAX_TILE_ASPECT = 8.0
 MAX_COLUMNS = 8
 LABEL_PIXELS = 16
 LABEL_MARGIN = 4
@@ -185,21 +191,25 @@ def _previews_of(candidate: Candidate) -> list[Path]:
 
 
 def write_contact_sheet(path: Path, candidates: list[Candidate], tile: int = TILE_PIXELS) -> list[str]:
-    """Write an 8-bit RGB PNG of (rows, columns) = (candidates, preview names), `tile` pixels square each.
+    """Write an 8-bit RGB PNG: row r is candidate r, `tile` pixels tall; column c is preview name c,
+    `column_width` wide; each image is fitted (letterboxed) into its cell and labelled.
 
-    Missing or unreadable previews become labelled grey tiles; returns one warning per gap.
+    Missing or unreadable previews become labelled grey cells; returns one warning per gap.
     """
     import OpenImageIO as oiio
 
-    columns, warnings = preview_columns(candidates)
-    columns = columns or [""]
-    sheet = oiio.ImageBuf(oiio.ImageSpec(tile * len(columns), tile * len(candidates), len(RGB), oiio.FLOAT))
+    names, warnings = preview_columns(candidates)
+    names = names or [""]
+    widths = [column_width([c.preview_dir / name for c in candidates], tile) if name else tile for name in names]
+    lefts = [sum(widths[:i]) for i in range(len(widths))]
+    sheet = oiio.ImageBuf(oiio.ImageSpec(sum(widths), tile * len(candidates), len(RGB), oiio.FLOAT))
     for row, candidate in enumerate(candidates):
-        for column, name in enumerate(columns):
-            image, problem = _tile(candidate.preview_dir / name if name else None, tile, f"{candidate.variant_name} {Path(name).stem}")
+        for name, left, width in zip(names, lefts, widths):
+            label = f"{candidate.variant_name} {Path(name).stem}"
+            image, problem = _cell(candidate.preview_dir / name if name else None, width, tile, label)
             if problem and _previews_of(candidate):
                 warnings.append(f"{candidate.preview_dir / name}: {problem}; placeholder tile")
-            oiio.ImageBufAlgo.paste(sheet, column * tile, row * tile, 0, 0, image)
+            oiio.ImageBufAlgo.paste(sheet, left, row * tile, 0, 0, image)
     with temporary_path(path) as temp:
         if not sheet.write(str(temp), oiio.UINT8):
             raise OSError(f"{path}: could not write the contact sheet: {sheet.geterror()}")
@@ -207,11 +217,26 @@ def write_contact_sheet(path: Path, candidates: list[Candidate], tile: int = TIL
     return warnings
 
 
-def _tile(image_path: Path | None, tile: int, label: str):
-    """A `tile`-square RGB float tile of the image (letterboxed) or a placeholder; and what went wrong."""
+def column_width(images: list[Path], tile: int) -> int:
+    """Pixels wide for `tile`-tall cells of these images: the widest aspect among the readable ones, clamped."""
     import OpenImageIO as oiio
 
-    roi = oiio.ROI(0, tile, 0, tile, 0, 1, 0, len(RGB))
+    aspects = [1.0]
+    for image in images:
+        reader = oiio.ImageInput.open(str(image)) if image.is_file() else None
+        if reader is not None:
+            spec = reader.spec()
+            reader.close()
+            aspects.append(spec.width / max(spec.height, 1))
+    oiio.geterror()  # unreadable files are reported when their cell is drawn
+    return round(tile * min(max(aspects), MAX_TILE_ASPECT))
+
+
+def _cell(image_path: Path | None, width: int, height: int, label: str):
+    """A (height, width) RGB float cell of the image (letterboxed) or a placeholder; and what went wrong."""
+    import OpenImageIO as oiio
+
+    roi = oiio.ROI(0, width, 0, height, 0, 1, 0, len(RGB))
     problem = None
     if image_path is None or not image_path.is_file():
         problem = "missing"

@@ -1,0 +1,205 @@
+"""Neural SDF + appearance field: hash grid, SDF head and RGB head sharing the grid.
+
+Convention (the paper's): negative inside, positive outside, world units.
+
+`SDFField` = optional frozen "bias" SDF (the network fitted to the input mesh, see
+`magicclay.field.fit`) + a trainable residual network whose SDF output layer starts at zero,
+so at step 0 the field is exactly the fitted shape while every parameter can still move.
+The NeuS variance lives here too (s = exp(10 θ), θ₀ = 0.3) so one optimizer covers the field.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+import torch
+from torch import Tensor, nn
+
+from magicclay.field.hashgrid import HashGrid, HashGridConfig
+
+NEUS_INIT_THETA = 0.3
+NEUS_THETA_SCALE = 10.0
+# Central differences along each axis; small w.r.t. the finest hash cell (4 / 4100 ≈ 1e-3).
+DEFAULT_FD_EPS = 1e-3
+RGB_CHANNELS = 3
+
+
+@dataclass(frozen=True)
+class FieldConfig:
+    grid: HashGridConfig = field(default_factory=HashGridConfig)
+    hidden_dim: int = 64
+    hidden_layers: int = 1
+
+
+def _mlp(in_dim: int, hidden_dim: int, hidden_layers: int, out_dim: int) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    width = in_dim
+    for _ in range(hidden_layers):
+        layers += [nn.Linear(width, hidden_dim), nn.ReLU()]
+        width = hidden_dim
+    layers.append(nn.Linear(width, out_dim))
+    return nn.Sequential(*layers)
+
+
+class SDFNetwork(nn.Module):
+    """Hash grid + SDF MLP head + RGB MLP head (sharing the grid features).
+
+    `sdf(points (N,3)) -> (N,)`, `rgb(points (N,3)) -> (N,3)` in [0,1],
+    `forward(points) -> (sdf (N,), rgb (N,3))` with one grid evaluation.
+    dtype follows the parameters (float32 by default); inputs are cast to it.
+    """
+
+    def __init__(self, config: FieldConfig = FieldConfig(), zero_sdf_output: bool = False) -> None:
+        super().__init__()
+        self.config = config
+        self.encoding = HashGrid(config.grid)
+        self.sdf_head = _mlp(self.encoding.output_dim, config.hidden_dim, config.hidden_layers, 1)
+        self.rgb_head = _mlp(self.encoding.output_dim, config.hidden_dim, config.hidden_layers, RGB_CHANNELS)
+        if zero_sdf_output:
+            nn.init.zeros_(self.sdf_head[-1].weight)
+            nn.init.zeros_(self.sdf_head[-1].bias)
+
+    def sdf(self, points: Tensor) -> Tensor:
+        return self.sdf_head(self.encoding(points)).squeeze(-1)
+
+    def rgb(self, points: Tensor) -> Tensor:
+        return torch.sigmoid(self.rgb_head(self.encoding(points)))
+
+    def forward(self, points: Tensor) -> tuple[Tensor, Tensor]:
+        features = self.encoding(points)
+        return self.sdf_head(features).squeeze(-1), torch.sigmoid(self.rgb_head(features))
+
+    def grid_parameters(self) -> list[nn.Parameter]:
+        return list(self.encoding.parameters())
+
+    def mlp_parameters(self) -> list[nn.Parameter]:
+        return list(self.sdf_head.parameters()) + list(self.rgb_head.parameters())
+
+
+def _frozen(module: nn.Module) -> nn.Module:
+    for parameter in module.parameters():
+        parameter.requires_grad_(False)
+    return module
+
+
+class SDFField(nn.Module):
+    """bias SDF (frozen, optional) + trainable residual SDFNetwork, plus the NeuS variance.
+
+    `bias` is an `nn.Module` mapping points (N,3) -> sdf (N,) (e.g. a fitted `SDFNetwork`'s
+    `sdf` wrapped by `SDFOf`, or `SphereSDF`); its parameters are frozen here but gradients
+    w.r.t. the query points flow through it, so normals and the Eikonal term see the sum.
+    """
+
+    def __init__(self, config: FieldConfig = FieldConfig(), bias: nn.Module | None = None) -> None:
+        super().__init__()
+        self.residual = SDFNetwork(config, zero_sdf_output=bias is not None)
+        self.bias = _frozen(bias) if bias is not None else None
+        self.neus_theta = nn.Parameter(torch.tensor(NEUS_INIT_THETA))
+
+    @property
+    def inv_s(self) -> Tensor:
+        """NeuS sharpness s = exp(10 θ), scalar tensor (grows as the surface sharpens)."""
+        return torch.exp(NEUS_THETA_SCALE * self.neus_theta)
+
+    def _with_bias(self, points: Tensor, residual: Tensor) -> Tensor:
+        return residual if self.bias is None else residual + self.bias(points).to(residual.dtype)
+
+    def sdf(self, points: Tensor) -> Tensor:
+        """points (N,3) -> signed distance (N,)."""
+        return self._with_bias(points, self.residual.sdf(points))
+
+    def rgb(self, points: Tensor) -> Tensor:
+        """points (N,3) -> colour (N,3) in [0,1] from the residual network's shared grid."""
+        return self.residual.rgb(points)
+
+    def forward(self, points: Tensor) -> tuple[Tensor, Tensor]:
+        """points (N,3) -> (sdf (N,), rgb (N,3)), one grid evaluation of the residual."""
+        sdf, rgb = self.residual(points)
+        return self._with_bias(points, sdf), rgb
+
+    def sdf_and_gradient(self, points: Tensor, method: str = "analytic", eps: float = DEFAULT_FD_EPS,
+                         create_graph: bool | None = None) -> tuple[Tensor, Tensor]:
+        """points (N,3) -> (sdf (N,), ∇sdf (N,3)), unnormalised (|∇sdf| ≈ 1 for a true SDF).
+
+        "analytic": autograd through the field; with `create_graph` (default: whether grad
+        mode is on) the gradient is itself differentiable, for the Eikonal loss.
+        "finite_difference": central differences with step `eps` (6 extra evaluations).
+        """
+        if method == "finite_difference":
+            return self.sdf(points), finite_difference_gradient(self.sdf, points, eps)
+        if method != "analytic":
+            raise ValueError(f"unknown gradient method {method!r}")
+        return analytic_gradient(self.sdf, points, create_graph)
+
+    def query(self, points: Tensor, method: str = "analytic", eps: float = DEFAULT_FD_EPS,
+              create_graph: bool | None = None) -> tuple[Tensor, Tensor, Tensor]:
+        """points (N,3) -> (sdf (N,), rgb (N,3), ∇sdf (N,3)) with one residual grid evaluation.
+
+        Gradient options as in `sdf_and_gradient`; rgb stays differentiable w.r.t. the field.
+        """
+        if method == "finite_difference":
+            sdf, rgb = self(points)
+            return sdf, rgb, finite_difference_gradient(self.sdf, points, eps)
+        if method != "analytic":
+            raise ValueError(f"unknown gradient method {method!r}")
+        outputs: dict[str, Tensor] = {}
+
+        def sdf_keeping_rgb(query_points: Tensor) -> Tensor:
+            outputs["sdf"], outputs["rgb"] = self(query_points)
+            return outputs["sdf"]
+
+        sdf, gradient = analytic_gradient(sdf_keeping_rgb, points, create_graph)
+        rgb = outputs["rgb"] if torch.is_grad_enabled() else outputs["rgb"].detach()
+        return sdf, rgb, gradient
+
+    def param_groups(self, grid_lr: float = 1e-2, mlp_lr: float = 1e-3) -> list[dict]:
+        """Adam parameter groups of DESIGN.md §2: grid 1e-2, MLPs and NeuS variance 1e-3."""
+        return [
+            {"params": self.residual.grid_parameters(), "lr": grid_lr},
+            {"params": self.residual.mlp_parameters() + [self.neus_theta], "lr": mlp_lr},
+        ]
+
+
+def analytic_gradient(sdf_fn: Callable[[Tensor], Tensor], points: Tensor,
+                      create_graph: bool | None = None) -> tuple[Tensor, Tensor]:
+    """sdf_fn: (N,3) -> (N,); returns (sdf (N,), d sdf / d points (N,3))."""
+    create_graph = torch.is_grad_enabled() if create_graph is None else create_graph
+    with torch.enable_grad():
+        query = points if points.requires_grad else points.detach().requires_grad_(True)
+        sdf = sdf_fn(query)
+        (gradient,) = torch.autograd.grad(sdf.sum(), query, create_graph=create_graph)
+    if not create_graph:
+        sdf = sdf.detach()
+    return sdf, gradient
+
+
+def finite_difference_gradient(sdf_fn: Callable[[Tensor], Tensor], points: Tensor, eps: float) -> Tensor:
+    """Central-difference gradient (N,3) of sdf_fn (N,3) -> (N,) with step eps."""
+    offsets = torch.eye(3, dtype=points.dtype, device=points.device) * eps
+    shifted = torch.cat((points[None] + offsets[:, None], points[None] - offsets[:, None]))
+    values = sdf_fn(shifted.reshape(-1, 3)).reshape(2, 3, points.shape[0])
+    return ((values[0] - values[1]) / (2.0 * eps)).T
+
+
+class SphereSDF(nn.Module):
+    """Analytic sphere SDF |x - centre| - radius: points (N,3) -> (N,). A bias and a test oracle."""
+
+    def __init__(self, radius: float, centre: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> None:
+        super().__init__()
+        self.radius = radius
+        self.register_buffer("centre", torch.tensor(centre))
+
+    def forward(self, points: Tensor) -> Tensor:
+        return (points - self.centre.to(points.dtype)).norm(dim=-1) - self.radius
+
+
+class SDFOf(nn.Module):
+    """Wraps an `SDFNetwork` so that calling it returns only its SDF: points (N,3) -> (N,)."""
+
+    def __init__(self, network: SDFNetwork) -> None:
+        super().__init__()
+        self.network = network
+
+    def forward(self, points: Tensor) -> Tensor:
+        return self.network.sdf(points)

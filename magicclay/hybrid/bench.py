@@ -1,0 +1,54 @@
+"""Hybrid benchmark for `magicclay-usd bench`: seconds per optimisation iteration on Spot.
+
+The run uses the demo's CPU-sized field and sampling (magicclay.demo.DEMO_SETTINGS) with the
+renders at 128² (64² in quick mode), reference guidance toward Spot-with-a-horn, and times
+guided iterations after a short warm-up; the SDF fit is excluded.
+"""
+
+from __future__ import annotations
+
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+from magicclay.hybrid.config import apply_overrides
+from magicclay.hybrid.events import IterationEvent
+
+FULL_RESOLUTION = 128
+QUICK_RESOLUTION = 64
+TIMED_ITERATIONS = 6
+WARMUP_ITERATIONS = 2
+
+
+def run_benchmarks(quick: bool, device: str) -> dict:
+    import magicclay.usd  # noqa: F401  (schema registration before pxr use)
+    from magicclay.demo import DEMO_SETTINGS, build_demo_stage, write_target
+    from magicclay.edit_job import EditRequest, build_config, build_guidance
+    from magicclay.hybrid.loop import run
+    from magicclay.usd.read import read_edit_input
+
+    resolution = QUICK_RESOLUTION if quick else FULL_RESOLUTION
+    with tempfile.TemporaryDirectory() as folder:
+        out = Path(folder)
+        stage, prim, _ = build_demo_stage(out)
+        target = write_target(out / "target.obj")
+        config = build_config(None, 0, device, WARMUP_ITERATIONS + TIMED_ITERATIONS, resolution)
+        config = apply_overrides(config, DEMO_SETTINGS)
+        config = apply_overrides(config, {"schedule": {"warmup_iterations": WARMUP_ITERATIONS, "checkpoint_every": 0},
+                                          "render": {"sdf_resolution": min(resolution, config.render.sdf_resolution)}})
+        request = EditRequest(stage=stage, prim=prim, reference=target, config=config)
+        edit_input = read_edit_input(stage, prim)
+        guidance, _ = build_guidance(request, edit_input, torch.device(device))
+        stamps: list[float] = []
+
+        def clock(event: IterationEvent) -> None:
+            if device == "cuda":
+                torch.cuda.synchronize()
+            stamps.append(time.perf_counter())
+
+        run(edit_input, guidance, config, [clock])
+    timed = stamps[WARMUP_ITERATIONS:]
+    seconds = (timed[-1] - stamps[WARMUP_ITERATIONS - 1]) / len(timed)
+    return {f"hybrid_iter_{resolution}_s": seconds, "hybrid_faces": len(edit_input.counts)}

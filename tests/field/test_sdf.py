@@ -1,0 +1,63 @@
+"""SDF field: bias + residual, NeuS variance, analytic and finite-difference gradients, Eikonal backward."""
+
+import math
+
+import torch
+
+from magicclay.field.hashgrid import HashGridConfig
+from magicclay.field.sdf import FieldConfig, SDFField, SphereSDF
+
+TINY = FieldConfig(grid=HashGridConfig(levels=3, log2_table_size=10, base_resolution=4), hidden_dim=8)
+
+
+def _points(count=64, seed=0):
+    return torch.rand(count, 3, generator=torch.Generator().manual_seed(seed), dtype=torch.float64) * 2 - 1
+
+
+def test_initial_field_equals_bias_and_variance():
+    field = SDFField(TINY, bias=SphereSDF(0.5)).double()
+    points = _points()
+    with torch.no_grad():
+        torch.testing.assert_close(field.sdf(points), points.norm(dim=-1) - 0.5)
+    torch.testing.assert_close(field.inv_s, torch.tensor(math.exp(3.0), dtype=torch.float64), rtol=1e-6, atol=0)
+
+
+def test_analytic_and_finite_difference_gradients_of_sphere():
+    field = SDFField(TINY, bias=SphereSDF(0.5)).double()
+    points = _points()
+    _, analytic = field.sdf_and_gradient(points, create_graph=False)
+    _, finite = field.sdf_and_gradient(points, method="finite_difference", eps=1e-5)
+    expected = points / points.norm(dim=-1, keepdim=True)
+    torch.testing.assert_close(analytic, expected)
+    torch.testing.assert_close(finite, expected, atol=1e-6, rtol=0)
+
+
+def test_query_shares_one_evaluation_and_matches_parts():
+    field = SDFField(TINY).double()
+    points = _points(32)
+    sdf, rgb, gradient = field.query(points)
+    torch.testing.assert_close(sdf, field.sdf(points))
+    torch.testing.assert_close(rgb, field.rgb(points))
+    assert rgb.shape == (32, 3) and ((rgb >= 0) & (rgb <= 1)).all()
+    torch.testing.assert_close(gradient, field.sdf_and_gradient(points)[1])
+
+
+def test_eikonal_loss_double_backward_matches_autograd_reference():
+    # The custom hash-grid backward must give the same second-order gradients as plain autograd.
+    torch.manual_seed(3)
+    custom = SDFField(TINY).double()
+    reference = SDFField(TINY).double()
+    reference.load_state_dict(custom.state_dict())
+    reference.residual.encoding.use_custom_backward = False
+    with torch.no_grad():
+        custom.residual.encoding.table.normal_()
+        reference.residual.encoding.table.copy_(custom.residual.encoding.table)
+    points = _points(50) * 0.9
+    grads = []
+    for field in (custom, reference):
+        _, gradient = field.sdf_and_gradient(points)
+        eikonal = (gradient.norm(dim=-1) - 1).square().mean()
+        grads.append(torch.autograd.grad(eikonal, [field.residual.encoding.table, field.residual.sdf_head[0].weight]))
+    for got, expected in zip(*grads):
+        assert got.abs().sum() > 0
+        torch.testing.assert_close(got, expected)

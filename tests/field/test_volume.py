@@ -1,0 +1,132 @@
+"""Volume rendering of an analytic sphere SDF: silhouettes, depth, normals, pruning, gradients."""
+
+import math
+
+import pytest
+import torch
+
+from magicclay.field.hashgrid import HashGridConfig
+from magicclay.field.sdf import FieldConfig, SDFField, SphereSDF
+from magicclay.render.camera import orbit_cameras
+from magicclay.render.volume import (NEUS, VOLSDF, MeshGuidedConfig, composite_weights, interval_alpha,
+                                     render_mesh_guided, render_volume)
+
+SPHERE_RADIUS = 0.5
+DISTANCE = 2.0
+RESOLUTION = 32
+# A trained NeuS variance grows from θ₀ = 0.3 (s ≈ 20); s ≈ 150 gives near-binary silhouettes.
+SHARP_THETA = 0.5
+TINY_GRID = FieldConfig(grid=HashGridConfig(levels=4, log2_table_size=12, base_resolution=8), hidden_dim=16)
+
+
+@pytest.fixture(scope="module")
+def sphere_field():
+    field = SDFField(TINY_GRID, bias=SphereSDF(SPHERE_RADIUS))
+    field.neus_theta.data.fill_(SHARP_THETA)
+    return field
+
+
+@pytest.fixture(scope="module")
+def cameras():
+    return orbit_cameras(torch.tensor([0.0, 0.6]), torch.tensor([0.0, 2.0]), DISTANCE, math.radians(40.0))
+
+
+def _analytic_silhouette(cameras, resolution):
+    origins, directions = cameras.rays(resolution, resolution)
+    closest = torch.linalg.cross(origins, directions, dim=-1).norm(dim=-1)
+    return closest < SPHERE_RADIUS
+
+
+def _iou(a, b):
+    return ((a & b).sum() / (a | b).sum()).item()
+
+
+# VolSDF's Laplace density leaks ~β·log(1/β) outside the zero set, a dilation of about half a
+# pixel at this resolution, so its silhouette is checked for containment and a looser IoU.
+@pytest.mark.parametrize("method,min_iou,max_outside", [(NEUS, 0.97, 0.05), (VOLSDF, 0.85, 0.1)])
+def test_opacity_matches_analytic_silhouette(sphere_field, cameras, method, min_iou, max_outside):
+    with torch.no_grad():
+        images = render_volume(sphere_field, cameras, RESOLUTION, samples_per_ray=64, method=method,
+                               bound_radius=1.0)
+    silhouette = _analytic_silhouette(cameras, RESOLUTION)
+    assert images["opacity"].shape == (2, RESOLUTION, RESOLUTION, 1)
+    covered = images["opacity"][..., 0] > 0.5
+    assert _iou(covered, silhouette) > min_iou
+    assert covered[silhouette].all()
+    # Opacity is ~1 well inside the silhouette, ~0 well outside.
+    assert images["opacity"][silhouette].mean() > 0.95
+    assert images["opacity"][~silhouette].mean() < max_outside
+
+
+def test_depth_and_normal_at_image_centre(sphere_field, cameras):
+    with torch.no_grad():
+        images = render_volume(sphere_field, cameras, RESOLUTION, samples_per_ray=96, bound_radius=1.0)
+    centre = RESOLUTION // 2
+    depth = images["depth"][:, centre, centre] / images["opacity"][:, centre, centre, 0]
+    spacing = 2.0 / 95
+    torch.testing.assert_close(depth, torch.full((2,), DISTANCE - SPHERE_RADIUS), atol=3 * spacing, rtol=0)
+    towards_camera = torch.nn.functional.normalize(cameras.eye, dim=-1)
+    cosine = (images["normal"][:, centre, centre] * towards_camera).sum(-1)
+    assert torch.all(cosine > 0.98)
+
+
+def test_pruned_render_matches_full_render(sphere_field, cameras):
+    with torch.no_grad():
+        full = render_volume(sphere_field, cameras, 24, samples_per_ray=64, bound_radius=1.0)
+    pruned = render_volume(sphere_field, cameras, 24, samples_per_ray=64, bound_radius=1.0, prune_weight=1e-4)
+    for key in ("opacity", "rgb", "depth"):
+        torch.testing.assert_close(pruned[key].detach(), full[key], atol=5e-3, rtol=0)
+    assert pruned["sdf_gradient"].shape[0] < 0.5 * 2 * 24 * 24 * 64
+
+
+def test_gradients_reach_field_and_variance(sphere_field, cameras):
+    images = render_volume(sphere_field, cameras, 16, samples_per_ray=32, bound_radius=1.0)
+    eikonal = (images["sdf_gradient"].norm(dim=-1) - 1).square().mean()
+    loss = images["opacity"].mean() + images["rgb"].mean() + images["normal"].sum() + eikonal
+    grads = torch.autograd.grad(loss, [sphere_field.neus_theta, sphere_field.residual.encoding.table,
+                                       sphere_field.residual.sdf_head[-1].weight])
+    assert all(torch.isfinite(g).all() and g.abs().sum() > 0 for g in grads)
+
+
+def test_mesh_guided_render_of_sphere(sphere_field, cameras):
+    # The exact ray/sphere hit distance plays the mesh renderer's depth.
+    origins, directions = cameras.rays(RESOLUTION, RESOLUTION)
+    b = (origins * directions).sum(-1)
+    disc = b.square() - (origins.square().sum(-1) - SPHERE_RADIUS**2)
+    mask = disc > 0
+    depth = torch.where(mask, -b - disc.clamp_min(0).sqrt(), 0.0)
+    images = render_mesh_guided(sphere_field, cameras, depth, mask, MeshGuidedConfig(intervals=2, spread=0.1))
+    assert images["opacity"].shape == (2, RESOLUTION, RESOLUTION, 1)
+    assert _iou(images["opacity"][..., 0] > 0.5, mask) > 0.95
+    assert torch.all(images["opacity"][~mask] == 0)
+    assert images["sdf_gradient"].shape == (int(mask.sum()) * 3, 3)
+
+
+def test_neus_alpha_of_a_step_through_the_surface():
+    # One interval from f = +a to f = -a: α = 1 - σ(-sa)/σ(sa).
+    inv_s = torch.tensor(20.0)
+    sdf = torch.tensor([[0.1, -0.1]])
+    alpha = interval_alpha(sdf, torch.tensor([[0.0, 0.2]]), inv_s, NEUS)
+    expected = 1 - torch.sigmoid(torch.tensor(-2.0)) / torch.sigmoid(torch.tensor(2.0))
+    torch.testing.assert_close(alpha[0, 0], expected, atol=1e-4, rtol=0)
+    weights = composite_weights(torch.tensor([[0.5, 0.5, 1.0]]))
+    torch.testing.assert_close(weights, torch.tensor([[0.5, 0.25, 0.25]]))
+
+
+@pytest.mark.cuda
+def test_cuda_render_matches_cpu(sphere_field, cameras):
+    with torch.no_grad():
+        cpu = render_volume(sphere_field, cameras, 16, samples_per_ray=32, bound_radius=1.0)
+        cuda_field = SDFField(TINY_GRID, bias=SphereSDF(SPHERE_RADIUS))
+        cuda_field.load_state_dict(sphere_field.state_dict())
+        cuda = render_volume(cuda_field.cuda(), cameras.to("cuda"), 16, samples_per_ray=32, bound_radius=1.0)
+    for key in ("opacity", "rgb", "depth", "normal"):
+        torch.testing.assert_close(cuda[key].cpu(), cpu[key], atol=1e-4, rtol=1e-4)
+
+
+def test_default_bounds_are_the_field_box(sphere_field, cameras):
+    # The eyes sit on the box face (distance 2 = box_max), so rays start at t = 0.
+    with torch.no_grad():
+        images = render_volume(sphere_field, cameras, 16, samples_per_ray=128)
+    silhouette = _analytic_silhouette(cameras, 16)
+    assert _iou(images["opacity"][..., 0] > 0.5, silhouette) > 0.9

@@ -1,0 +1,114 @@
+"""`magicclay-usd edit` / `generate` end to end through the CLI on real assets (small settings)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from pxr import Usd, UsdGeom
+
+from magicclay.cli import main
+from magicclay.usd.validate import check_mesh
+from tests.hybrid.helpers import TINY_SETTINGS
+
+
+def _toml(settings: dict) -> str:
+    lines = []
+    for section, values in settings.items():
+        if isinstance(values, dict):
+            lines.append(f"[{section}]")
+            lines += [f"{k} = {json.dumps(v)}" for k, v in values.items()]
+        else:
+            lines.insert(0, f"{section} = {json.dumps(values)}")
+    return "\n".join(lines) + "\n"
+
+
+@pytest.fixture()
+def tiny_toml(tmp_path):
+    path = tmp_path / "tiny.toml"
+    path.write_text(_toml(TINY_SETTINGS))
+    return path
+
+
+@pytest.fixture()
+def demo_stage(tmp_path):
+    from magicclay.demo import build_demo_stage, write_target
+
+    stage, prim, _ = build_demo_stage(tmp_path / "shot")
+    return stage, prim, write_target(tmp_path / "target.obj")
+
+
+def test_reference_edit_writes_valid_layer_and_report(tmp_path, tiny_toml, demo_stage):
+    stage, prim, target = demo_stage
+    report_path = tmp_path / "report.json"
+    argv = ["edit", str(stage), "--reference", str(target), "--config", str(tiny_toml), "--json", str(report_path),
+            "--preview", str(tmp_path / "previews")]
+    assert main(argv) == 0
+    report = json.loads(report_path.read_text())
+    assert report["frozen_max_abs_change"] == 0.0 and report["non_manifold_edges"] == 0
+    assert report["guidance"] == "reference" and report["iterations"] == 6
+    for key in ("edit_id", "layer", "prim", "seed", "faces_before", "faces_after", "vertices_before", "vertices_after", "frozen_vertices", "seconds", "device"):
+        assert key in report, key
+    composed = Usd.Stage.Open(str(stage))
+    assert check_mesh(composed, prim) == []
+    assert (tmp_path / "previews" / "after.png").exists() and (tmp_path / "previews" / "losses.png").exists()
+    assert json.loads((tmp_path / "report.json").read_text())["edit_id"] == report["edit_id"]
+    assert report["textures"], "the new faces were baked into a texture tile"
+
+
+def test_second_edit_stacks_a_second_layer(tiny_toml, demo_stage):
+    from magicclay.usd.history import list_edits
+
+    stage, prim, target = demo_stage
+    for _ in range(2):
+        assert main(["edit", str(stage), "--reference", str(target), "--config", str(tiny_toml)]) == 0
+    composed = Usd.Stage.Open(str(stage))
+    records = list_edits(composed.GetRootLayer())
+    assert [r.number for r in records] == [2, 1]
+    tiles = sorted(p.name.split(".")[-2] for p in stage.parent.glob(f"spot.magicclay/{records[0].edit_id}.*.png"))
+    assert tiles == ["1001", "1002", "1003"], "the second edit keeps the first edit's tiles and adds its own"
+    assert check_mesh(composed, prim) == []
+
+
+def test_bad_guidance_options_fail_before_any_write(tmp_path, demo_stage, capsys):
+    stage, _, _ = demo_stage
+    before = sorted(p.name for p in stage.parent.rglob("*"))
+    assert main(["edit", str(stage), "--prompt", "a horn"]) == 2
+    assert "--model" in capsys.readouterr().err
+    assert main(["edit", str(stage), "--reference", str(tmp_path / "missing.obj"), "--json", str(tmp_path / "r.json")]) == 2
+    assert json.loads((tmp_path / "r.json").read_text())["exit_code"] == 2
+    assert sorted(p.name for p in stage.parent.rglob("*")) == before
+
+
+def test_output_leaves_the_input_untouched(tmp_path, tiny_toml, demo_stage):
+    from tests.usd.helpers import folder_digest
+
+    stage, prim, target = demo_stage
+    before = folder_digest(stage.parent)
+    shot = tmp_path / "out" / "shot.usda"
+    assert main(["edit", str(stage), "--reference", str(target), "--config", str(tiny_toml), "--output", str(shot)]) == 0
+    assert folder_digest(stage.parent) == before
+    assert check_mesh(Usd.Stage.Open(str(shot)), prim) == []
+
+
+def test_tiny_sds_edit_through_the_cli(tmp_path, tiny_toml, demo_stage):
+    from magicclay.guidance.tiny import write_tiny_stable_diffusion
+
+    stage, prim, _ = demo_stage
+    model = write_tiny_stable_diffusion(tmp_path / "tiny-sd")
+    report_path = tmp_path / "sds.json"
+    assert main(["edit", str(stage), "--prompt", "a cow with a horn", "--model", str(model), "--config", str(tiny_toml),
+                 "--json", str(report_path)]) == 0
+    report = json.loads(report_path.read_text())
+    assert report["guidance"] == "sds" and report["frozen_max_abs_change"] == 0.0
+    assert check_mesh(Usd.Stage.Open(str(stage)), prim) == []
+
+
+def test_generate_from_a_sphere(tmp_path, tiny_toml, demo_stage):
+    _, _, target = demo_stage
+    out = tmp_path / "gen" / "generated.usda"
+    assert main(["generate", "--reference", str(target), "--output", str(out), "--config", str(tiny_toml)]) == 0
+    stage = Usd.Stage.Open(str(out))
+    mesh = UsdGeom.Mesh(stage.GetPrimAtPath("/Generated/Mesh"))
+    assert len(mesh.GetPointsAttr().Get()) > 0 and check_mesh(stage, "/Generated/Mesh") == []
+    assert main(["generate", "--reference", str(target), "--output", str(out)]) == 2
