@@ -18,6 +18,11 @@ def shared_data(*parts: str) -> Path:
     return path
 
 
+# One intra-op thread: the suite's tensors are small, where torch's thread pool costs more than
+# it gains, and a 2-core CI machine shared with anything else slows 10x with two threads.
+torch.set_num_threads(1)
+
+
 @pytest.fixture(autouse=True)
 def _deterministic_torch():
     torch.manual_seed(0)

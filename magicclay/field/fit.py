@@ -34,6 +34,10 @@ class FitConfig:
     targets alone leave the fine grid levels free to tilt the gradient (Spot, 150 steps: median
     cosine to the face normals 0.33 without, 0.997 with), and the editing loop compares SDF
     normals with mesh normals from its first step.
+    `eikonal_weight` scales (|∇sdf| − 1)² at `eikonal_batch` of the pool points: value targets
+    pin the SDF near the surface only, and between sparse samples the fine levels leave
+    gradients of 4–8 (Spot, 200 steps, mean |∇sdf| in the unit ball); the editing loop's
+    Eikonal term (weight 1000) would otherwise spend the whole run repairing them.
     The MLP learning rate is 10× the editing loop's 1e-3: fitting starts from scratch, and at
     1e-3 the surface error after a few hundred steps is ~3× larger (measured on Spot).
     """
@@ -52,6 +56,8 @@ class FitConfig:
     winding_beta: float = DEFAULT_BETA
     normal_weight: float = 0.03
     normal_batch: int = 1 << 10
+    eikonal_weight: float = 0.1
+    eikonal_batch: int = 1 << 10
 
 
 def sample_surface(vertices: Tensor, faces: Tensor, count: int, generator: torch.Generator | None = None) -> Tensor:
@@ -106,11 +112,21 @@ def mesh_sdf_samples(vertices: Tensor, faces: Tensor, config: FitConfig = FitCon
     return points, torch.where(inside, -distance, distance)
 
 
+def _gradient(network: SDFNetwork, points: Tensor) -> Tensor:
+    """∇sdf (N,3) at points (N,3), differentiable w.r.t. the network."""
+    points = points.detach().requires_grad_(True)
+    (gradient,) = torch.autograd.grad(network.sdf(points).sum(), points, create_graph=True)
+    return gradient
+
+
 def _normal_error(network: SDFNetwork, surface: Tensor, normal: Tensor) -> Tensor:
-    """Mean |∇sdf − n|² (differentiable w.r.t. the network) at surface points (N,3) with normals (N,3)."""
-    surface = surface.detach().requires_grad_(True)
-    (gradient,) = torch.autograd.grad(network.sdf(surface).sum(), surface, create_graph=True)
-    return (gradient - normal).square().sum(-1).mean()
+    """Mean |∇sdf − n|² at surface points (N,3) with normals (N,3)."""
+    return (_gradient(network, surface) - normal).square().sum(-1).mean()
+
+
+def _eikonal_error(network: SDFNetwork, points: Tensor) -> Tensor:
+    """Mean (|∇sdf| − 1)² at points (N,3)."""
+    return (_gradient(network, points).norm(dim=-1) - 1.0).square().mean()
 
 
 def fit_sdf_network(vertices: Tensor, faces: Tensor, config: FitConfig = FitConfig(),
@@ -136,6 +152,8 @@ def fit_sdf_network(vertices: Tensor, faces: Tensor, config: FitConfig = FitConf
         if config.normal_weight > 0:
             loss = loss + config.normal_weight * _normal_error(network, surface[:config.normal_batch],
                                                                normal[:config.normal_batch])
+        if config.eikonal_weight > 0:
+            loss = loss + config.eikonal_weight * _eikonal_error(network, points[pick[:config.eikonal_batch]])
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()

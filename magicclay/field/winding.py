@@ -25,7 +25,7 @@ import torch
 from torch import Tensor
 
 FACES_PER_CLUSTER = 16
-# Far-field threshold in cluster radii; the dipole's relative error decays like (r/d)².
+# Far-field threshold in cluster radii; the first neglected term is O(r/d) of the dipole term.
 DEFAULT_BETA = 3.0
 # Upper bound on (point, face) elements of one batch of temporaries (~tens of MB).
 PAIR_BUDGET = 1 << 20

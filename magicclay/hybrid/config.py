@@ -48,7 +48,7 @@ class RenderConfig:
     volume_samples: int = 64  # samples per ray of the low-resolution volume render
     volume_prune: bool = True  # evaluate with gradients only the intervals that carry weight
     volume_bound_radius: float = 1.0  # rays are sampled inside this sphere (the shape fits in 0.7)
-    guided_intervals: int = 2  # intervals around each mesh hit: [t-spread, t], [t, t+spread]
+    guided_intervals: int = 4  # intervals over [t-spread, t+spread] around each mesh hit (authors: 2; thin parts need 4)
     guided_spread: float = 0.1
     batch: int = 2  # cameras per iteration (4 needs ~56 GB on a GPU)
     colors_per_face: int = 3  # MeshColors sub-triangles per face edge
