@@ -266,15 +266,19 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _add_demo(sub) -> None:
-    p = sub.add_parser("demo", help="build the bundled Spot example and run the parts of the pipeline that exist")
+    from magicclay.demo import DEMO_ITERATIONS, DEMO_RESOLUTION
+
+    p = sub.add_parser("demo", help="the bundled Spot: select its head and sculpt it toward Spot-with-a-horn")
     p.add_argument("--out", type=Path, default=Path("magicclay-demo"))
+    p.add_argument("--iterations", type=int, default=DEMO_ITERATIONS)
+    p.add_argument("--resolution", type=int, default=DEMO_RESOLUTION)
     p.set_defaults(run=_run_demo)
 
 
 def _run_demo(args) -> int:
     from magicclay.demo import run_demo
 
-    return run_demo(args.out)
+    return run_demo(args.out, iterations=args.iterations, resolution=args.resolution)
 
 
 def main(argv: list[str] | None = None) -> int:

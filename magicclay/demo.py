@@ -29,8 +29,8 @@ HORN_AXIS = np.array([0.0, 0.8, -0.6])
 HORN_RADIUS = 0.09
 HORN_HEIGHT = 0.35
 HORN_SECTIONS = 24
-DEMO_ITERATIONS = 300
-DEMO_RESOLUTION = 96
+DEMO_ITERATIONS = 200
+DEMO_RESOLUTION = 64
 # A CPU-sized run of the paper's schedule: a smaller field and fit, a shorter warm-up and
 # more frequent remeshing, so two cores finish in minutes.
 DEMO_SETTINGS = {

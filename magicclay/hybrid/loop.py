@@ -29,7 +29,7 @@ from magicclay.mesh import SurfaceMesh
 from magicclay.mesh.adjacency import build_adjacency
 from magicclay.mesh.optim import MeshAdamConfig, adam_step, init_state, strip_state
 from magicclay.mesh.roar import RoarConfig, cleanup_flipped_faces, roar_round
-from magicclay.render.camera import CameraRanges, sample_cameras
+from magicclay.render.camera import CameraRanges, Cameras, sample_cameras
 
 # Per-iteration subset of the freeze point pool: the pool is drawn once, each step samples
 # this many (the paper's 100k points per step do not fit a CPU budget).
@@ -73,10 +73,12 @@ def run(
     events: Iterable[EventSink] = (),
     checkpoint_path: Path | None = None,
     resume: bool = False,
+    camera_fn: Callable[[int, torch.Generator], Cameras] | None = None,
 ) -> EditResult:
     """Optimise the selected region of `edit_input` (anything with `surface_mesh(device)` and
     `up_axis`) toward `guidance`: one backend for both SDF renders, or a (low-res, high-res)
-    pair. Deterministic for a given `config.seed` on CPU."""
+    pair. `camera_fn(iteration, generator)` replaces the random camera rig (e.g. a fixed set
+    of views for reconstruction). Deterministic for a given `config.seed` on CPU."""
     started = time.monotonic()
     device = resolve_device(config.device)
     sinks = list(events)
@@ -94,7 +96,7 @@ def run(
     with stop.installed():
         while state.iteration < config.schedule.iterations:
             state.iteration += 1
-            event = _step(state, guidance, config, up_axis, freeze_pool)
+            event = _step(state, guidance, config, up_axis, freeze_pool, camera_fn)
             state.history(event)
             for sink in sinks:
                 sink(event)
@@ -110,20 +112,20 @@ def _start(original: SurfaceMesh, frame: Normalization, config: EditConfig, devi
     torch.manual_seed(config.seed)
     generator = torch.Generator(device=device).manual_seed(config.seed)
     mesh = replace(original, vertices=frame.to_frame(original.vertices))
-    field_ = fit_sdf(mesh.vertices, mesh.faces, _fit_config(config), generator)
+    field_ = fit_sdf(mesh.vertices, mesh.faces, fit_config(config), generator)
     groups = field_.param_groups(config.sdf_optim.grid_lr, config.sdf_optim.mlp_lr)
     optimizer = torch.optim.Adam(groups, betas=config.sdf_optim.betas, eps=config.sdf_optim.eps)
     return _State(init_state(mesh), field_, optimizer, generator, 0, LossHistory())
 
 
-def _field_config(config: EditConfig) -> FieldConfig:
+def field_config(config: EditConfig) -> FieldConfig:
     f = config.sdf
     return FieldConfig(grid=HashGridConfig(levels=f.levels, log2_table_size=f.log2_table_size), hidden_dim=f.hidden_dim)
 
 
-def _fit_config(config: EditConfig) -> FitConfig:
+def fit_config(config: EditConfig) -> FitConfig:
     f = config.sdf
-    return FitConfig(field=_field_config(config), steps=f.fit_steps, surface_batch=f.fit_batch, pool_batch=f.fit_batch, pool_size=f.fit_pool)
+    return FitConfig(field=field_config(config), steps=f.fit_steps, surface_batch=f.fit_batch, pool_batch=f.fit_batch, pool_size=f.fit_pool)
 
 
 def _resume(path: Path, original: SurfaceMesh, frame: Normalization, config: EditConfig, device) -> _State:
@@ -135,8 +137,8 @@ def _resume(path: Path, original: SurfaceMesh, frame: Normalization, config: Edi
 def _start_shell(original: SurfaceMesh, frame: Normalization, config: EditConfig, device) -> _State:
     """A state with the right structure for a checkpoint to fill (no SDF fit)."""
     generator = torch.Generator(device=device).manual_seed(config.seed)
-    bias = SDFOf(SDFNetwork(_field_config(config))).eval()
-    field_ = SDFField(_field_config(config), bias=bias).to(device)
+    bias = SDFOf(SDFNetwork(field_config(config))).eval()
+    field_ = SDFField(field_config(config), bias=bias).to(device)
     groups = field_.param_groups(config.sdf_optim.grid_lr, config.sdf_optim.mlp_lr)
     optimizer = torch.optim.Adam(groups, betas=config.sdf_optim.betas, eps=config.sdf_optim.eps)
     mesh = init_state(replace(original, vertices=frame.to_frame(original.vertices)))
@@ -152,10 +154,13 @@ def _freeze_pool(mesh: SurfaceMesh, config: EditConfig, generator: torch.Generat
     return sample_surface(mesh.vertices, frozen_faces, config.loss.freeze_samples, pool_generator)
 
 
-def _step(state: _State, guidance: Guidance | None, config: EditConfig, up_axis: str, freeze_pool: torch.Tensor) -> IterationEvent:
+def _step(state: _State, guidance, config: EditConfig, up_axis: str, freeze_pool: torch.Tensor, camera_fn) -> IterationEvent:
     schedule = config.schedule
     guided = guidance is not None and state.iteration > schedule.warmup_iterations
-    cameras = sample_cameras(config.render.batch, state.generator, _ranges(config), up_axis=up_axis)
+    if camera_fn is not None:
+        cameras = camera_fn(state.iteration, state.generator)
+    else:
+        cameras = sample_cameras(config.render.batch, state.generator, _ranges(config), up_axis=up_axis)
     vertices = state.mesh.vertices.detach().requires_grad_(True)
     renders = render_all(vertices, state.mesh.faces, state.field, cameras, config.render)
     terms = _loss_terms(state, renders, vertices, cameras, guidance if guided else None, config, freeze_pool)

@@ -58,3 +58,30 @@ def cap_input(subdivisions: int = 2, cap: float = 0.3) -> CapInput:
         vertex_attrs={"source_index": torch.arange(len(vertices))},
         face_attrs={"source_triangle": torch.arange(len(faces))},
     ))
+
+
+def sample_triangles(vertices: torch.Tensor, faces: torch.Tensor, count: int, seed: int = 0) -> torch.Tensor:
+    from magicclay.field.fit import sample_surface
+
+    return sample_surface(vertices.float(), faces, count, torch.Generator().manual_seed(seed))
+
+
+def chamfer(a: torch.Tensor, b: torch.Tensor) -> float:
+    """Two-sided mean nearest-neighbour distance between point sets (N,3) and (M,3)."""
+    d = torch.cdist(a.double(), b.double())
+    return float(0.5 * (d.min(dim=1).values.mean() + d.min(dim=0).values.mean()))
+
+
+def union_surface_samples(parts: list[tuple[torch.Tensor, torch.Tensor]], count: int) -> torch.Tensor:
+    """Samples of the boundary of a union of closed meshes: each part's samples outside the others."""
+    from magicclay.field.winding import winding_number
+
+    kept = []
+    for i, (vertices, faces) in enumerate(parts):
+        points = sample_triangles(vertices, faces, count, seed=i)
+        outside = torch.ones(len(points), dtype=torch.bool)
+        for j, (other_vertices, other_faces) in enumerate(parts):
+            if j != i:
+                outside &= winding_number(points, other_vertices.float(), other_faces) < 0.5
+        kept.append(points[outside])
+    return torch.cat(kept)

@@ -46,12 +46,14 @@ def test_inspect_json_on_cesium_man(capsys):
     assert any("varname" in e for e in report["validation_errors"]), "the asset's own token-typed varname is reported"
 
 
-def test_demo_builds_stage_with_selection(tmp_path, capsys):
-    assert main(["demo", "--out", str(tmp_path / "demo")]) == 0
-    out = capsys.readouterr().out
-    assert "no edit was run" in out
+def test_demo_smoke_run(tmp_path, capsys):
+    """`demo` end to end with a handful of iterations (the real run is `make demo`)."""
+    assert main(["demo", "--out", str(tmp_path / "demo"), "--iterations", "3", "--resolution", "32"]) == 0
+    assert "frozen max change 0.0" in capsys.readouterr().out
     stage = Usd.Stage.Open(str(tmp_path / "demo" / "spot.usda"))
     mesh = UsdGeom.Mesh(stage.GetPrimAtPath("/Spot/Mesh"))
     subsets = [s for s in UsdGeom.Subset.GetAllGeomSubsets(mesh) if s.GetFamilyNameAttr().Get() == SELECTION_FAMILY]
     assert len(subsets) == 1 and len(subsets[0].GetIndicesAttr().Get()) > 50
-    assert json.loads((tmp_path / "demo" / "inspect.json").read_text())["meshes"][0]["selected_faces"] > 50
+    report = json.loads((tmp_path / "demo" / "report.json").read_text())
+    assert report["frozen_max_abs_change"] == 0.0 and report["iterations"] == 3
+    assert (tmp_path / "demo" / "previews" / "after.png").exists()
