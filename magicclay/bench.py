@@ -1,6 +1,6 @@
 """`magicclay-usd bench`: every subsystem contributes named timings to one JSON report.
 
-Each entry in `SUITES` is a module exposing `run_benchmarks(quick: bool, device: str) -> dict`.
+Each entry in `SUITES` names a module exposing `run_benchmarks(quick: bool, device: str) -> dict`.
 Speed targets live here, never in unit tests.
 """
 
@@ -11,12 +11,12 @@ import platform
 
 import torch
 
-SUITES = (
-    "magicclay.mesh.bench",
-    "magicclay.render.bench",
-    "magicclay.field.bench",
-    "magicclay.hybrid.bench",
-)
+SUITES = {
+    "mesh": "magicclay.mesh.bench",
+    "render": "magicclay.render.bench",
+    "field": "magicclay.field.bench",
+    "hybrid": "magicclay.edit_bench",  # the whole optimisation on Spot, so it lives beside edit_job
+}
 
 
 def machine_info(device: str) -> dict:
@@ -32,15 +32,8 @@ def machine_info(device: str) -> dict:
 
 def run_all(quick: bool = False, device: str = "cpu", only: tuple[str, ...] = ()) -> dict:
     results = machine_info(device)
-    for module_name in SUITES:
-        short = module_name.split(".")[1]
-        if only and short not in only:
+    for name, module_name in SUITES.items():
+        if only and name not in only:
             continue
-        try:
-            module = importlib.import_module(module_name)
-        except ModuleNotFoundError as exc:
-            if exc.name != module_name:
-                raise
-            continue
-        results.update(module.run_benchmarks(quick=quick, device=device))
+        results.update(importlib.import_module(module_name).run_benchmarks(quick=quick, device=device))
     return results

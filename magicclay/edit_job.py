@@ -149,7 +149,7 @@ def _edit(request: EditRequest) -> dict:
         "final_losses": {k: v[-1] for k, v in result.history.terms.items()} if result.history.terms else {},
     }
     if request.preview is not None:
-        from magicclay.hybrid.preview import write_previews
+        from magicclay.preview import write_previews
 
         before = edit_input.surface_mesh()
         after = mesh_to_device(result.mesh, "cpu")

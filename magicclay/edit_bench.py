@@ -1,4 +1,4 @@
-"""Hybrid benchmark for `magicclay-usd bench`: seconds per optimisation iteration on Spot.
+"""Hybrid benchmark for `magicclay-usd bench` (suite "hybrid"): seconds per optimisation iteration on Spot.
 
 The run uses the demo's CPU-sized field and sampling (magicclay.demo.DEMO_SETTINGS) with the
 renders at 128² (64² in quick mode), reference guidance toward Spot-with-a-horn, and times

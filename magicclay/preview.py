@@ -78,20 +78,11 @@ def density_colors(mesh: SurfaceMesh) -> torch.Tensor:
 
 
 def write_png(path: Path, image: np.ndarray) -> None:
-    """8-bit sRGB-encoded PNG through OpenImageIO, atomically."""
-    import OpenImageIO as oiio
+    """8-bit sRGB PNG of a linear (H, W, 3) image with row 0 at the top, atomically."""
+    from magicclay.usd.bake import write_texture
 
-    from magicclay.usd.atomic import temporary_path
-
-    pixels = (np.clip(image, 0, 1) ** (1 / 2.2) * 255 + 0.5).astype(np.uint8)
     path.parent.mkdir(parents=True, exist_ok=True)
-    with temporary_path(path) as temp:
-        out = oiio.ImageOutput.create(str(temp))
-        spec = oiio.ImageSpec(pixels.shape[1], pixels.shape[0], pixels.shape[2], oiio.UINT8)
-        spec.attribute("oiio:ColorSpace", "sRGB")
-        if not out or not out.open(str(temp), spec) or not out.write_image(pixels) or not out.close():
-            raise OSError(f"{path}: could not write image")
-        temp.replace(path)
+    write_texture(path, np.ascontiguousarray(np.clip(image, 0, 1)[::-1], dtype=np.float32), "png")
 
 
 def loss_plot(history: LossHistory, path: Path) -> None:
