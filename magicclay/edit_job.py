@@ -110,12 +110,14 @@ def _edit(request: EditRequest) -> dict:
     request.check_guidance_options()
     stage = open_stage(request.stage)
     root_path = request.output if request.output is not None else Path(stage.GetRootLayer().realPath or request.stage)
-    edit_input = read_edit_input(stage, request.prim, request.selection)
-    check_root_can_take_history(stage, edit_input.prim_path, request.output)
+    check_root_can_take_history(stage, read_edit_input(stage, request.prim, request.selection).prim_path, request.output)
     device = resolve_device(request.config.device)
-    guidance, provenance = build_guidance(request, edit_input, device)
-    checkpoint = history_folder(root_path) / "checkpoints" / f"{_run_key(request, edit_input)}.pt"
     with stage_lock(root_path):
+        # Read (again) under the lock: an edit that held it may have stacked a layer meanwhile.
+        stage.Reload()
+        edit_input = read_edit_input(stage, request.prim, request.selection)
+        guidance, provenance = build_guidance(request, edit_input, device)
+        checkpoint = history_folder(root_path) / "checkpoints" / f"{_run_key(request, edit_input)}.pt"
         result = run(edit_input, guidance, request.config, [ProgressPrinter()], checkpoint_path=checkpoint, resume=request.resume)
         label = request.label or request.prompt or (request.reference.stem if request.reference else "edit")
         appearance = Appearance(

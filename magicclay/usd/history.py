@@ -161,6 +161,7 @@ def save_edit(
         root = _new_shot_layer(stage, output, sublayer)
     else:
         root = Sdf.Layer.FindOrOpen(str(root_path))
+        root.Reload(force=True)  # read-modify-write under the stage lock: start from the file on disk
         root.subLayerPaths.insert(0, sublayer)
     export_layer(root, root_path, comment="magicclay-usd history")
     if output is None:

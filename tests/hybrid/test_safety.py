@@ -44,6 +44,11 @@ def _env():
     return {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
 
 
+def _edits(stage_path):
+    stage = Usd.Stage.Open(str(stage_path))  # layers live only as long as a stage holds them
+    return list_edits(stage.GetRootLayer())
+
+
 def _points(stage_path, prim):
     stage = Usd.Stage.Open(str(stage_path))
     return UsdGeom.Mesh(stage.GetPrimAtPath(prim)).GetPointsAttr().Get()
@@ -64,7 +69,7 @@ def test_two_concurrent_edits_both_land(tmp_path):
     codes = [p.wait(WAIT_SECONDS) for p in processes]
     assert codes == [0, 0]
     succeeded = {json.loads(r.read_text())["edit_id"] for r in reports}
-    recorded = {r.edit_id for r in list_edits(Usd.Stage.Open(str(stage)).GetRootLayer())}
+    recorded = {r.edit_id for r in _edits(stage)}
     assert len(succeeded) == 2 and succeeded == recorded
 
 
@@ -91,9 +96,9 @@ def test_sigterm_then_resume_completes(tmp_path):
     process.send_signal(signal.SIGTERM)
     assert process.wait(WAIT_SECONDS) == 4
     assert json.loads(report.read_text())["exit_code"] == 4
-    assert list_edits(Usd.Stage.Open(str(stage)).GetRootLayer()) == []
+    assert _edits(stage) == []
     resumed = subprocess.run(_edit_command(stage, target, config, "--json", str(report), "--resume"), env=_env(),
                              capture_output=True, text=True, timeout=WAIT_SECONDS)
     assert resumed.returncode == 0, resumed.stderr[-2000:]
     assert json.loads(report.read_text())["iterations"] == SLOW_ITERATIONS
-    assert len(list_edits(Usd.Stage.Open(str(stage)).GetRootLayer())) == 1
+    assert len(_edits(stage)) == 1
