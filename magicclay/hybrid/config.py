@@ -74,6 +74,10 @@ class LossConfig:
     normal_sdf_from_mesh: float = 0.1
     normal_mesh_from_sdf: float = 1.0
     opacity_sdf_from_mesh: float = 1.0
+    # The paper pulls opacity both ways ("L2 difference between their ... opacity maps"); the
+    # authors' code only pulls the SDF. Without this term the mesh follows the SDF's silhouette
+    # only through normals and ROAR, which is slow when the shape moves far.
+    opacity_mesh_from_sdf: float = 1.0
     opacity_bce: float = 0.1
     normal_orientation: float = 0.1
 

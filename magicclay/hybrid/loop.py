@@ -198,6 +198,7 @@ def _loss_terms(state, renders: RenderSet, vertices, cameras, guidance, config: 
         "normal_sdf": (w.normal_sdf_from_mesh, losses.pull(sdf["normal"], mesh_low["normal"]) + losses.pull(renders.sdf_high["normal"], renders.mesh["normal"])),
         "normal_mesh": (w.normal_mesh_from_sdf, losses.pull(mesh_low["normal"], sdf["normal"]) + losses.pull(renders.mesh["normal"], renders.sdf_high["normal"])),
         "opacity_sdf": (w.opacity_sdf_from_mesh, losses.pull(sdf["opacity"], mesh_low["opacity"])),
+        "opacity_mesh": (w.opacity_mesh_from_sdf, losses.pull(mesh_low["opacity"], sdf["opacity"])),
         "opacity_bce": (w.opacity_bce, losses.opacity_bce(sdf["opacity"])),
         "orientation": (w.normal_orientation, losses.normal_orientation(sdf["normal"], sdf["opacity"], renders.sdf_low_directions)),
         "eikonal": (w.eikonal, losses.eikonal(_eikonal_gradients(renders))),

@@ -149,7 +149,8 @@ def run_sdf_only(guidance, train, config: EditConfig):
     return field
 
 
-def run_experiment(out: Path, sigmas: list[float], iterations: int, resolution: int, seed: int) -> dict:
+def run_experiment(out: Path, sigmas: list[float], iterations: int, resolution: int, seed: int,
+                   methods: tuple[str, ...] = METHODS) -> dict:
     spot_vertices, spot_faces = spot_in_frame()
     train = grid_cameras(TRAIN_ELEVATIONS_DEG, TRAIN_AZIMUTHS_DEG)
     held_out = grid_cameras(HELD_OUT_ELEVATIONS_DEG, HELD_OUT_AZIMUTHS_DEG)
@@ -158,11 +159,11 @@ def run_experiment(out: Path, sigmas: list[float], iterations: int, resolution: 
     config = apply_overrides(EditConfig(seed=seed, device="cpu"), CPU_SETTINGS)
     config = apply_overrides(config, {"schedule": {"iterations": iterations},
                                       "render": {"mesh_resolution": resolution, "sdf_resolution": resolution}})
-    results = {"sigmas": sigmas, "iterations": iterations, "resolution": resolution, "seed": seed, "errors": {m: [] for m in METHODS}, "seconds": {m: [] for m in METHODS}}
+    results = {"sigmas": sigmas, "iterations": iterations, "resolution": resolution, "seed": seed, "errors": {m: [] for m in methods}, "seconds": {m: [] for m in methods}}
     for sigma in sigmas:
         guidance = ReferenceGuidance(target_fn(spot_vertices, spot_faces), weights={k: 1.0 for k in CHANNELS},
                                      noise_sigma=sigma, seed=seed, reduction=IMAGE_SUM)
-        for method in METHODS:
+        for method in methods:
             started = time.monotonic()
             if method == "mesh":
                 mesh = run_mesh_only(guidance, train, config)
@@ -190,14 +191,15 @@ def write_outputs(out: Path, results: dict) -> None:
 
     out.mkdir(parents=True, exist_ok=True)
     (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
-    header = "| σ | " + " | ".join(f"{m} error" for m in METHODS) + " |\n|---|" + "---|" * len(METHODS) + "\n"
+    methods = list(results["errors"])
+    header = "| σ | " + " | ".join(f"{m} error" for m in methods) + " |\n|---|" + "---|" * len(methods) + "\n"
     rows = "".join(
-        f"| {sigma} | " + " | ".join(f"{results['errors'][m][i]:.5f}" for m in METHODS) + " |\n"
+        f"| {sigma} | " + " | ".join(f"{results['errors'][m][i]:.5f}" for m in methods) + " |\n"
         for i, sigma in enumerate(results["sigmas"])
     )
     (out / "table.md").write_text(header + rows)
     figure, axis = plt.subplots(figsize=(5, 3.5))
-    for method in METHODS:
+    for method in methods:
         axis.plot(results["sigmas"], results["errors"][method], marker="o", label=method)
     axis.set_xlabel("pixel noise σ on the target renders")
     axis.set_ylabel("held-out L2 re-projection error")
@@ -214,8 +216,10 @@ def main() -> None:
     parser.add_argument("--iterations", type=int, default=150)
     parser.add_argument("--resolution", type=int, default=48)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--methods", default=",".join(METHODS))
     args = parser.parse_args()
-    run_experiment(args.out, [float(s) for s in args.sigmas.split(",")], args.iterations, args.resolution, args.seed)
+    methods = tuple(args.methods.split(","))
+    run_experiment(args.out, [float(s) for s in args.sigmas.split(",")], args.iterations, args.resolution, args.seed, methods)
 
 
 if __name__ == "__main__":
