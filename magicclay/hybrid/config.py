@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from magicclay.errors import InputError
+from magicclay.mesh.roar import RoarConfig
 
 
 @dataclass
@@ -99,13 +100,6 @@ class MeshOptimConfig:
 
 
 @dataclass
-class RoarSettings:
-    extra_faces: int = 5000
-    max_splits: int = 4000
-    subdivisions: int = 3
-
-
-@dataclass
 class EditConfig:
     """One edit's settings. `seed` drives every random choice (cameras, noise, timesteps)."""
 
@@ -118,7 +112,7 @@ class EditConfig:
     loss: LossConfig = field(default_factory=LossConfig)
     sdf_optim: SDFOptimConfig = field(default_factory=SDFOptimConfig)
     mesh_optim: MeshOptimConfig = field(default_factory=MeshOptimConfig)
-    roar: RoarSettings = field(default_factory=RoarSettings)
+    roar: RoarConfig = field(default_factory=RoarConfig)  # max_faces is set per run: input faces + extra_faces
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

@@ -242,12 +242,8 @@ def _mesh_adam(config: EditConfig, iteration: int) -> MeshAdamConfig:
 
 
 def _roar_config(config: EditConfig, state: _State) -> RoarConfig:
-    return RoarConfig(
-        subdivisions=config.roar.subdivisions,
-        max_splits=config.roar.max_splits,
-        extra_faces=config.roar.extra_faces,
-        max_faces=state.history.faces[0] + config.roar.extra_faces if state.history.faces else None,
-    )
+    """The face budget is pinned to the input's face count for the whole run."""
+    return replace(config.roar, max_faces=state.history.faces[0] + config.roar.extra_faces)
 
 
 def _finish(state: _State, original: SurfaceMesh, frame: Normalization, started: float, device) -> EditResult:
