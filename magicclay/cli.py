@@ -250,7 +250,13 @@ def _run_generate(args) -> int:
 
     request = _request(args, args.output, label=args.prompt or f"generate-{args.primitive}")
     request.check_guidance_options()
-    request.stage, request.prim = build_primitive_stage(args.output, args.primitive)
+    bounds = None
+    if request.reference is not None:
+        from magicclay.edit_job import load_reference_mesh
+
+        points, _ = load_reference_mesh(request.reference, None)
+        bounds = (points.min(axis=0), points.max(axis=0))
+    request.stage, request.prim = build_primitive_stage(args.output, args.primitive, bounds)
     report = run_edit(request)
     print(f"{report['edit_id']}: generated {report['faces_after']} faces in {report['root_layer']}")
     return EXIT_OK

@@ -215,9 +215,10 @@ def _reference_guidance(request: EditRequest, edit_input: EditInput, device):
     return guidance, provenance
 
 
-def load_reference_mesh(path: Path, edit_input: EditInput) -> tuple[np.ndarray, np.ndarray]:
+def load_reference_mesh(path: Path, edit_input: EditInput | None) -> tuple[np.ndarray, np.ndarray]:
     """Target triangles in the edited prim's local space: a USD stage (placed by its world
-    transform) or a mesh file (taken to be in the prim's local space already)."""
+    transform; in world space when `edit_input` is None) or a mesh file (taken to be in the
+    prim's local space already)."""
     if path.suffix.lower() in MESH_SUFFIXES:
         import trimesh
 
@@ -227,7 +228,7 @@ def load_reference_mesh(path: Path, edit_input: EditInput) -> tuple[np.ndarray, 
             raise InputError(f"--reference {path}: cannot read mesh ({exc})") from None
         return np.asarray(mesh.vertices, dtype=np.float32), np.asarray(mesh.faces, dtype=np.int64)
     target = read_edit_input(path, None, require_selection=False)
-    to_local = target.local_to_world * edit_input.local_to_world.GetInverse()
+    to_local = target.local_to_world * (edit_input.local_to_world.GetInverse() if edit_input is not None else 1.0)
     homogeneous = np.concatenate([target.welded_points.astype(np.float64), np.ones((len(target.welded_points), 1))], axis=1)
     placed = homogeneous @ np.asarray(to_local)
     return placed[:, :3].astype(np.float32), target.point_to_welded[target.triangles]

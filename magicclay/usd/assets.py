@@ -137,13 +137,20 @@ def primitive_mesh(kind: str) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(mesh.vertices, dtype=np.float32), np.asarray(mesh.faces, dtype=np.int64)
 
 
-def build_primitive_stage(out: Path, kind: str) -> tuple[Path, str]:
-    """A shot layer over a primitive asset with every face selected (the text-to-3D setting)."""
+def build_primitive_stage(out: Path, kind: str, bounds: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[Path, str]:
+    """A shot layer over a primitive asset with every face selected (the text-to-3D setting).
+
+    With `bounds` (a reference's (min, max) corners) the primitive is centred in them and
+    scaled to the same bounding radius, so the target starts in view and inside the field."""
     from magicclay.usd.select_cmd import select_faces
 
     if out.exists():
         raise InputError(f"--output {out}: already exists")
     points, faces = primitive_mesh(kind)
+    if bounds is not None:
+        low, high = (np.asarray(b, dtype=np.float64) for b in bounds)
+        radius = 0.5 * np.linalg.norm(high - low)
+        points = (points / PRIMITIVE_RADIUS * radius + 0.5 * (low + high)).astype(np.float32)
     stage_path, prim = build_stage(out, points, faces, name="Generated")
     select_faces(stage_path, prim, faces=np.arange(len(faces)))
     return stage_path, prim
