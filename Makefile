@@ -2,6 +2,9 @@
 PYTHON ?= python3
 VENV ?= .venv
 TORCH_SPEC ?= torch==2.13.0
+# Intra-op threads for the demo: on a shared 2-core machine one thread is several times faster
+# than two (docs/benchmarks.md); raise it on a dedicated many-core box.
+THREADS ?= 1
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
@@ -17,7 +20,7 @@ $(STAMP): pyproject.toml Makefile
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(VENV)/bin/magicclay-usd demo --out magicclay-demo
+	OMP_NUM_THREADS=$(THREADS) $(VENV)/bin/magicclay-usd demo --out magicclay-demo
 
 test: $(STAMP)
 	$(PY) -m pytest -q
