@@ -6,6 +6,7 @@ coordinates (frozen rows restored bit-for-bit) and an appearance function come o
 
 from __future__ import annotations
 
+import contextlib
 import signal
 import time
 from dataclasses import dataclass, field, replace
@@ -277,19 +278,14 @@ class _StopFlag:
     def _handler(self, signum, frame):
         self.requested = True
 
+    @contextlib.contextmanager
     def installed(self):
-        import contextlib
-
-        @contextlib.contextmanager
-        def context():
-            try:
-                previous = {s: signal.signal(s, self._handler) for s in self.SIGNALS}
-            except ValueError:  # not the main thread: signals stay with the caller
-                previous = {}
-            try:
-                yield
-            finally:
-                for s, handler in previous.items():
-                    signal.signal(s, handler)
-
-        return context()
+        try:
+            previous = {s: signal.signal(s, self._handler) for s in self.SIGNALS}
+        except ValueError:  # not the main thread: signals stay with the caller
+            previous = {}
+        try:
+            yield
+        finally:
+            for s, handler in previous.items():
+                signal.signal(s, handler)

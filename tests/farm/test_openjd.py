@@ -120,13 +120,9 @@ def test_unusable_guidance_fails_before_any_edit(tmp_path, guidance, message):
 
 def tiny_toml() -> str:
     """The hybrid tests' seconds-long settings as an `edit --config` file (device and iterations come from the job)."""
-    from tests.hybrid.helpers import TINY_SETTINGS
+    from tests.hybrid.helpers import TINY_SETTINGS, settings_toml
 
-    lines = []
-    for section, values in TINY_SETTINGS.items():
-        if isinstance(values, dict):
-            lines += [f"[{section}]", *(f"{key} = {json.dumps(value)}" for key, value in values.items() if key != "iterations")]
-    return "\n".join(lines) + "\n"
+    return settings_toml(TINY_SETTINGS, skip=("device", "iterations"))
 
 
 def _has_subcommand(name: str) -> bool:

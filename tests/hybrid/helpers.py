@@ -20,6 +20,19 @@ TINY_SETTINGS = {
 }
 
 
+def settings_toml(settings: dict, skip: tuple[str, ...] = ()) -> str:
+    """`settings` (EditConfig overrides, sections as dicts) as an `edit --config` TOML file,
+    leaving out the keys in `skip` (e.g. ones a caller passes as flags)."""
+    import json
+
+    top = [f"{k} = {json.dumps(v)}" for k, v in settings.items() if not isinstance(v, dict) and k not in skip]
+    sections = []
+    for name, values in settings.items():
+        if isinstance(values, dict):
+            sections += [f"[{name}]", *(f"{k} = {json.dumps(v)}" for k, v in values.items() if k not in skip)]
+    return "\n".join(top + sections) + "\n"
+
+
 def tiny_config(**sections) -> EditConfig:
     settings = {k: dict(v) if isinstance(v, dict) else v for k, v in TINY_SETTINGS.items()}
     for key, value in sections.items():

@@ -9,24 +9,13 @@ from pxr import Usd, UsdGeom
 
 from magicclay.cli import main
 from magicclay.usd.validate import check_mesh
-from tests.hybrid.helpers import TINY_SETTINGS
-
-
-def _toml(settings: dict) -> str:
-    lines = []
-    for section, values in settings.items():
-        if isinstance(values, dict):
-            lines.append(f"[{section}]")
-            lines += [f"{k} = {json.dumps(v)}" for k, v in values.items()]
-        else:
-            lines.insert(0, f"{section} = {json.dumps(values)}")
-    return "\n".join(lines) + "\n"
+from tests.hybrid.helpers import TINY_SETTINGS, settings_toml
 
 
 @pytest.fixture()
 def tiny_toml(tmp_path):
     path = tmp_path / "tiny.toml"
-    path.write_text(_toml(TINY_SETTINGS))
+    path.write_text(settings_toml(TINY_SETTINGS))
     return path
 
 

@@ -17,7 +17,7 @@ from magicclay.demo import HEAD_CENTRE, HEAD_RADIUS, HORN_AXIS, HORN_BASE, horn_
 from magicclay.usd.assets import bundled_spot, load_obj
 from magicclay.usd.read import triangulate
 from magicclay.usd.validate import check_mesh
-from tests.hybrid.helpers import chamfer, sample_triangles, union_surface_samples
+from tests.hybrid.helpers import chamfer, sample_triangles, settings_toml, union_surface_samples
 
 ITERATIONS = 150
 RESOLUTION = 64
@@ -48,12 +48,11 @@ def _faces_on_horn(points: torch.Tensor, triangles: torch.Tensor) -> int:
 @pytest.mark.slow
 def test_reference_edit_grows_the_horn(tmp_path):
     from magicclay.demo import DEMO_SETTINGS, build_demo_stage, write_target
-    from tests.hybrid.test_edit_cli import _toml
 
     stage, prim, _ = build_demo_stage(tmp_path / "shot")
     target = write_target(tmp_path / "spot_with_horn.obj")
     config = tmp_path / "demo.toml"
-    config.write_text(_toml(DEMO_SETTINGS))
+    config.write_text(settings_toml(DEMO_SETTINGS))
     report_path = tmp_path / "report.json"
     before_points, before_triangles = _composed_triangles(stage, prim)
     assert main(["edit", str(stage), "--reference", str(target), "--config", str(config), "--iterations", str(ITERATIONS),

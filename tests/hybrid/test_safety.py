@@ -12,8 +12,7 @@ import time
 from pxr import Usd, UsdGeom
 
 from magicclay.usd.history import list_edits
-from tests.hybrid.test_edit_cli import _toml
-from tests.hybrid.helpers import TINY_SETTINGS
+from tests.hybrid.helpers import TINY_SETTINGS, settings_toml
 from tests.usd.helpers import folder_digest
 
 WAIT_SECONDS = 600
@@ -36,7 +35,7 @@ def _setup(tmp_path, iterations=None):
     if iterations:
         settings["schedule"]["iterations"] = iterations
     config = tmp_path / "edit.toml"
-    config.write_text(_toml(settings))
+    config.write_text(settings_toml(settings))
     return stage, prim, target, config
 
 
