@@ -8,9 +8,12 @@ is the trilinear blend of its cell's 8 corner features; levels are concatenated.
 Two interchangeable evaluation paths:
 - `HashGridFunction` (default): a custom autograd function that saves only the points and
   never materialises the (L, N, 8, F) gathered corner features (autograd saves ~12× more).
-  Its backward recomputes corner indices and accumulates with `index_add_`; that backward
-  is a custom function too, with an explicit double backward, so the Eikonal loss costs one
-  table-sized accumulator instead of autograd's one per corner and gather.
+  Its backward recomputes corner indices and accumulates into the table; that backward is a
+  custom function too, with an explicit double backward, so the Eikonal loss costs one
+  table-sized accumulator instead of autograd's one per corner and gather. Its three passes
+  come as `Kernels`: vectorised torch (any device), or the native CPU kernels of
+  `hashgrid_cpu.cpp` (built on first use by `magicclay.field.native`), several times
+  faster because they keep a cell's corners in registers instead of (L, N) temporaries.
 - `encode_reference`: plain autograd over gathers, the oracle for tests and the baseline
   of the benchmark.
 """
@@ -19,9 +22,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Callable
 
 import torch
 from torch import Tensor, nn
+
+from magicclay.field import native
 
 # Primes of the instant-NGP spatial hash (Teschner et al.); the x axis uses 1 for coherence.
 HASH_PRIMES = (1, 2654435761, 805459861)
@@ -30,6 +36,9 @@ CORNER_BITS = tuple((c & 1, (c >> 1) & 1, (c >> 2) & 1) for c in range(8))
 # Initial table values are U(-a, a) with this a, as in instant-NGP: small, so the MLP starts
 # near its bias and the coarse levels dominate early.
 TABLE_INIT_RANGE = 1e-4
+# Kernel backends of `HashGrid` (see `select_kernels`).
+AUTO, TORCH_BACKEND, NATIVE_BACKEND = "auto", "torch", "native"
+BACKENDS = (AUTO, TORCH_BACKEND, NATIVE_BACKEND)
 
 
 @dataclass(frozen=True)
@@ -158,34 +167,114 @@ def _position_scale(unit_points: Tensor, layout: _LevelLayout) -> Tensor:
     return resolution * inside[None]
 
 
+def _torch_forward(unit_points: Tensor, table: Tensor, layout: _LevelLayout) -> Tensor:
+    cells = _Cells(unit_points, layout)
+    out = None
+    for bits in CORNER_BITS:
+        term = cells.weight(bits)[..., None] * _gather(table, cells.rows(bits))
+        out = term if out is None else out.add_(term)
+    return out
+
+
+def _torch_backward(unit_points: Tensor, table: Tensor, grad_out: Tensor, layout: _LevelLayout,
+                    want_points: bool, want_table: bool) -> tuple[Tensor | None, Tensor | None]:
+    cells = _Cells(unit_points, layout)
+    grad_table = torch.zeros_like(table) if want_table else None
+    grad_frac = torch.zeros_like(cells.frac) if want_points else None
+    for bits in CORNER_BITS:
+        rows = cells.rows(bits)
+        if want_table:
+            contribution = cells.weight(bits)[..., None] * grad_out
+            grad_table.index_add_(0, rows.reshape(-1), contribution.reshape(-1, table.shape[1]))
+        if want_points:
+            feature_dot = (_gather(table, rows) * grad_out).sum(-1, keepdim=True)
+            grad_frac.add_(feature_dot * cells.weight_gradient(bits))
+    grad_points = (grad_frac * _position_scale(unit_points, layout)).sum(0) if want_points else None
+    return grad_points, grad_table
+
+
+def _torch_double_backward(unit_points: Tensor, table: Tensor, grad_out: Tensor, layout: _LevelLayout,
+                           upstream_points: Tensor | None, upstream_table: Tensor | None,
+                           needs: tuple[bool, bool, bool]) -> tuple[Tensor | None, Tensor | None, Tensor | None]:
+    cells = _Cells(unit_points, layout)
+    scale = _position_scale(unit_points, layout)
+    need_points, need_table, need_grad_out = needs
+    d_grad_out = torch.zeros_like(grad_out) if need_grad_out else None
+    d_table = torch.zeros_like(table) if need_table and upstream_points is not None else None
+    d_frac = torch.zeros_like(cells.frac) if need_points else None
+    # Upstream on grad_points seen in frac coordinates: S = scale · P, shape (L, N, 3).
+    scaled = scale * upstream_points[None] if upstream_points is not None else None
+    for bits in CORNER_BITS:
+        rows = cells.rows(bits)
+        if upstream_table is not None:
+            table_rows = _gather(upstream_table, rows)
+            if need_grad_out:
+                d_grad_out.add_(cells.weight(bits)[..., None] * table_rows)
+            if need_points:
+                d_frac.add_((table_rows * grad_out).sum(-1, keepdim=True) * cells.weight_gradient(bits))
+        if scaled is not None:
+            directional = (cells.weight_gradient(bits) * scaled).sum(-1, keepdim=True)
+            features = _gather(table, rows)
+            if need_grad_out:
+                d_grad_out.add_(directional * features)
+            if d_table is not None:
+                d_table.index_add_(0, rows.reshape(-1), (directional * grad_out).reshape(-1, table.shape[1]))
+            if need_points:
+                d_frac.add_((features * grad_out).sum(-1, keepdim=True) * cells.weight_hessian_times(bits, scaled))
+    d_points = (d_frac * scale).sum(0) if need_points else None
+    return d_points, d_table, d_grad_out
+
+
+@dataclass(frozen=True)
+class Kernels:
+    """One implementation of the three passes; every device has the torch one."""
+
+    name: str
+    forward: Callable
+    backward: Callable
+    double_backward: Callable
+
+
+TORCH_KERNELS = Kernels("torch", _torch_forward, _torch_backward, _torch_double_backward)
+
+
+def select_kernels(device: torch.device, backend: str = AUTO) -> Kernels:
+    """The kernels `HashGrid` uses on `device`: "auto" takes the native CPU kernels when they
+    build (magicclay.field.native) and torch otherwise; "torch" and "native" force one."""
+    if backend not in BACKENDS:
+        raise ValueError(f"unknown hash-grid backend {backend!r}, expected one of {BACKENDS}")
+    if backend == TORCH_BACKEND or device.type != "cpu":
+        if backend == NATIVE_BACKEND:
+            raise RuntimeError(f"the native hash-grid kernels run on the cpu, not {device}")
+        return TORCH_KERNELS
+    kernels = native.cpu_kernels(required=backend == NATIVE_BACKEND)
+    return kernels if kernels is not None else TORCH_KERNELS
+
+
 class HashGridFunction(torch.autograd.Function):
-    """(unit_points (N,3) in [0,1], table (rows, F), layout) -> features (L, N, F).
+    """(unit_points (N,3) in [0,1], table (rows, F), layout, kernels) -> features (L, N, F).
 
     Gradients flow to `table` and `unit_points`; the backward is `_HashGridBackward`, itself
     differentiable, so double backward (Eikonal loss) costs one table-sized accumulator.
+    `kernels` defaults to the torch implementation.
     """
 
     @staticmethod
-    def forward(ctx, unit_points: Tensor, table: Tensor, layout: _LevelLayout) -> Tensor:
-        cells = _Cells(unit_points, layout)
-        out = None
-        for bits in CORNER_BITS:
-            term = cells.weight(bits)[..., None] * _gather(table, cells.rows(bits))
-            out = term if out is None else out.add_(term)
+    def forward(ctx, unit_points: Tensor, table: Tensor, layout: _LevelLayout, kernels: Kernels = TORCH_KERNELS) -> Tensor:
         ctx.save_for_backward(unit_points, table)
-        ctx.layout = layout
-        return out
+        ctx.layout, ctx.kernels = layout, kernels
+        return kernels.forward(unit_points, table, layout)
 
     @staticmethod
-    def backward(ctx, grad_out: Tensor) -> tuple[Tensor | None, Tensor | None, None]:
+    def backward(ctx, grad_out: Tensor) -> tuple[Tensor | None, Tensor | None, None, None]:
         unit_points, table = ctx.saved_tensors
         grad_points, grad_table = _HashGridBackward.apply(unit_points, table, grad_out.contiguous(), ctx.layout,
-                                                          *ctx.needs_input_grad[:2])
-        return grad_points, grad_table, None
+                                                          ctx.kernels, *ctx.needs_input_grad[:2])
+        return grad_points, grad_table, None, None
 
 
 class _HashGridBackward(torch.autograd.Function):
-    """(unit_points, table, grad_out, layout, want_points, want_table) -> (grad_points, grad_table).
+    """(unit_points, table, grad_out, layout, kernels, want_points, want_table) -> (grad_points, grad_table).
 
     grad_table[r] = Σ w_c g over the corners c that map to row r; grad_points = Σ (table[row_c]·g)
     ∇w_c · d(frac)/d(point). Its backward covers all three tensor inputs, including the
@@ -193,54 +282,18 @@ class _HashGridBackward(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx, unit_points: Tensor, table: Tensor, grad_out: Tensor, layout: _LevelLayout,
+    def forward(ctx, unit_points: Tensor, table: Tensor, grad_out: Tensor, layout: _LevelLayout, kernels: Kernels,
                 want_points: bool, want_table: bool) -> tuple[Tensor | None, Tensor | None]:
-        cells = _Cells(unit_points, layout)
-        grad_table = torch.zeros_like(table) if want_table else None
-        grad_frac = torch.zeros_like(cells.frac) if want_points else None
-        for bits in CORNER_BITS:
-            rows = cells.rows(bits)
-            if want_table:
-                contribution = cells.weight(bits)[..., None] * grad_out
-                grad_table.index_add_(0, rows.reshape(-1), contribution.reshape(-1, table.shape[1]))
-            if want_points:
-                feature_dot = (_gather(table, rows) * grad_out).sum(-1, keepdim=True)
-                grad_frac.add_(feature_dot * cells.weight_gradient(bits))
-        grad_points = (grad_frac * _position_scale(unit_points, layout)).sum(0) if want_points else None
         ctx.save_for_backward(unit_points, table, grad_out)
-        ctx.layout = layout
-        return grad_points, grad_table
+        ctx.layout, ctx.kernels = layout, kernels
+        return kernels.backward(unit_points, table, grad_out, layout, want_points, want_table)
 
     @staticmethod
     def backward(ctx, upstream_points: Tensor | None, upstream_table: Tensor | None):
         unit_points, table, grad_out = ctx.saved_tensors
-        cells = _Cells(unit_points, ctx.layout)
-        scale = _position_scale(unit_points, ctx.layout)
-        need_points, need_table, need_grad_out = ctx.needs_input_grad[:3]
-        d_grad_out = torch.zeros_like(grad_out) if need_grad_out else None
-        d_table = torch.zeros_like(table) if need_table and upstream_points is not None else None
-        d_frac = torch.zeros_like(cells.frac) if need_points else None
-        # Upstream on grad_points seen in frac coordinates: S = scale · P, shape (L, N, 3).
-        scaled = scale * upstream_points[None] if upstream_points is not None else None
-        for bits in CORNER_BITS:
-            rows = cells.rows(bits)
-            if upstream_table is not None:
-                table_rows = _gather(upstream_table, rows)
-                if need_grad_out:
-                    d_grad_out.add_(cells.weight(bits)[..., None] * table_rows)
-                if need_points:
-                    d_frac.add_((table_rows * grad_out).sum(-1, keepdim=True) * cells.weight_gradient(bits))
-            if scaled is not None:
-                directional = (cells.weight_gradient(bits) * scaled).sum(-1, keepdim=True)
-                features = _gather(table, rows)
-                if need_grad_out:
-                    d_grad_out.add_(directional * features)
-                if d_table is not None:
-                    d_table.index_add_(0, rows.reshape(-1), (directional * grad_out).reshape(-1, table.shape[1]))
-                if need_points:
-                    d_frac.add_((features * grad_out).sum(-1, keepdim=True) * cells.weight_hessian_times(bits, scaled))
-        d_points = (d_frac * scale).sum(0) if need_points else None
-        return d_points, d_table, d_grad_out, None, None, None
+        d_points, d_table, d_grad_out = ctx.kernels.double_backward(
+            unit_points, table, grad_out, ctx.layout, upstream_points, upstream_table, tuple(ctx.needs_input_grad[:3]))
+        return d_points, d_table, d_grad_out, None, None, None, None
 
 
 class HashGrid(nn.Module):
@@ -248,12 +301,18 @@ class HashGrid(nn.Module):
 
     Points outside [box_min, box_max]^3 are clamped to the box (zero positional gradient there).
     The output dtype follows the table (float32 by default; `.double()` for gradchecks).
+    `backend` picks the custom function's kernels (`select_kernels`); `use_custom_backward=False`
+    evaluates with plain autograd instead (`encode_reference`).
     """
 
-    def __init__(self, config: HashGridConfig = HashGridConfig(), use_custom_backward: bool = True) -> None:
+    def __init__(self, config: HashGridConfig = HashGridConfig(), use_custom_backward: bool = True,
+                 backend: str = AUTO) -> None:
         super().__init__()
+        if backend not in BACKENDS:
+            raise ValueError(f"unknown hash-grid backend {backend!r}, expected one of {BACKENDS}")
         self.config = config
         self.use_custom_backward = use_custom_backward
+        self.backend = backend
         self.layout = _LevelLayout(config)
         table = torch.empty(self.layout.total_rows, config.features_per_level)
         self.table = nn.Parameter(table.uniform_(-TABLE_INIT_RANGE, TABLE_INIT_RANGE))
@@ -275,7 +334,8 @@ class HashGrid(nn.Module):
     def forward(self, points: Tensor) -> Tensor:
         unit = self.to_unit(points)
         if self.use_custom_backward:
-            features = HashGridFunction.apply(unit, self.table, self.layout)
+            kernels = select_kernels(self.table.device, self.backend)
+            features = HashGridFunction.apply(unit, self.table, self.layout, kernels)
         else:
             features = encode_reference(unit, self.table, self.layout)
         return features.permute(1, 0, 2).reshape(points.shape[0], self.output_dim)

@@ -1,9 +1,13 @@
 """Hash grid: custom backward against autograd (float64), double backward, layout invariants."""
 
-import torch
-import pytest
+import shutil
 
-from magicclay.field.hashgrid import HashGrid, HashGridConfig, HashGridFunction, _LevelLayout, encode_reference
+import pytest
+import torch
+
+from magicclay.field import native
+from magicclay.field.hashgrid import (TORCH_KERNELS, HashGrid, HashGridConfig, HashGridFunction, _LevelLayout,
+                                      encode_reference, select_kernels)
 
 # Small enough for gradcheck; one dense and three hashed levels so both index paths are covered.
 SMALL = HashGridConfig(levels=4, features_per_level=2, log2_table_size=6, base_resolution=3, per_level_scale=2.0)
@@ -18,30 +22,42 @@ def _inputs(count=6, seed=0):
     return points.requires_grad_(True), table.requires_grad_(True), layout
 
 
+def _native_kernels():
+    if shutil.which("c++") is None:
+        pytest.skip("no C++ compiler: the hash grid runs its torch kernels here")
+    # With a compiler the build must work: a silent fallback would only show up as slowness.
+    return native.cpu_kernels(required=True)
+
+
+@pytest.fixture(params=["torch", "native"])
+def kernels(request):
+    return TORCH_KERNELS if request.param == "torch" else _native_kernels()
+
+
 def test_small_config_mixes_dense_and_hashed_levels():
     layout = _LevelLayout(SMALL)
     assert 0 < layout.dense_levels < SMALL.levels
 
 
-def test_custom_forward_matches_reference():
+def test_custom_forward_matches_reference(kernels):
     points, table, layout = _inputs(50)
-    torch.testing.assert_close(HashGridFunction.apply(points, table, layout), encode_reference(points, table, layout))
+    torch.testing.assert_close(HashGridFunction.apply(points, table, layout, kernels), encode_reference(points, table, layout))
 
 
-def test_custom_backward_gradcheck():
+def test_custom_backward_gradcheck(kernels):
     points, table, layout = _inputs()
-    assert torch.autograd.gradcheck(lambda p, t: HashGridFunction.apply(p, t, layout), (points, table))
+    assert torch.autograd.gradcheck(lambda p, t: HashGridFunction.apply(p, t, layout, kernels), (points, table))
 
 
-def test_custom_double_backward_gradgradcheck():
+def test_custom_double_backward_gradgradcheck(kernels):
     points, table, layout = _inputs(4)
-    assert torch.autograd.gradgradcheck(lambda p, t: HashGridFunction.apply(p, t, layout), (points, table))
+    assert torch.autograd.gradgradcheck(lambda p, t: HashGridFunction.apply(p, t, layout, kernels), (points, table))
 
 
-def test_custom_gradients_match_autograd_reference():
+def test_custom_gradients_match_autograd_reference(kernels):
     points, table, layout = _inputs(40)
     weights = torch.randn(SMALL.levels, 40, SMALL.features_per_level, dtype=torch.float64)
-    custom = torch.autograd.grad((HashGridFunction.apply(points, table, layout) * weights).sum(), (points, table))
+    custom = torch.autograd.grad((HashGridFunction.apply(points, table, layout, kernels) * weights).sum(), (points, table))
     reference = torch.autograd.grad((encode_reference(points, table, layout) * weights).sum(), (points, table))
     for got, expected in zip(custom, reference):
         torch.testing.assert_close(got, expected)
@@ -87,3 +103,31 @@ def test_cuda_matches_cpu():
     grid = HashGrid(SMALL)
     points = torch.rand(64, 3) * 4 - 2
     torch.testing.assert_close(grid.cuda()(points.cuda()).cpu(), grid.cpu()(points), rtol=1e-5, atol=1e-6)
+
+
+def test_native_kernels_match_torch_in_float32_on_the_default_grid():
+    native_kernels = _native_kernels()
+    grid = HashGrid()
+    generator = torch.Generator().manual_seed(3)
+    with torch.no_grad():
+        grid.table.normal_(generator=generator)
+    points = torch.rand(500, 3, generator=generator) * 4.4 - 2.2  # some outside the box
+    outputs = []
+    for kernels in (TORCH_KERNELS, native_kernels):
+        unit = grid.to_unit(points).requires_grad_(True)
+        features = HashGridFunction.apply(unit, grid.table, grid.layout, kernels)
+        (d_points,) = torch.autograd.grad(features.square().sum(), unit, create_graph=True)
+        d_table, d_unit = torch.autograd.grad(d_points.square().sum(), (grid.table, unit))
+        outputs.append((features, d_points, d_table, d_unit))
+    for got, expected in zip(outputs[1], outputs[0]):
+        torch.testing.assert_close(got, expected, rtol=1e-4, atol=1e-4)
+
+
+def test_backend_selection():
+    assert select_kernels(torch.device("cpu"), "torch") is TORCH_KERNELS
+    if native.cpu_kernels() is not None:
+        assert select_kernels(torch.device("cpu")).name == "native"
+    with pytest.raises(ValueError, match="backend"):
+        HashGrid(SMALL, backend="fortran")
+    with pytest.raises(RuntimeError, match="cpu"):
+        select_kernels(torch.device("meta"), "native")

@@ -1,0 +1,90 @@
+"""Native CPU kernels of the hash grid (`hashgrid_cpu.cpp`), built on first use.
+
+The C++ source is compiled with torch's extension builder (ninja and the system C++
+compiler) into torch's extension cache (`TORCH_EXTENSIONS_DIR`, by default
+~/.cache/torch_extensions), once per machine and source version; later processes only load
+it. Where it cannot be built the hash grid falls back to its torch kernels with one warning,
+so a machine without a compiler is slower, never broken. MAGICCLAY_NATIVE=0 skips the build.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+import warnings
+from pathlib import Path
+
+import torch
+
+SOURCE = Path(__file__).with_name("hashgrid_cpu.cpp")
+EXTENSION_NAME = "magicclay_hashgrid"
+DISABLE_ENV = "MAGICCLAY_NATIVE"
+COMPILE_FLAGS = ["-O3"]
+
+
+class NativeUnavailable(RuntimeError):
+    """The native kernels were asked for explicitly and cannot be built or loaded."""
+
+
+def cpu_kernels(required: bool = False):
+    """The native `Kernels`, or None (after one warning) when they cannot be had; `required`
+    raises `NativeUnavailable` instead."""
+    ops, reason = _load()
+    if ops is not None:
+        return _kernels(ops)
+    if required:
+        raise NativeUnavailable(f"native hash-grid kernels unavailable: {reason}")
+    _warn_once(reason)
+    return None
+
+
+@functools.lru_cache(maxsize=1)
+def _load():
+    """(ops namespace, None) or (None, reason)."""
+    if os.environ.get(DISABLE_ENV, "1") == "0":
+        return None, f"{DISABLE_ENV}=0"
+    try:
+        from torch.utils import cpp_extension
+
+        cpp_extension.load(EXTENSION_NAME, [str(SOURCE)], extra_cflags=COMPILE_FLAGS, is_python_module=False,
+                           verbose=False)
+    except Exception as exc:  # any build or load failure means: use the torch kernels
+        return None, f"{type(exc).__name__}: {str(exc).strip().splitlines()[-1] if str(exc).strip() else ''}"
+    return getattr(torch.ops, EXTENSION_NAME), None
+
+
+@functools.lru_cache(maxsize=1)
+def _warn_once(reason: str) -> None:
+    warnings.warn(f"hash grid: native CPU kernels unavailable ({reason}); using the slower torch kernels",
+                  RuntimeWarning, stacklevel=3)
+
+
+@functools.lru_cache(maxsize=1)
+def _kernels(ops):
+    from magicclay.field.hashgrid import Kernels
+
+    def forward(unit_points, table, layout):
+        return ops.forward(unit_points, table, *_layout_args(layout))
+
+    def backward(unit_points, table, grad_out, layout, want_points, want_table):
+        grad_points, grad_table = ops.backward(unit_points, table, grad_out, *_layout_args(layout),
+                                               want_points, want_table)
+        return (grad_points if want_points else None), (grad_table if want_table else None)
+
+    def double_backward(unit_points, table, grad_out, layout, upstream_points, upstream_table, needs):
+        empty = table.new_empty(0)
+        d_points, d_table, d_grad_out = ops.double_backward(
+            unit_points, table, grad_out,
+            empty if upstream_points is None else upstream_points,
+            empty if upstream_table is None else upstream_table,
+            *_layout_args(layout), *needs)
+        need_points, need_table, need_grad_out = needs
+        return (d_points if need_points else None,
+                d_table if need_table and upstream_points is not None else None,
+                d_grad_out if need_grad_out else None)
+
+    return Kernels("native", forward, backward, double_backward)
+
+
+def _layout_args(layout) -> tuple:
+    return layout.resolution, layout.offset, layout.dense_levels, layout.hash_mask
