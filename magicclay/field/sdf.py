@@ -87,8 +87,12 @@ class SDFField(nn.Module):
     """bias SDF (frozen, optional) + trainable residual SDFNetwork, plus the NeuS variance.
 
     `bias` is an `nn.Module` mapping points (N,3) -> sdf (N,) (e.g. a fitted `SDFNetwork`'s
-    `sdf` wrapped by `SDFOf`, or `SphereSDF`); its parameters are frozen here but gradients
-    w.r.t. the query points flow through it, so normals and the Eikonal term see the sum.
+    `sdf` wrapped by `SDFOf`, or `SphereSDF`); its parameters are frozen here. Where the
+    query points require grad, the bias enters as its first-order expansion about them:
+    value and gradient exact, so normals and the Eikonal term see the sum, but its Hessian is
+    dropped. Nothing trainable depends on that Hessian (the bias is frozen and the loop's
+    sample points are constants), and dropping it spares the bias network a second graph
+    and a double backward per query, about a third of the field's cost.
     """
 
     def __init__(self, config: FieldConfig = FieldConfig(), bias: nn.Module | None = None) -> None:
@@ -103,7 +107,9 @@ class SDFField(nn.Module):
         return torch.exp(NEUS_THETA_SCALE * self.neus_theta)
 
     def _with_bias(self, points: Tensor, residual: Tensor) -> Tensor:
-        return residual if self.bias is None else residual + self.bias(points).to(residual.dtype)
+        if self.bias is None:
+            return residual
+        return residual + _first_order(self.bias, points).to(residual.dtype)
 
     def sdf(self, points: Tensor) -> Tensor:
         """points (N,3) -> signed distance (N,)."""
@@ -159,6 +165,19 @@ class SDFField(nn.Module):
             {"params": self.residual.grid_parameters(), "lr": grid_lr},
             {"params": self.residual.mlp_parameters() + [self.neus_theta], "lr": mlp_lr},
         ]
+
+
+def _first_order(sdf_fn: Callable[[Tensor], Tensor], points: Tensor) -> Tensor:
+    """sdf_fn(points) (N,) whose derivative w.r.t. points is ∇sdf_fn as a constant (no graph
+    through sdf_fn): the value plus ∇·(points − points.detach()), which is zero in value."""
+    if not (torch.is_grad_enabled() and points.requires_grad):
+        with torch.no_grad():
+            return sdf_fn(points)
+    with torch.enable_grad():
+        query = points.detach().requires_grad_(True)
+        value = sdf_fn(query)
+        (gradient,) = torch.autograd.grad(value.sum(), query)
+    return value.detach() + (gradient * (points - points.detach())).sum(-1)
 
 
 def analytic_gradient(sdf_fn: Callable[[Tensor], Tensor], points: Tensor,

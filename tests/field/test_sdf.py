@@ -61,3 +61,24 @@ def test_eikonal_loss_double_backward_matches_autograd_reference():
     for got, expected in zip(*grads):
         assert got.abs().sum() > 0
         torch.testing.assert_close(got, expected)
+
+
+def test_bias_enters_with_exact_value_and_gradient_but_no_graph():
+    from magicclay.field.sdf import SDFNetwork, SDFOf
+
+    torch.manual_seed(5)
+    network = SDFNetwork(TINY).double()
+    with torch.no_grad():
+        network.encoding.table.normal_()
+    field = SDFField(TINY, bias=SDFOf(network)).double()
+    points = _points(40) * 0.9
+    sdf, gradient = field.sdf_and_gradient(points)
+    query = points.clone().requires_grad_(True)
+    full = field.residual.sdf(query) + network.sdf(query)
+    (expected,) = torch.autograd.grad(full.sum(), query)
+    torch.testing.assert_close(sdf, full.detach())
+    torch.testing.assert_close(gradient, expected)
+    # Second derivatives reach the residual only: the frozen bias keeps no graph.
+    eikonal = (gradient.norm(dim=-1) - 1).square().mean()
+    (table_grad,) = torch.autograd.grad(eikonal, [field.residual.encoding.table])
+    assert torch.isfinite(table_grad).all()
