@@ -114,9 +114,7 @@ def mesh_sdf_samples(vertices: Tensor, faces: Tensor, config: FitConfig = FitCon
 
 def _gradient(network: SDFNetwork, points: Tensor) -> Tensor:
     """∇sdf (N,3) at points (N,3), differentiable w.r.t. the network."""
-    points = points.detach().requires_grad_(True)
-    (gradient,) = torch.autograd.grad(network.sdf(points).sum(), points, create_graph=True)
-    return gradient
+    return network.evaluate(points.detach(), with_rgb=False)[2]
 
 
 def _normal_error(network: SDFNetwork, surface: Tensor, normal: Tensor) -> Tensor:

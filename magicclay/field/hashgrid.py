@@ -225,17 +225,51 @@ def _torch_double_backward(unit_points: Tensor, table: Tensor, grad_out: Tensor,
     return d_points, d_table, d_grad_out
 
 
+def _torch_jacobian_forward(unit_points: Tensor, table: Tensor, layout: _LevelLayout) -> tuple[Tensor, Tensor]:
+    cells = _Cells(unit_points, layout)
+    scale = _position_scale(unit_points, layout)
+    out = jacobian = None
+    for bits in CORNER_BITS:
+        features = _gather(table, cells.rows(bits))
+        term = cells.weight(bits)[..., None] * features
+        jacobian_term = (cells.weight_gradient(bits) * scale)[..., :, None] * features[..., None, :]
+        out = term if out is None else out.add_(term)
+        jacobian = jacobian_term if jacobian is None else jacobian.add_(jacobian_term)
+    # (L, N, F), (L, N, 3, F) -> the point-major layouts of the contract.
+    return out.permute(1, 0, 2).contiguous(), jacobian.permute(1, 2, 0, 3).contiguous()
+
+
+def _torch_jacobian_backward(unit_points: Tensor, table: Tensor, grad_out: Tensor, grad_jacobian: Tensor,
+                             layout: _LevelLayout) -> Tensor:
+    cells = _Cells(unit_points, layout)
+    scale = _position_scale(unit_points, layout)
+    grad_out, grad_jacobian = grad_out.permute(1, 0, 2), grad_jacobian.permute(2, 0, 1, 3)
+    grad_table = torch.zeros_like(table)
+    for bits in CORNER_BITS:
+        slope = (cells.weight_gradient(bits) * scale)[..., :, None]
+        contribution = cells.weight(bits)[..., None] * grad_out + (slope * grad_jacobian).sum(-2)
+        grad_table.index_add_(0, cells.rows(bits).reshape(-1), contribution.reshape(-1, table.shape[1]))
+    return grad_table
+
+
 @dataclass(frozen=True)
 class Kernels:
-    """One implementation of the three passes; every device has the torch one."""
+    """One implementation of the passes; every device has the torch one.
+
+    forward / backward / double_backward serve `HashGridFunction`; jacobian_forward /
+    jacobian_backward serve `HashGridJacobianFunction`.
+    """
 
     name: str
     forward: Callable
     backward: Callable
     double_backward: Callable
+    jacobian_forward: Callable
+    jacobian_backward: Callable
 
 
-TORCH_KERNELS = Kernels("torch", _torch_forward, _torch_backward, _torch_double_backward)
+TORCH_KERNELS = Kernels("torch", _torch_forward, _torch_backward, _torch_double_backward,
+                        _torch_jacobian_forward, _torch_jacobian_backward)
 
 
 def select_kernels(device: torch.device, backend: str = AUTO) -> Kernels:
@@ -296,6 +330,38 @@ class _HashGridBackward(torch.autograd.Function):
         return d_points, d_table, d_grad_out, None, None, None, None
 
 
+class HashGridJacobianFunction(torch.autograd.Function):
+    """(unit_points (N,3), table, layout, kernels) -> (features (N,L,F), jacobian (N,3,L,F)),
+    jacobian[n, a, l, k] = ∂features[n, l, k] / ∂unit_points[n, a]. Point-major (unlike
+    `HashGridFunction`) so that the module's (N, D) views need no copy.
+
+    The points are constants of this op: gradients flow to the table only, in one pass. This
+    is how normals and the Eikonal term are computed at sample points that depend on nothing
+    trainable (ray samples, fit samples), without the double backward of `HashGridFunction`.
+    """
+
+    @staticmethod
+    def forward(ctx, unit_points: Tensor, table: Tensor, layout: _LevelLayout,
+                kernels: Kernels = TORCH_KERNELS) -> tuple[Tensor, Tensor]:
+        ctx.save_for_backward(unit_points, table)
+        ctx.layout, ctx.kernels = layout, kernels
+        return kernels.jacobian_forward(unit_points, table, layout)
+
+    @staticmethod
+    def backward(ctx, grad_out: Tensor | None, grad_jacobian: Tensor | None):
+        unit_points, table = ctx.saved_tensors
+        if not ctx.needs_input_grad[1]:
+            return None, None, None, None
+        levels, count, features = ctx.layout.resolution.shape[0], unit_points.shape[0], table.shape[1]
+        if grad_out is None:
+            grad_out = table.new_zeros(count, levels, features)
+        if grad_jacobian is None:
+            grad_jacobian = table.new_zeros(count, 3, levels, features)
+        grad_table = ctx.kernels.jacobian_backward(unit_points, table, grad_out.contiguous(),
+                                                   grad_jacobian.contiguous(), ctx.layout)
+        return None, grad_table, None, None
+
+
 class HashGrid(nn.Module):
     """Hash-grid encoding module: points (N, 3) world -> features (N, levels * features_per_level).
 
@@ -328,8 +394,7 @@ class HashGrid(nn.Module):
 
     def to_unit(self, points: Tensor) -> Tensor:
         """World points (N, 3) -> box-normalised points (N, 3) in [0, 1] inside the box."""
-        extent = self.config.box_max - self.config.box_min
-        return (points.to(self.table.dtype) - self.config.box_min) / extent
+        return (points.to(self.table.dtype) - self.config.box_min) / self.unit_extent
 
     def forward(self, points: Tensor) -> Tensor:
         unit = self.to_unit(points)
@@ -339,3 +404,19 @@ class HashGrid(nn.Module):
         else:
             features = encode_reference(unit, self.table, self.layout)
         return features.permute(1, 0, 2).reshape(points.shape[0], self.output_dim)
+
+    def encode_with_jacobian(self, points: Tensor) -> tuple[Tensor, Tensor]:
+        """World points (N, 3), treated as constants -> (features (N, D), unit_jacobian (N, 3, D)),
+        unit_jacobian[n, a, d] = ∂features[n, d] / ∂unit[n, a] for the box-normalised points
+        (divide by `unit_extent` for world units; callers do it after contracting, on (N, 3)).
+        Gradients reach the table only (`HashGridJacobianFunction`)."""
+        unit = self.to_unit(points.detach())
+        kernels = select_kernels(self.table.device, self.backend)
+        features, jacobian = HashGridJacobianFunction.apply(unit, self.table, self.layout, kernels)
+        count = points.shape[0]
+        return features.reshape(count, self.output_dim), jacobian.reshape(count, 3, self.output_dim)
+
+    @property
+    def unit_extent(self) -> float:
+        """World length of the box edge: d(world)/d(unit)."""
+        return self.config.box_max - self.config.box_min

@@ -335,6 +335,108 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> hashgrid_double_backward(
   return {d_points, d_table, d_grad_out};
 }
 
+// Features and their Jacobian w.r.t. the unit points in one pass, for normals without a
+// backward. Point-major layouts, so that callers reshape without a copy: features (N, L, F),
+// jacobian (N, 3, L, F) with [a][l][k] = ∂feature_(l,k)/∂point_a.
+template <typename T, int kF>
+void jacobian_forward_kernel(const T* __restrict__ points, const T* __restrict__ table, T* __restrict__ out,
+                             T* __restrict__ jacobian, int64_t n, int64_t f_runtime, const Layout& layout) {
+  const int64_t f = kF > 0 ? kF : f_runtime;
+  const int64_t levels = layout.levels;
+  Cell<T> cell;
+  T weights[kCorners], values[kCorners], gradient[3];
+  for (int64_t level = 0; level < levels; ++level) {
+    for (int64_t i = 0; i < n; ++i) {
+      make_cell(points + 3 * i, layout, level, cell);
+#pragma GCC unroll 8
+      for (int c = 0; c < kCorners; ++c) weights[c] = cell.weight(c);
+      T* o = out + (i * levels + level) * f;
+      T* j = jacobian + (i * 3 * levels + level) * f;
+      for (int64_t k = 0; k < f; ++k) {
+        T sum = T(0);
+#pragma GCC unroll 8
+        for (int c = 0; c < kCorners; ++c) {
+          values[c] = table[cell.rows[c] * f + k];
+          sum = c == 0 ? weights[c] * values[c] : sum + weights[c] * values[c];
+        }
+        o[k] = sum;
+        cell.gradient_of(values, gradient);
+        for (int a = 0; a < 3; ++a) j[a * levels * f + k] = gradient[a] * cell.scale[a];
+      }
+    }
+  }
+}
+
+std::tuple<at::Tensor, at::Tensor> hashgrid_jacobian_forward(const at::Tensor& points_in, const at::Tensor& table_in,
+                                                             const at::Tensor& resolution, const at::Tensor& offset,
+                                                             int64_t dense_levels, int64_t hash_mask) {
+  check_inputs(points_in, table_in);
+  const auto layout = make_layout(resolution, offset, dense_levels, hash_mask);
+  const auto points = points_in.contiguous();
+  const auto table = table_in.contiguous();
+  const int64_t n = points.size(0), f = table.size(1);
+  auto out = at::empty({n, layout.levels, f}, table.options());
+  auto jacobian = at::empty({n, 3, layout.levels, f}, table.options());
+  AT_DISPATCH_FLOATING_TYPES(table.scalar_type(), "hashgrid_jacobian_forward", [&] {
+    const auto kernel = f == kDefaultFeatures ? jacobian_forward_kernel<scalar_t, kDefaultFeatures>
+                                              : jacobian_forward_kernel<scalar_t, 0>;
+    kernel(points.data_ptr<scalar_t>(), table.data_ptr<scalar_t>(), out.data_ptr<scalar_t>(),
+           jacobian.data_ptr<scalar_t>(), n, f, layout);
+  });
+  return {out, jacobian};
+}
+
+// Table gradient of (features, jacobian) given upstream gradients on both; the points are
+// constants of this op (no gradient flows to them).
+template <typename T, int kF>
+void jacobian_backward_kernel(const T* __restrict__ points, const T* __restrict__ grad_out,
+                              const T* __restrict__ grad_jacobian, T* __restrict__ grad_table, int64_t n,
+                              int64_t f_runtime, const Layout& layout) {
+  const int64_t f = kF > 0 ? kF : f_runtime;
+  const int64_t levels = layout.levels, stride = levels * f;
+  Cell<T> cell;
+  T dw[3];
+  for (int64_t level = 0; level < levels; ++level) {
+    for (int64_t i = 0; i < n; ++i) {
+      make_cell(points + 3 * i, layout, level, cell);
+      const T* g = grad_out + (i * levels + level) * f;
+      const T* gj = grad_jacobian + (i * 3 * levels + level) * f;
+#pragma GCC unroll 8
+      for (int c = 0; c < kCorners; ++c) {
+        const T w = cell.weight(c);
+        cell.weight_gradient(c, dw);
+        for (int a = 0; a < 3; ++a) dw[a] *= cell.scale[a];
+        T* row = grad_table + cell.rows[c] * f;
+        for (int64_t k = 0; k < f; ++k) {
+          row[k] += w * g[k] + dw[0] * gj[k] + dw[1] * gj[stride + k] + dw[2] * gj[2 * stride + k];
+        }
+      }
+    }
+  }
+}
+
+at::Tensor hashgrid_jacobian_backward(const at::Tensor& points_in, const at::Tensor& table, const at::Tensor& grad_out_in,
+                                      const at::Tensor& grad_jacobian_in, const at::Tensor& resolution,
+                                      const at::Tensor& offset, int64_t dense_levels, int64_t hash_mask) {
+  check_inputs(points_in, table);
+  const auto layout = make_layout(resolution, offset, dense_levels, hash_mask);
+  const auto points = points_in.contiguous();
+  const auto grad_out = grad_out_in.contiguous();
+  const auto grad_jacobian = grad_jacobian_in.contiguous();
+  const int64_t n = points.size(0), f = table.size(1);
+  TORCH_CHECK(grad_out.sizes() == at::IntArrayRef({n, layout.levels, f}), "hashgrid: grad_out must be (N, L, F)");
+  TORCH_CHECK(grad_jacobian.sizes() == at::IntArrayRef({n, 3, layout.levels, f}),
+              "hashgrid: grad_jacobian must be (N, 3, L, F)");
+  auto grad_table = at::zeros_like(table);
+  AT_DISPATCH_FLOATING_TYPES(table.scalar_type(), "hashgrid_jacobian_backward", [&] {
+    const auto kernel = f == kDefaultFeatures ? jacobian_backward_kernel<scalar_t, kDefaultFeatures>
+                                              : jacobian_backward_kernel<scalar_t, 0>;
+    kernel(points.data_ptr<scalar_t>(), grad_out.data_ptr<scalar_t>(), grad_jacobian.data_ptr<scalar_t>(),
+           grad_table.data_ptr<scalar_t>(), n, f, layout);
+  });
+  return grad_table;
+}
+
 }  // namespace
 
 TORCH_LIBRARY(magicclay_hashgrid, m) {
@@ -344,10 +446,16 @@ TORCH_LIBRARY(magicclay_hashgrid, m) {
   m.def("double_backward(Tensor points, Tensor table, Tensor grad_out, Tensor upstream_points, Tensor upstream_table, "
         "Tensor resolution, Tensor offset, int dense_levels, int hash_mask, bool need_points, bool need_table, "
         "bool need_grad_out) -> (Tensor, Tensor, Tensor)");
+  m.def("jacobian_forward(Tensor points, Tensor table, Tensor resolution, Tensor offset, int dense_levels, "
+        "int hash_mask) -> (Tensor, Tensor)");
+  m.def("jacobian_backward(Tensor points, Tensor table, Tensor grad_out, Tensor grad_jacobian, Tensor resolution, "
+        "Tensor offset, int dense_levels, int hash_mask) -> Tensor");
 }
 
 TORCH_LIBRARY_IMPL(magicclay_hashgrid, CPU, m) {
   m.impl("forward", &hashgrid_forward);
   m.impl("backward", &hashgrid_backward);
   m.impl("double_backward", &hashgrid_double_backward);
+  m.impl("jacobian_forward", &hashgrid_jacobian_forward);
+  m.impl("jacobian_backward", &hashgrid_jacobian_backward);
 }

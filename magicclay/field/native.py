@@ -83,7 +83,13 @@ def _kernels(ops):
                 d_table if need_table and upstream_points is not None else None,
                 d_grad_out if need_grad_out else None)
 
-    return Kernels("native", forward, backward, double_backward)
+    def jacobian_forward(unit_points, table, layout):
+        return ops.jacobian_forward(unit_points, table, *_layout_args(layout))
+
+    def jacobian_backward(unit_points, table, grad_out, grad_jacobian, layout):
+        return ops.jacobian_backward(unit_points, table, grad_out, grad_jacobian, *_layout_args(layout))
+
+    return Kernels("native", forward, backward, double_backward, jacobian_forward, jacobian_backward)
 
 
 def _layout_args(layout) -> tuple:

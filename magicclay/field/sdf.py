@@ -70,11 +70,44 @@ class SDFNetwork(nn.Module):
         features = self.encoding(points)
         return self.sdf_head(features).squeeze(-1), torch.sigmoid(self.rgb_head(features))
 
+    def evaluate(self, points: Tensor, with_rgb: bool = True) -> tuple[Tensor, Tensor | None, Tensor]:
+        """points (N,3), constants -> (sdf (N,), rgb (N,3) or None, ∇sdf (N,3)) in one pass.
+
+        The gradient is the grid's Jacobian times the SDF head's input gradient, both
+        differentiable w.r.t. the parameters with first-order autograd only (no double
+        backward); no gradient flows to `points`.
+        """
+        features, jacobian = self.encoding.encode_with_jacobian(points)
+        sdf, feature_gradient = _with_input_gradient(self.sdf_head, features)
+        gradient = torch.bmm(jacobian, feature_gradient[:, :, None]).squeeze(-1) / self.encoding.unit_extent
+        rgb = torch.sigmoid(self.rgb_head(features)) if with_rgb else None
+        return sdf, rgb, gradient
+
     def grid_parameters(self) -> list[nn.Parameter]:
         return list(self.encoding.parameters())
 
     def mlp_parameters(self) -> list[nn.Parameter]:
         return list(self.sdf_head.parameters()) + list(self.rgb_head.parameters())
+
+
+def _with_input_gradient(mlp: nn.Sequential, inputs: Tensor) -> tuple[Tensor, Tensor]:
+    """(mlp(inputs) (N,), d mlp / d inputs (N,D)) for a scalar-output Linear/ReLU stack.
+
+    The input gradient is a vector-Jacobian product written out layer by layer, so it is an
+    ordinary first-order graph in the weights (the ReLU masks are constants).
+    """
+    linears = [layer for layer in mlp if isinstance(layer, nn.Linear)]
+    if any(not isinstance(layer, (nn.Linear, nn.ReLU)) for layer in mlp) or linears[-1].out_features != 1:
+        raise TypeError("input gradients need a Linear/ReLU stack with one output")
+    masks = []
+    for layer in mlp:
+        if isinstance(layer, nn.ReLU):
+            masks.append((inputs > 0).to(inputs.dtype))
+        inputs = layer(inputs)
+    gradient = linears[-1].weight.expand(inputs.shape[0], -1)
+    for linear, mask in zip(reversed(linears[:-1]), reversed(masks)):
+        gradient = (gradient * mask) @ linear.weight
+    return inputs.squeeze(-1), gradient
 
 
 def _frozen(module: nn.Module) -> nn.Module:
@@ -136,6 +169,9 @@ class SDFField(nn.Module):
             return self.sdf(points), finite_difference_gradient(self.sdf, points, eps)
         if method != "analytic":
             raise ValueError(f"unknown gradient method {method!r}")
+        if not points.requires_grad:
+            sdf, _, gradient = self._evaluate(points, False, create_graph)
+            return sdf, gradient
         return analytic_gradient(self.sdf, points, create_graph)
 
     def query(self, points: Tensor, method: str = "analytic", eps: float = DEFAULT_FD_EPS,
@@ -149,6 +185,8 @@ class SDFField(nn.Module):
             return sdf, rgb, finite_difference_gradient(self.sdf, points, eps)
         if method != "analytic":
             raise ValueError(f"unknown gradient method {method!r}")
+        if not points.requires_grad:
+            return self._evaluate(points, True, create_graph)
         outputs: dict[str, Tensor] = {}
 
         def sdf_keeping_rgb(query_points: Tensor) -> Tensor:
@@ -157,6 +195,16 @@ class SDFField(nn.Module):
 
         sdf, gradient = analytic_gradient(sdf_keeping_rgb, points, create_graph)
         rgb = outputs["rgb"] if torch.is_grad_enabled() else outputs["rgb"].detach()
+        return sdf, rgb, gradient
+
+    def _evaluate(self, points: Tensor, with_rgb: bool, create_graph: bool | None) -> tuple[Tensor, Tensor | None, Tensor]:
+        """The analytic path for constant points: forward-mode gradients (`SDFNetwork.evaluate`)."""
+        create_graph = torch.is_grad_enabled() if create_graph is None else create_graph
+        with torch.set_grad_enabled(create_graph):
+            sdf, rgb, gradient = self.residual.evaluate(points, with_rgb)
+        if self.bias is not None:
+            bias_sdf, bias_gradient = _value_and_gradient(self.bias, points)
+            sdf, gradient = sdf + bias_sdf.to(sdf.dtype), gradient + bias_gradient.to(gradient.dtype)
         return sdf, rgb, gradient
 
     def param_groups(self, grid_lr: float = 1e-2, mlp_lr: float = 1e-3) -> list[dict]:
@@ -178,6 +226,15 @@ def _first_order(sdf_fn: Callable[[Tensor], Tensor], points: Tensor) -> Tensor:
         value = sdf_fn(query)
         (gradient,) = torch.autograd.grad(value.sum(), query)
     return value.detach() + (gradient * (points - points.detach())).sum(-1)
+
+
+def _value_and_gradient(sdf_fn: nn.Module, points: Tensor) -> tuple[Tensor, Tensor]:
+    """(sdf, ∇sdf) of a frozen SDF at constant points, both without a graph."""
+    if isinstance(sdf_fn, SDFOf):
+        with torch.no_grad():
+            sdf, _, gradient = sdf_fn.network.evaluate(points, with_rgb=False)
+        return sdf, gradient
+    return analytic_gradient(sdf_fn, points, create_graph=False)
 
 
 def analytic_gradient(sdf_fn: Callable[[Tensor], Tensor], points: Tensor,

@@ -6,7 +6,8 @@ import pytest
 import torch
 
 from magicclay.field import native
-from magicclay.field.hashgrid import (TORCH_KERNELS, HashGrid, HashGridConfig, HashGridFunction, _LevelLayout,
+from magicclay.field.hashgrid import (TORCH_KERNELS, HashGrid, HashGridConfig, HashGridFunction,
+                                      HashGridJacobianFunction, _LevelLayout,
                                       encode_reference, select_kernels)
 
 # Small enough for gradcheck; one dense and three hashed levels so both index paths are covered.
@@ -131,3 +132,31 @@ def test_backend_selection():
         HashGrid(SMALL, backend="fortran")
     with pytest.raises(RuntimeError, match="cpu"):
         select_kernels(torch.device("meta"), "native")
+
+
+def test_jacobian_forward_matches_autograd(kernels):
+    points, table, layout = _inputs(30)
+    features, jacobian = HashGridJacobianFunction.apply(points.detach(), table, layout, kernels)
+    torch.testing.assert_close(features, encode_reference(points, table, layout).permute(1, 0, 2))
+    for level in range(SMALL.levels):
+        for feature in range(SMALL.features_per_level):
+            (expected,) = torch.autograd.grad(encode_reference(points, table, layout)[level, :, feature].sum(), points)
+            torch.testing.assert_close(jacobian[:, :, level, feature], expected)
+
+
+def test_jacobian_backward_gradcheck(kernels):
+    points, table, layout = _inputs(5)
+    assert torch.autograd.gradcheck(lambda t: HashGridJacobianFunction.apply(points.detach(), t, layout, kernels), (table,))
+
+
+def test_world_jacobian_of_module_matches_autograd():
+    grid = HashGrid(SMALL).double()
+    with torch.no_grad():
+        grid.table.normal_()
+    points = torch.rand(20, 3, dtype=torch.float64) * 3.6 - 1.8
+    features, jacobian = grid.encode_with_jacobian(points)
+    query = points.clone().requires_grad_(True)
+    reference = grid(query)
+    torch.testing.assert_close(features, reference.detach())
+    (expected,) = torch.autograd.grad(reference[:, 5].sum(), query)
+    torch.testing.assert_close(jacobian[:, :, 5] / grid.unit_extent, expected)

@@ -42,25 +42,27 @@ def test_query_shares_one_evaluation_and_matches_parts():
     torch.testing.assert_close(gradient, field.sdf_and_gradient(points)[1])
 
 
-def test_eikonal_loss_double_backward_matches_autograd_reference():
-    # The custom hash-grid backward must give the same second-order gradients as plain autograd.
+def test_eikonal_parameter_gradients_agree_across_the_three_paths():
+    # Forward-mode (constant points), the custom double backward (points that require grad)
+    # and plain autograd over gathers must give the same second-order parameter gradients.
     torch.manual_seed(3)
-    custom = SDFField(TINY).double()
-    reference = SDFField(TINY).double()
-    reference.load_state_dict(custom.state_dict())
-    reference.residual.encoding.use_custom_backward = False
+    fields = [SDFField(TINY).double() for _ in range(3)]
     with torch.no_grad():
-        custom.residual.encoding.table.normal_()
-        reference.residual.encoding.table.copy_(custom.residual.encoding.table)
+        fields[0].residual.encoding.table.normal_()
+    for other in fields[1:]:
+        other.load_state_dict(fields[0].state_dict())
+    fields[2].residual.encoding.use_custom_backward = False
     points = _points(50) * 0.9
     grads = []
-    for field in (custom, reference):
-        _, gradient = field.sdf_and_gradient(points)
+    for index, field in enumerate(fields):
+        query = points if index == 0 else points.clone().requires_grad_(True)
+        _, gradient = field.sdf_and_gradient(query)
         eikonal = (gradient.norm(dim=-1) - 1).square().mean()
         grads.append(torch.autograd.grad(eikonal, [field.residual.encoding.table, field.residual.sdf_head[0].weight]))
-    for got, expected in zip(*grads):
-        assert got.abs().sum() > 0
-        torch.testing.assert_close(got, expected)
+    for expected, *others in zip(grads[2], grads[0], grads[1]):
+        assert expected.abs().sum() > 0
+        for got in others:
+            torch.testing.assert_close(got, expected)
 
 
 def test_bias_enters_with_exact_value_and_gradient_but_no_graph():
