@@ -23,6 +23,11 @@ NEUS_THETA_SCALE = 10.0
 # Central differences along each axis; small w.r.t. the finest hash cell (4 / 4100 ≈ 1e-3).
 DEFAULT_FD_EPS = 1e-3
 RGB_CHANNELS = 3
+# Nodes per axis of the dense cache of the frozen bias used by `SDFField.pruning_sdf`: over the
+# unit-radius render bound a node spacing of 0.016, whose trilinear error (≲1e-3 where Spot's
+# ears curve most) is far below the band of samples that carry volume-rendering weight.
+BIAS_CACHE_RESOLUTION = 128
+BIAS_CACHE_CHUNK = 1 << 18
 
 
 @dataclass(frozen=True)
@@ -133,6 +138,7 @@ class SDFField(nn.Module):
         self.residual = SDFNetwork(config, zero_sdf_output=bias is not None)
         self.bias = _frozen(bias) if bias is not None else None
         self.neus_theta = nn.Parameter(torch.tensor(NEUS_INIT_THETA))
+        self._bias_cache: tuple[float, Tensor] | None = None
 
     @property
     def inv_s(self) -> Tensor:
@@ -147,6 +153,35 @@ class SDFField(nn.Module):
     def sdf(self, points: Tensor) -> Tensor:
         """points (N,3) -> signed distance (N,)."""
         return self._with_bias(points, self.residual.sdf(points))
+
+    def pruning_sdf(self, points: Tensor, half_extent: float) -> Tensor:
+        """points (N,3) inside the cube [-half_extent, half_extent]^3 -> sdf (N,), no graph.
+
+        For deciding which volume samples carry weight: the residual network is evaluated,
+        the frozen bias is read trilinearly from a dense cache over that cube (built on first
+        use, `BIAS_CACHE_RESOLUTION`^3 nodes), halving the cost of the pruning pass.
+        """
+        with torch.no_grad():
+            residual = self.residual.sdf(points)
+            if self.bias is None:
+                return residual
+            cache = self._bias_grid(half_extent, residual.device)
+            grid = (points / half_extent).to(cache.dtype).reshape(1, 1, 1, -1, 3)
+            bias = torch.nn.functional.grid_sample(cache, grid, mode="bilinear", padding_mode="border",
+                                                   align_corners=True)
+            return residual + bias.reshape(-1).to(residual.dtype)
+
+    def _bias_grid(self, half_extent: float, device: torch.device) -> Tensor:
+        """(1, 1, R, R, R) bias SDF at the nodes of the cube, indexed [z, y, x] as grid_sample reads it."""
+        if self._bias_cache is not None and self._bias_cache[0] == half_extent and self._bias_cache[1].device == device:
+            return self._bias_cache[1]
+        axis = torch.linspace(-half_extent, half_extent, BIAS_CACHE_RESOLUTION, device=device)
+        z, y, x = torch.meshgrid(axis, axis, axis, indexing="ij")
+        nodes = torch.stack((x, y, z), dim=-1).reshape(-1, 3)
+        values = torch.cat([self.bias(chunk) for chunk in nodes.split(BIAS_CACHE_CHUNK)]).float()
+        cache = values.reshape(1, 1, *z.shape)
+        self._bias_cache = (half_extent, cache)
+        return cache
 
     def rgb(self, points: Tensor) -> Tensor:
         """points (N,3) -> colour (N,3) in [0,1] from the residual network's shared grid."""

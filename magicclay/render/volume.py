@@ -147,7 +147,8 @@ def render_volume(field: SDFField, cameras: Cameras, resolution: int | tuple[int
     if prune_weight is None:
         per_ray, gradient = _composite_all(field, points, t, method, normal_method)
     else:
-        per_ray, gradient = _composite_pruned(field, points, t, method, normal_method, prune_weight)
+        half_extent = bound_radius if bound_radius is not None else max(abs(box[0]), abs(box[1]))
+        per_ray, gradient = _composite_pruned(field, points, t, method, normal_method, prune_weight, half_extent)
     images = _to_images(per_ray, rows, (len(cameras), height, width), origins)
     images["sdf_gradient"] = gradient
     return images
@@ -163,10 +164,10 @@ def _composite_all(field: SDFField, points: Tensor, t: Tensor, method: str,
 
 
 def _composite_pruned(field: SDFField, points: Tensor, t: Tensor, method: str, normal_method: str,
-                      prune_weight: float) -> tuple[dict[str, Tensor], Tensor]:
+                      prune_weight: float, half_extent: float) -> tuple[dict[str, Tensor], Tensor]:
     rays, samples = t.shape
     with torch.no_grad():
-        coarse_sdf = field.sdf(points.reshape(-1, 3)).reshape(rays, samples)
+        coarse_sdf = field.pruning_sdf(points.reshape(-1, 3), half_extent).reshape(rays, samples)
         keep = composite_weights(interval_alpha(coarse_sdf, t, field.inv_s, method)) > prune_weight
     needed = torch.zeros_like(coarse_sdf, dtype=torch.bool)
     needed[:, :-1] |= keep

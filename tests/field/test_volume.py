@@ -130,3 +130,13 @@ def test_default_bounds_are_the_field_box(sphere_field, cameras):
         images = render_volume(sphere_field, cameras, 16, samples_per_ray=128)
     silhouette = _analytic_silhouette(cameras, 16)
     assert _iou(images["opacity"][..., 0] > 0.5, silhouette) > 0.9
+
+
+def test_pruning_sdf_reads_the_bias_from_its_cache(sphere_field):
+    points = torch.rand(500, 3, generator=torch.Generator().manual_seed(1)) * 2 - 1
+    with torch.no_grad():
+        exact = sphere_field.sdf(points)
+    # Trilinear interpolation of |x| - r on a 2/127 grid: the error is largest near the centre.
+    torch.testing.assert_close(sphere_field.pruning_sdf(points, 1.0), exact, atol=2e-2, rtol=0)
+    far = points[points.norm(dim=-1) > 0.3]
+    torch.testing.assert_close(sphere_field.pruning_sdf(far, 1.0), sphere_field.sdf(far).detach(), atol=1e-3, rtol=0)
