@@ -3,11 +3,12 @@
 // kept in registers. The pure-torch path materialises a dozen (levels, points) temporaries
 // per corner; here nothing but the outputs is allocated.
 //
-// The arithmetic follows the torch path operation for operation (same clamps, floor, corner
-// order and summation order), so both paths agree to rounding and the torch path stays the
-// oracle in tests. Scatters into the table run in point order on one thread: deterministic.
+// The arithmetic follows the torch path (same clamps, cells, corner order and weights; the
+// point gradients group the trilinear sums by axis differences), so both paths agree to
+// rounding and the torch path stays the oracle in tests (float64 gradchecks cover both).
 
 #include <ATen/ATen.h>
+#include <ATen/Parallel.h>
 #include <torch/library.h>
 
 #include <cmath>
@@ -107,6 +108,20 @@ __attribute__((always_inline)) inline void make_cell(const T* point, const Layou
   }
 }
 
+// Levels own disjoint table rows and output slices, so they can run on different threads
+// without races, and every sum keeps its serial order: results do not depend on the thread
+// count. Kernels that accumulate per-point gradients over levels pass parallel = false.
+template <typename Body>
+void for_each_level(int64_t levels, bool parallel, const Body& body) {
+  if (!parallel) {
+    for (int64_t level = 0; level < levels; ++level) body(level);
+    return;
+  }
+  at::parallel_for(0, levels, 1, [&](int64_t begin, int64_t end) {
+    for (int64_t level = begin; level < end; ++level) body(level);
+  });
+}
+
 Layout make_layout(const at::Tensor& resolution, const at::Tensor& offset, int64_t dense_levels, int64_t hash_mask) {
   TORCH_CHECK(resolution.device().is_cpu() && resolution.scalar_type() == at::kLong && resolution.is_contiguous(),
               "hashgrid: resolution must be a contiguous cpu int64 tensor");
@@ -128,19 +143,19 @@ template <typename T, int kF>
 void forward_kernel(const T* __restrict__ points, const T* __restrict__ table, T* __restrict__ out, int64_t n,
                     int64_t f_runtime, const Layout& layout) {
   const int64_t f = kF > 0 ? kF : f_runtime;
-  Cell<T> cell;
-  for (int64_t level = 0; level < layout.levels; ++level) {
+  for_each_level(layout.levels, true, [&](int64_t level) {
+    Cell<T> cell;
     for (int64_t i = 0; i < n; ++i) {
       make_cell(points + 3 * i, layout, level, cell);
       T* o = out + (level * n + i) * f;
-      #pragma GCC unroll 8
+#pragma GCC unroll 8
       for (int c = 0; c < kCorners; ++c) {
         const T w = cell.weight(c);
         const T* row = table + cell.rows[c] * f;
         for (int64_t k = 0; k < f; ++k) o[k] = c == 0 ? w * row[k] : o[k] + w * row[k];
       }
     }
-  }
+  });
 }
 
 at::Tensor hashgrid_forward(const at::Tensor& points_in, const at::Tensor& table_in, const at::Tensor& resolution,
@@ -163,14 +178,13 @@ void backward_kernel(const T* __restrict__ points, const T* __restrict__ table, 
                      T* __restrict__ grad_points, T* __restrict__ grad_table, int64_t n, int64_t f_runtime,
                      const Layout& layout) {
   const int64_t f = kF > 0 ? kF : f_runtime;
-  Cell<T> cell;
-  T dw[3];
-  for (int64_t level = 0; level < layout.levels; ++level) {
+  for_each_level(layout.levels, !kPoints, [&](int64_t level) {
+    Cell<T> cell;
+    T dots[kCorners], grad_frac[3];
     for (int64_t i = 0; i < n; ++i) {
       make_cell(points + 3 * i, layout, level, cell);
       const T* g = grad_out + (level * n + i) * f;
-      T grad_frac[3] = {T(0), T(0), T(0)};
-      #pragma GCC unroll 8
+#pragma GCC unroll 8
       for (int c = 0; c < kCorners; ++c) {
         if (kTable) {
           const T w = cell.weight(c);
@@ -181,15 +195,15 @@ void backward_kernel(const T* __restrict__ points, const T* __restrict__ table, 
           const T* row = table + cell.rows[c] * f;
           T dot = T(0);
           for (int64_t k = 0; k < f; ++k) dot += row[k] * g[k];
-          cell.weight_gradient(c, dw);
-          for (int a = 0; a < 3; ++a) grad_frac[a] += dot * dw[a];
+          dots[c] = dot;
         }
       }
       if (kPoints) {
+        cell.gradient_of(dots, grad_frac);
         for (int a = 0; a < 3; ++a) grad_points[3 * i + a] += grad_frac[a] * cell.scale[a];
       }
     }
-  }
+  });
 }
 
 // Returns (grad_points, grad_table); an output not wanted is an empty tensor.
@@ -239,9 +253,9 @@ struct DoubleBackwardArgs {
 template <typename T, int kF>
 void double_backward_kernel(const DoubleBackwardArgs<T>& x, int64_t n, int64_t f_runtime, const Layout& layout) {
   const int64_t f = kF > 0 ? kF : f_runtime;
-  Cell<T> cell;
-  T dw[3], upstream_dots[kCorners], feature_dots[kCorners], first[3], second[3];
-  for (int64_t level = 0; level < layout.levels; ++level) {
+  for_each_level(layout.levels, x.d_points == nullptr, [&](int64_t level) {
+    Cell<T> cell;
+    T dw[3], upstream_dots[kCorners], feature_dots[kCorners], first[3], second[3];
     for (int64_t i = 0; i < n; ++i) {
       make_cell(x.points + 3 * i, layout, level, cell);
       const T* g = x.grad_out + (level * n + i) * f;
@@ -291,7 +305,7 @@ void double_backward_kernel(const DoubleBackwardArgs<T>& x, int64_t n, int64_t f
         for (int a = 0; a < 3; ++a) x.d_points[3 * i + a] += d_frac[a] * cell.scale[a];
       }
     }
-  }
+  });
 }
 
 // Gradients of (grad_points, grad_table) = backward(points, table, grad_out) given upstream
@@ -343,9 +357,9 @@ void jacobian_forward_kernel(const T* __restrict__ points, const T* __restrict__
                              T* __restrict__ jacobian, int64_t n, int64_t f_runtime, const Layout& layout) {
   const int64_t f = kF > 0 ? kF : f_runtime;
   const int64_t levels = layout.levels;
-  Cell<T> cell;
-  T weights[kCorners], values[kCorners], gradient[3];
-  for (int64_t level = 0; level < levels; ++level) {
+  for_each_level(levels, true, [&](int64_t level) {
+    Cell<T> cell;
+    T weights[kCorners], values[kCorners], gradient[3];
     for (int64_t i = 0; i < n; ++i) {
       make_cell(points + 3 * i, layout, level, cell);
 #pragma GCC unroll 8
@@ -364,7 +378,7 @@ void jacobian_forward_kernel(const T* __restrict__ points, const T* __restrict__
         for (int a = 0; a < 3; ++a) j[a * levels * f + k] = gradient[a] * cell.scale[a];
       }
     }
-  }
+  });
 }
 
 std::tuple<at::Tensor, at::Tensor> hashgrid_jacobian_forward(const at::Tensor& points_in, const at::Tensor& table_in,
@@ -394,9 +408,9 @@ void jacobian_backward_kernel(const T* __restrict__ points, const T* __restrict_
                               int64_t f_runtime, const Layout& layout) {
   const int64_t f = kF > 0 ? kF : f_runtime;
   const int64_t levels = layout.levels, stride = levels * f;
-  Cell<T> cell;
-  T dw[3];
-  for (int64_t level = 0; level < levels; ++level) {
+  for_each_level(levels, true, [&](int64_t level) {
+    Cell<T> cell;
+    T dw[3];
     for (int64_t i = 0; i < n; ++i) {
       make_cell(points + 3 * i, layout, level, cell);
       const T* g = grad_out + (i * levels + level) * f;
@@ -412,7 +426,7 @@ void jacobian_backward_kernel(const T* __restrict__ points, const T* __restrict_
         }
       }
     }
-  }
+  });
 }
 
 at::Tensor hashgrid_jacobian_backward(const at::Tensor& points_in, const at::Tensor& table, const at::Tensor& grad_out_in,

@@ -84,7 +84,7 @@ class SDFNetwork(nn.Module):
         """
         features, jacobian = self.encoding.encode_with_jacobian(points)
         sdf, feature_gradient = _with_input_gradient(self.sdf_head, features)
-        gradient = torch.bmm(jacobian, feature_gradient[:, :, None]).squeeze(-1) / self.encoding.unit_extent
+        gradient = (jacobian * feature_gradient[:, None, :]).sum(-1) / self.encoding.unit_extent
         rgb = torch.sigmoid(self.rgb_head(features)) if with_rgb else None
         return sdf, rgb, gradient
 

@@ -120,8 +120,10 @@ def test_native_kernels_match_torch_in_float32_on_the_default_grid():
         (d_points,) = torch.autograd.grad(features.square().sum(), unit, create_graph=True)
         d_table, d_unit = torch.autograd.grad(d_points.square().sum(), (grid.table, unit))
         outputs.append((features, d_points, d_table, d_unit))
+    # float32, and the native kernels group the trilinear sums differently: agreement to
+    # rounding relative to each tensor's scale (sums that cancel lose their own digits).
     for got, expected in zip(outputs[1], outputs[0]):
-        torch.testing.assert_close(got, expected, rtol=1e-4, atol=1e-4)
+        assert (got - expected).abs().max() <= 1e-4 * expected.abs().max()
 
 
 def test_backend_selection():
