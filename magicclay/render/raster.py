@@ -171,7 +171,7 @@ class _Corners:
     def gather(self, component: int, subset: Tensor | None = None) -> list[Tensor]:
         """Per-corner values (K,) (or (len(subset),)) of one clip component."""
         values = self.components[component]
-        return [values[ids if subset is None else ids[subset]] for ids in self.ids]
+        return [values.index_select(0, ids if subset is None else ids.index_select(0, subset)) for ids in self.ids]
 
 
 def _orientation(x, y, w) -> Tensor:
@@ -219,11 +219,11 @@ def _screen_bbox(corners: _Corners, height: int, width: int) -> tuple[Tensor, Te
     sy = y * inv_w * (height / 2.0) + (height / 2.0 - 0.5)
     behind = z + w < 0
     flags = behind.to(torch.uint8) + 2 * (z > w).to(torch.uint8) + 4 * (w <= 0).to(torch.uint8)
-    fl = [flags[ids] for ids in corners.ids]
+    fl = [flags.index_select(0, ids) for ids in corners.ids]
     every = fl[0] & fl[1] & fl[2]
     anyone = fl[0] | fl[1] | fl[2]
     outside = (every & 3) != 0  # all behind the near plane or all beyond the far plane
-    xs, ys = [sx[ids] for ids in corners.ids], [sy[ids] for ids in corners.ids]
+    xs, ys = [sx.index_select(0, ids) for ids in corners.ids], [sy.index_select(0, ids) for ids in corners.ids]
     box = torch.stack([torch.minimum(torch.minimum(xs[0], xs[1]), xs[2]),
                        torch.minimum(torch.minimum(ys[0], ys[1]), ys[2]),
                        torch.maximum(torch.maximum(xs[0], xs[1]), xs[2]),
@@ -290,7 +290,7 @@ def _zbuffer(pos: Tensor, tri: Tensor, height: int, width: int) -> Tensor:
     box, visible = _screen_bbox(corners, height, width)
     cand = visible.nonzero().squeeze(1)
     planes = _edge_planes(*(corners.gather(k, cand) for k in range(4)), height, width)
-    box = box[cand]
+    box = box.index_select(0, cand)
     sizes_w = _bucket_sizes(width).to(device=pos.device, dtype=box.dtype)
     sizes_h = _bucket_sizes(height).to(device=pos.device, dtype=box.dtype)
     class_w, class_h = _size_classes(box, sizes_w, sizes_h)
@@ -362,14 +362,16 @@ def _zbuffer_group(zbuf, ids, table, size, workspace, num_faces, height, width):
         torch.minimum(least, edge_value, out=least)
     row, col_offset, slot = (least >= 0).nonzero(as_tuple=True)
     torch.add(col[9] * px + col[11], col[10] * py, out=edge_value)
-    zw = edge_value[row, col_offset, slot]
+    # A 1-D gather at the flat index is cheaper than 3-D advanced indexing.
+    zw = edge_value.view(-1).index_select(0, (row * size[1] + col_offset) * ids.numel() + slot)
     in_range = zw.abs() <= 1.0
     if not bool(in_range.all()):  # near / far clipping; usually nothing to drop
-        row, col_offset, slot, zw = row[in_range], col_offset[in_range], slot[in_range], zw[in_range]
+        keep = in_range.nonzero().squeeze(1)
+        row, col_offset, slot, zw = (t.index_select(0, keep) for t in (row, col_offset, slot, zw))
     # Per-face values first (n of them), then one gather per hit.
     base = ((ids // num_faces) * height + table[13].long()) * width + table[12].long()
-    pixel = base[slot] + row * width + col_offset
-    face = (ids % num_faces)[slot]
+    pixel = base.index_select(0, slot) + row * width + col_offset
+    face = (ids % num_faces).index_select(0, slot)
     zbuf.scatter_reduce_(0, pixel, _depth_keys(zw, face), "amin")
 
 
@@ -391,16 +393,18 @@ def rasterize(pos: Tensor, tri: Tensor, resolution: tuple[int, int], backend: st
     tri = tri.long()
     with torch.no_grad():
         face = _zbuffer(pos.detach(), tri, height, width)
-    face = face.view(pos.shape[0], height, width)
-    view, py, px = (face >= 0).nonzero(as_tuple=True)
-    face = face[view, py, px]
+    pixel = (face >= 0).nonzero().squeeze(1)
+    face = face.index_select(0, pixel)
+    view, within = pixel // (height * width), pixel % (height * width)
+    py, px = within // width, within % width
     ndc = torch.stack([px.to(pos.dtype) * (2.0 / width) + (1.0 / width - 1.0),
                        py.to(pos.dtype) * (2.0 / height) + (1.0 / height - 1.0)], dim=-1)
-    corner_ids = (view[:, None] * pos.shape[1] + tri[face]).reshape(-1)
+    corner_ids = (view[:, None] * pos.shape[1] + tri.index_select(0, face)).reshape(-1)
     corners = pos.reshape(-1, 4).index_select(0, corner_ids).view(-1, 3, 4)
     u, v, zw = triangle_barycentrics(corners, ndc)
     values = torch.stack([u, v, zw, (face + 1).to(pos.dtype)], dim=-1)
-    return pos.new_zeros(pos.shape[0], height, width, 4).index_put((view, py, px), values)
+    out = pos.new_zeros(pos.shape[0] * height * width, 4).index_copy(0, pixel, values)
+    return out.view(pos.shape[0], height, width, 4)
 
 
 # --------------------------------------------------------------------------- interpolate
@@ -423,15 +427,15 @@ def interpolate(attr: Tensor, rast: Tensor, tri: Tensor, backend: str = "auto") 
     flat = rast.reshape(-1, 4)
     face = flat[:, 3].detach().long() - 1
     pixel = (face >= 0).nonzero().squeeze(1)
-    corner_ids = tri.long()[face[pixel]]
+    corner_ids = tri.long().index_select(0, face.index_select(0, pixel))
     if attr.dim() == 3 and attr.shape[0] > 1:
         view = pixel // (height * width)
         corner_ids = corner_ids + view[:, None] * attr.shape[1]
     table = attr.reshape(-1, attr.shape[-1])
-    uv = flat[pixel, :2].to(attr.dtype)
+    uv = flat[:, :2].index_select(0, pixel).to(attr.dtype)
     weights = torch.cat([uv, 1.0 - uv.sum(-1, keepdim=True)], dim=-1)
     corners = table.index_select(0, corner_ids.reshape(-1)).view(-1, 3, table.shape[1])
-    values = torch.bmm(weights[:, None, :], corners)[:, 0]
+    values = (weights[:, :, None] * corners).sum(1)
     out = attr.new_zeros(flat.shape[0], attr.shape[-1]).index_copy(0, pixel, values)
     return out.view(batch, height, width, -1)
 
