@@ -20,11 +20,14 @@ SUITES = {
 
 
 def machine_info(device: str) -> dict:
+    from magicclay.field.hashgrid import select_kernels
+
     name = torch.cuda.get_device_name(0) if device == "cuda" else platform.processor() or platform.machine()
     return {
         "device": device,
         "device_name": name,
         "cpu_threads": torch.get_num_threads(),
+        "hashgrid_kernels": select_kernels(torch.device(device)).name,
         "torch_version": torch.__version__,
         "python_version": platform.python_version(),
     }

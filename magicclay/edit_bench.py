@@ -14,7 +14,7 @@ from pathlib import Path
 import torch
 
 from magicclay.hybrid.config import apply_overrides
-from magicclay.hybrid.events import IterationEvent
+from magicclay.hybrid.events import FIT_PHASE, IterationEvent
 
 FULL_RESOLUTION = 128
 QUICK_RESOLUTION = 64
@@ -44,6 +44,8 @@ def run_benchmarks(quick: bool, device: str) -> dict:
         stamps: list[float] = []
 
         def clock(event: IterationEvent) -> None:
+            if event.phase == FIT_PHASE:
+                return
             if device == "cuda":
                 torch.cuda.synchronize()
             stamps.append(time.perf_counter())

@@ -10,6 +10,7 @@ queries cost far more than an optimizer step on CPU.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Callable
 
 import torch
 from torch import Tensor
@@ -128,10 +129,12 @@ def _eikonal_error(network: SDFNetwork, points: Tensor) -> Tensor:
 
 
 def fit_sdf_network(vertices: Tensor, faces: Tensor, config: FitConfig = FitConfig(),
-                    generator: torch.Generator | None = None) -> tuple[SDFNetwork, Tensor]:
+                    generator: torch.Generator | None = None,
+                    progress: Callable[[int, int, float], None] | None = None) -> tuple[SDFNetwork, Tensor]:
     """Fit an `SDFNetwork` to the mesh (vertices (V,3) float32, faces (F,3) int) on their device.
 
     Returns the network (on that device) and the per-step L2 losses (steps,).
+    `progress(step, steps, loss)` is called after every step (1-based).
     """
     vertices = vertices.float()
     points, targets = mesh_sdf_samples(vertices, faces, config, generator)
@@ -156,11 +159,14 @@ def fit_sdf_network(vertices: Tensor, faces: Tensor, config: FitConfig = FitConf
         loss.backward()
         optimizer.step()
         losses[step] = loss.detach()
+        if progress is not None:
+            progress(step + 1, config.steps, float(losses[step]))
     return network, losses
 
 
 def fit_sdf(vertices: Tensor, faces: Tensor, config: FitConfig = FitConfig(),
-            generator: torch.Generator | None = None) -> SDFField:
+            generator: torch.Generator | None = None,
+            progress: Callable[[int, int, float], None] | None = None) -> SDFField:
     """SDF field of the mesh: the fitted network as frozen bias + a zero-initialised residual."""
-    network, _ = fit_sdf_network(vertices, faces, config, generator)
+    network, _ = fit_sdf_network(vertices, faces, config, generator, progress)
     return SDFField(config.field, bias=SDFOf(network).eval()).to(vertices.device)

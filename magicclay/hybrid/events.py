@@ -17,8 +17,11 @@ class IterationEvent:
     losses: dict[str, float]
     faces: int
     vertices: int
-    phase: str  # "fit", "warmup" or "guided"
+    phase: str  # FIT_PHASE (the SDF fit: iteration counts fit steps), "warmup" or "guided"
     remeshed: bool = False
+
+
+FIT_PHASE = "fit"
 
 
 EventSink = Callable[[IterationEvent], None]
@@ -26,13 +29,15 @@ EventSink = Callable[[IterationEvent], None]
 
 @dataclass
 class LossHistory:
-    """Every iteration's loss terms, for the report and the loss plot."""
+    """Every iteration's loss terms, for the report and the loss plot (fit steps are not iterations)."""
 
     iterations: list[int] = field(default_factory=list)
     terms: dict[str, list[float]] = field(default_factory=dict)
     faces: list[int] = field(default_factory=list)
 
     def __call__(self, event: IterationEvent) -> None:
+        if event.phase == FIT_PHASE:
+            return
         self.iterations.append(event.iteration)
         self.faces.append(event.faces)
         for name, value in event.losses.items():
@@ -49,18 +54,21 @@ class LossHistory:
 
 
 class ProgressPrinter:
-    """One line every couple of seconds: iteration, losses, faces, speed, ETA."""
+    """One line every couple of seconds: iteration (or fit step), losses, faces, speed, ETA.
+    Speed and ETA restart when the run moves from the SDF fit to the iterations."""
 
     def __init__(self, stream: TextIO = sys.stderr, every_seconds: float = PRINT_EVERY_SECONDS):
         self.stream, self.every = stream, every_seconds
         self.started = time.monotonic()
         self.first_iteration: int | None = None
+        self.fitting: bool | None = None
         self.last_print = 0.0
 
     def __call__(self, event: IterationEvent) -> None:
         now = time.monotonic()
-        if self.first_iteration is None:
-            self.first_iteration, self.started = event.iteration, now
+        fitting = event.phase == FIT_PHASE
+        if self.first_iteration is None or fitting != self.fitting:
+            self.first_iteration, self.started, self.fitting = event.iteration, now, fitting
         done = event.iteration == event.iterations
         if not done and now - self.last_print < self.every and not event.remeshed:
             return

@@ -23,7 +23,7 @@ from magicclay.guidance.protocol import Guidance
 from magicclay.hybrid import losses
 from magicclay.hybrid.checkpoint import load_checkpoint, save_checkpoint
 from magicclay.hybrid.config import EditConfig
-from magicclay.hybrid.events import EventSink, IterationEvent, LossHistory
+from magicclay.hybrid.events import FIT_PHASE, EventSink, IterationEvent, LossHistory
 from magicclay.hybrid.normalize import Normalization
 from magicclay.hybrid.renders import RenderSet, render_all
 from magicclay.mesh import SurfaceMesh
@@ -88,13 +88,13 @@ def run(
         raise OptimizationError("the selection leaves no editable vertex (select a larger region)")
     frame = Normalization.fit(original.vertices)
     up_axis = getattr(edit_input, "up_axis", "Y")
-    if resume and checkpoint_path is not None and checkpoint_path.exists():
-        state = _resume(checkpoint_path, original, frame, config, device)
-    else:
-        state = _start(original, frame, config, device, sinks)
-    freeze_pool = _freeze_pool(state.mesh, config, state.generator)
     stop = _StopFlag()
     with stop.installed():
+        if resume and checkpoint_path is not None and checkpoint_path.exists():
+            state = _resume(checkpoint_path, original, frame, config, device)
+        else:
+            state = _start(original, frame, config, device, sinks, stop)
+        freeze_pool = _freeze_pool(state.mesh, config, state.generator)
         while state.iteration < config.schedule.iterations:
             state.iteration += 1
             event = _step(state, guidance, config, up_axis, freeze_pool, camera_fn)
@@ -109,14 +109,28 @@ def run(
     return _finish(state, original, frame, started, device)
 
 
-def _start(original: SurfaceMesh, frame: Normalization, config: EditConfig, device, sinks) -> _State:
+def _start(original: SurfaceMesh, frame: Normalization, config: EditConfig, device, sinks, stop: "_StopFlag") -> _State:
     torch.manual_seed(config.seed)
     generator = torch.Generator(device=device).manual_seed(config.seed)
     mesh = replace(original, vertices=frame.to_frame(original.vertices))
-    field_ = fit_sdf(mesh.vertices, mesh.faces, fit_config(config), generator)
+    field_ = fit_sdf(mesh.vertices, mesh.faces, fit_config(config), generator, _fit_progress(mesh, sinks, stop))
     groups = field_.param_groups(config.sdf_optim.grid_lr, config.sdf_optim.mlp_lr)
     optimizer = torch.optim.Adam(groups, betas=config.sdf_optim.betas, eps=config.sdf_optim.eps)
     return _State(init_state(mesh), field_, optimizer, generator, 0, LossHistory())
+
+
+def _fit_progress(mesh: SurfaceMesh, sinks: list[EventSink], stop: "_StopFlag") -> Callable[[int, int, float], None]:
+    """Fit steps go to the sinks as FIT_PHASE events; a stop request ends the fit (nothing to
+    checkpoint yet: a rerun starts over)."""
+
+    def progress(step: int, steps: int, loss: float) -> None:
+        event = IterationEvent(step, steps, {"fit": loss}, mesh.num_faces, mesh.num_vertices, FIT_PHASE)
+        for sink in sinks:
+            sink(event)
+        if stop.requested:
+            raise Interrupted(f"interrupted during the SDF fit (step {step}/{steps}); nothing to resume, rerun the edit")
+
+    return progress
 
 
 def field_config(config: EditConfig) -> FieldConfig:

@@ -79,12 +79,6 @@ def sample_triangles(vertices: torch.Tensor, faces: torch.Tensor, count: int, se
     return sample_surface(vertices.float(), faces, count, torch.Generator().manual_seed(seed))
 
 
-def chamfer(a: torch.Tensor, b: torch.Tensor) -> float:
-    """Two-sided mean nearest-neighbour distance between point sets (N,3) and (M,3)."""
-    d = torch.cdist(a.double(), b.double())
-    return float(0.5 * (d.min(dim=1).values.mean() + d.min(dim=0).values.mean()))
-
-
 def union_surface_samples(parts: list[tuple[torch.Tensor, torch.Tensor]], count: int) -> torch.Tensor:
     """Samples of the boundary of a union of closed meshes: each part's samples outside the others."""
     from magicclay.field.winding import winding_number

@@ -14,10 +14,11 @@ from pxr import Usd, UsdGeom
 
 from magicclay.cli import main
 from magicclay.demo import HEAD_CENTRE, HEAD_RADIUS, HORN_AXIS, HORN_BASE, horn_mesh
+from magicclay.mesh.metrics import chamfer_distance
 from magicclay.usd.assets import bundled_spot, load_obj
 from magicclay.usd.read import triangulate
 from magicclay.usd.validate import check_mesh
-from tests.hybrid.helpers import chamfer, sample_triangles, settings_toml, union_surface_samples
+from tests.hybrid.helpers import sample_triangles, settings_toml, union_surface_samples
 
 ITERATIONS = 150
 RESOLUTION = 64
@@ -68,8 +69,8 @@ def test_reference_edit_grows_the_horn(tmp_path):
         [(torch.from_numpy(spot_points), torch.from_numpy(spot_faces)),
          (torch.tensor(horn.vertices, dtype=torch.float32), torch.tensor(horn.faces))], SAMPLES))
     after_points, after_triangles = _composed_triangles(stage, prim)
-    before = chamfer(_region(sample_triangles(before_points, before_triangles, SAMPLES)), target_samples)
-    after = chamfer(_region(sample_triangles(after_points, after_triangles, SAMPLES)), target_samples)
+    before = chamfer_distance(_region(sample_triangles(before_points, before_triangles, SAMPLES)), target_samples)
+    after = chamfer_distance(_region(sample_triangles(after_points, after_triangles, SAMPLES)), target_samples)
     print(f"head-region Chamfer to the target: {before:.5f} -> {after:.5f} ({1 - after / before:.0%} lower)")
     assert after <= 0.5 * before
     assert _faces_on_horn(after_points, after_triangles) > _faces_on_horn(before_points, before_triangles)

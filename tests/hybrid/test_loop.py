@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from magicclay.errors import Interrupted, OptimizationError
-from magicclay.hybrid.events import LossHistory
+from magicclay.hybrid.events import FIT_PHASE, LossHistory, ProgressPrinter
 from magicclay.hybrid.loop import run
 from magicclay.mesh.weld import edge_statistics
 from tests.hybrid.helpers import cap_input, tiny_config
@@ -40,6 +40,28 @@ def test_frozen_vertices_exact_and_manifold():
     assert torch.isfinite(result.appearance(mesh.vertices[:5])).all()
 
 
+def test_fit_steps_are_reported_then_iterations(tmp_path):
+    phases = []
+    printed = tmp_path / "progress.txt"
+    with printed.open("w") as stream:
+        run(cap_input(), _reference_guidance(), tiny_config(), [lambda e: phases.append(e.phase),
+                                                               ProgressPrinter(stream, every_seconds=0.0)])
+    fit_steps = tiny_config().sdf.fit_steps
+    assert phases[:fit_steps] == [FIT_PHASE] * fit_steps and FIT_PHASE not in phases[fit_steps:]
+    lines = printed.read_text().splitlines()
+    assert lines[0].startswith("[fit] iter 1/")
+    assert any(line.startswith(("[warmup] iter 1/", "[guided] iter 1/")) for line in lines)
+
+
+def test_sigterm_during_the_fit_stops_cleanly():
+    def interrupt_in_fit(event):
+        if event.phase == FIT_PHASE and event.iteration == 2:
+            os.kill(os.getpid(), signal.SIGTERM)
+
+    with pytest.raises(Interrupted, match="SDF fit"):
+        run(cap_input(), _reference_guidance(), tiny_config(), [interrupt_in_fit])
+
+
 def test_same_seed_same_result():
     a = run(cap_input(), _reference_guidance(), tiny_config())
     b = run(cap_input(), _reference_guidance(), tiny_config())
@@ -52,7 +74,7 @@ def test_interrupt_then_resume_matches_uninterrupted(tmp_path):
     checkpoint = tmp_path / "run.pt"
 
     def interrupt_after_three(event):
-        if event.iteration == 3:
+        if event.phase != FIT_PHASE and event.iteration == 3:
             os.kill(os.getpid(), signal.SIGTERM)
 
     with pytest.raises(Interrupted):
