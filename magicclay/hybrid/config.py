@@ -66,6 +66,9 @@ class CameraConfig:
 class LossConfig:
     guidance_low_res: float = 1.0
     guidance_high_res: float = 1.0
+    # Guidance on the mesh render too. The paper's generative setting guides the SDF only (0);
+    # its noise-robustness experiment reconstructs from "both SDF and mesh renderings".
+    guidance_mesh: float = 0.0
     eikonal: float = 1000.0
     freeze: float = 1000.0
     freeze_samples: int = 100_000

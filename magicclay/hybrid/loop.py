@@ -226,6 +226,8 @@ def _loss_terms(state, renders: RenderSet, vertices, cameras, guidance, config: 
         low, high = guidance if isinstance(guidance, tuple) else (guidance, guidance)
         terms["guidance_low"] = (w.guidance_low_res, low.loss(sdf, cameras, state.iteration).loss)
         terms["guidance_high"] = (w.guidance_high_res, high.loss(renders.sdf_high, cameras, state.iteration).loss)
+        if w.guidance_mesh > 0:
+            terms["guidance_mesh"] = (w.guidance_mesh, high.loss(renders.mesh, cameras, state.iteration).loss)
     return terms
 
 

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
+
 import numpy as np
-from pxr import Usd, UsdGeom, UsdSkel, UsdValidation
+from pxr import Tf, Usd, UsdGeom, UsdSkel, UsdUtils, UsdValidation
 
 from magicclay.usd.primvars import MeshSizes, read_primvar
 from magicclay.usd.skin import skinned_points
@@ -41,13 +43,30 @@ def primvar_problems(mesh: UsdGeom.Mesh) -> list[str]:
 ANONYMOUS_LAYER_MARK = "anon:"
 
 
+@contextlib.contextmanager
+def _without_anonymous_layer_warnings():
+    """The dependency validators also print a warning for every anonymous layer they cannot
+    resolve; those are dropped, any other diagnostic is passed on."""
+    delegate = UsdUtils.CoalescingDiagnosticDelegate()
+    try:
+        yield
+    finally:
+        diagnostics = delegate.TakeUncoalescedDiagnostics()
+        del delegate
+        for diagnostic in diagnostics:
+            if ANONYMOUS_LAYER_MARK not in diagnostic.commentary:
+                Tf.Warn(diagnostic.commentary)
+
+
 def validation_errors(stage: Usd.Stage) -> list[str]:
     """Error-level findings of every registered pxr.UsdValidation validator on the stage."""
     registry = UsdValidation.ValidationRegistry()
     validators = registry.GetOrLoadAllValidators()
     context = UsdValidation.ValidationContext(validators)
+    with _without_anonymous_layer_warnings():
+        errors = context.Validate(stage)
     findings = []
-    for error in context.Validate(stage):
+    for error in errors:
         text = error.GetErrorAsString()
         if error.GetType() == UsdValidation.ValidationErrorType.Error and ANONYMOUS_LAYER_MARK not in text:
             findings.append(text)

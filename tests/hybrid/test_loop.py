@@ -62,6 +62,12 @@ def test_sigterm_during_the_fit_stops_cleanly():
         run(cap_input(), _reference_guidance(), tiny_config(), [interrupt_in_fit])
 
 
+def test_guidance_on_the_mesh_render_is_opt_in():
+    history = LossHistory()
+    run(cap_input(), _reference_guidance(), tiny_config(loss={"guidance_mesh": 1.0}), [history])
+    assert "guidance_mesh" in history.terms and all(v > 0 for v in history.terms["guidance_mesh"][-2:])
+
+
 def test_same_seed_same_result():
     a = run(cap_input(), _reference_guidance(), tiny_config())
     b = run(cap_input(), _reference_guidance(), tiny_config())
