@@ -71,6 +71,9 @@ class ReferenceGuidance:
     k with a non-zero weight ("rgb", "normal", "opacity" or any other render key).
     `target_fn(cameras, resolution)` must return those keys as (B, H, W, C) tensors
     matching the renders, H = W = resolution; the targets never receive gradients.
+    The last clean targets are kept: asked again for the same `Cameras` object at a
+    resolution that divides theirs, it area-averages them instead of rendering (the loop asks
+    for the high-resolution targets first).
     """
 
     name = "reference"
@@ -97,6 +100,7 @@ class ReferenceGuidance:
         self.noise_sigma = float(noise_sigma)
         self.seed = seed
         self.resolution_hint = resolution_hint
+        self._last_clean: tuple[Cameras, int, dict[str, Tensor]] | None = None
 
     def describe(self) -> dict[str, Any]:
         return {
@@ -116,11 +120,7 @@ class ReferenceGuidance:
 
     def targets(self, cameras: Cameras, resolution: int) -> dict[str, Tensor]:
         """Target renders for `cameras`, noise included, detached: key → (B, R, R, C)."""
-        with torch.no_grad():
-            clean = self.target_fn(cameras, resolution)
-        missing = sorted(set(self.weights) - set(clean))
-        if missing:
-            raise InputError(f"reference target renders lack {missing}")
+        clean = self._clean_targets(cameras, resolution)
         targets = {}
         for key in self.weights:
             target = clean[key].detach()
@@ -129,6 +129,23 @@ class ReferenceGuidance:
                 target = target + noise.to(target.dtype)
             targets[key] = target
         return targets
+
+    def _clean_targets(self, cameras: Cameras, resolution: int) -> dict[str, Tensor]:
+        last = self._last_clean
+        if last is not None and last[0] is cameras and last[1] % resolution == 0:
+            factor = last[1] // resolution
+            if factor == 1:
+                return last[2]
+            return {key: F.avg_pool2d(image.permute(0, 3, 1, 2), factor).permute(0, 2, 3, 1)
+                    for key, image in last[2].items()}
+        with torch.no_grad():
+            rendered = self.target_fn(cameras, resolution)
+        missing = sorted(set(self.weights) - set(rendered))
+        if missing:
+            raise InputError(f"reference target renders lack {missing}")
+        clean = {key: rendered[key].detach() for key in self.weights}
+        self._last_clean = (cameras, resolution, clean)
+        return clean
 
     def loss(self, renders: dict[str, Tensor], cameras: Cameras, step: int) -> GuidanceOutput:
         """Weighted L2 to the targets; `step` is unused (the target does not anneal)."""

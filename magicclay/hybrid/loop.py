@@ -55,6 +55,15 @@ class _State:
     generator: torch.Generator
     iteration: int
     history: LossHistory
+    # Edge list of `edges_of` (the faces tensor it was built from), rebuilt when the topology changes.
+    edges: torch.Tensor | None = None
+    edges_of: torch.Tensor | None = None
+
+    def mesh_edges(self) -> torch.Tensor:
+        if self.edges_of is not self.mesh.faces:
+            self.edges = build_adjacency(self.mesh.faces, self.mesh.num_vertices).edges
+            self.edges_of = self.mesh.faces
+        return self.edges
 
 
 def resolve_device(name: str) -> torch.device:
@@ -217,15 +226,17 @@ def _loss_terms(state, renders: RenderSet, vertices, cameras, guidance, config: 
         "opacity_bce": (w.opacity_bce, losses.opacity_bce(sdf["opacity"])),
         "orientation": (w.normal_orientation, losses.normal_orientation(sdf["normal"], sdf["opacity"], renders.sdf_low_directions)),
         "eikonal": (w.eikonal, losses.eikonal(_eikonal_gradients(renders))),
-        "laplacian": (w.laplacian, losses.laplacian(vertices, build_adjacency(state.mesh.faces, state.mesh.num_vertices).edges, ~state.mesh.frozen)),
+        "laplacian": (w.laplacian, losses.laplacian(vertices, state.mesh_edges(), ~state.mesh.frozen)),
     }
     if len(freeze_pool):
         pick = torch.randint(len(freeze_pool), (min(FREEZE_POINTS_PER_STEP, len(freeze_pool)),), generator=state.generator, device=freeze_pool.device)
         terms["freeze"] = (w.freeze, losses.freeze(state.field.sdf(freeze_pool[pick])))
     if guidance is not None:
         low, high = guidance if isinstance(guidance, tuple) else (guidance, guidance)
+        # High resolution first: reference guidance then serves the low-res targets by area-averaging.
+        high_loss = high.loss(renders.sdf_high, cameras, state.iteration).loss
         terms["guidance_low"] = (w.guidance_low_res, low.loss(sdf, cameras, state.iteration).loss)
-        terms["guidance_high"] = (w.guidance_high_res, high.loss(renders.sdf_high, cameras, state.iteration).loss)
+        terms["guidance_high"] = (w.guidance_high_res, high_loss)
         if w.guidance_mesh > 0:
             terms["guidance_mesh"] = (w.guidance_mesh, high.loss(renders.mesh, cameras, state.iteration).loss)
     return terms

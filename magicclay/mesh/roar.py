@@ -674,6 +674,8 @@ def cleanup_flipped_faces(mesh: SurfaceMesh, config: RoarConfig = RoarConfig()) 
     with torch.no_grad():
         adj = build_adjacency(mesh.faces, mesh.num_vertices)
         bad = flipped_faces(mesh, adj)
+        if not bool(bad.any()):  # the usual case: the mesh comes back as it is
+            return mesh, 0
         unit, around = neighbour_normals(mesh, adj)
         reference = torch.where(bad[:, None], around, unit)
         on_bad_face = torch.zeros(adj.num_edges, dtype=torch.bool, device=mesh.device)

@@ -235,10 +235,11 @@ def render_mesh(
     mask = face_id >= 0
     covered = mask.reshape(-1).nonzero().squeeze(1)
 
-    hit_points = interpolate(vertices, rast, faces, backend=backend)
-    if smooth_normals:
-        normal = interpolate(vertex_normals(vertices, faces), rast, faces, backend=backend)
+    if smooth_normals:  # one interpolation for positions and normals
+        both = interpolate(torch.cat([vertices, vertex_normals(vertices, faces)], dim=-1), rast, faces, backend=backend)
+        hit_points, normal = both[..., :3], both[..., 3:]
     else:
+        hit_points = interpolate(vertices, rast, faces, backend=backend)
         normal = torch.where(mask[..., None], face_normals(vertices, faces)[face_id.clamp(min=0)], 0.0)
     normal = normal / normal.norm(dim=-1, keepdim=True).clamp(min=NORMAL_EPS)
 

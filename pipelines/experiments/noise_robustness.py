@@ -1,10 +1,12 @@
 """The paper's noise-robustness experiment (supplementary): reconstruct Spot from 3×3 views whose
 target renders carry Gaussian pixel noise of increasing σ, with a mesh alone, an SDF alone and
-the hybrid, and measure the L2 re-projection error on held-out views.
+the hybrid (the reconstruction loss on both its SDF and mesh renderings, as in the paper; or,
+`hybrid_sdf_guided`, on the SDF renderings only, as in the generative setting), and measure
+the L2 re-projection error of the (hybrid's) mesh on held-out views.
 
-    python pipelines/experiments/noise_robustness.py --out experiment-noise [--sigmas 0,0.1,0.3]
+    python pipelines/experiments/noise_robustness.py --out experiment-noise [--sigmas 0,1,3,5]
 
-Writes results.json, table.md and error.png into --out. All three methods start from the same
+Writes results.json, table.md and error.png into --out. All methods start from the same
 icosphere, see the same noisy targets (normal + opacity renders, noise fixed per view) and run
 the same number of iterations; errors are against clean renders of Spot.
 """
@@ -48,7 +50,9 @@ SPHERE_SUBDIVISIONS = 3
 SPHERE_RADIUS = 0.5
 LAPLACIAN_WEIGHT = 1.0
 EIKONAL_WEIGHT = 0.1
-METHODS = ("mesh", "sdf", "hybrid")
+# hybrid: the paper's setup for this experiment, the reconstruction loss on both the SDF and
+# the mesh renderings; hybrid_sdf_guided: the generative setting, guidance on the SDF only.
+METHODS = ("mesh", "sdf", "hybrid", "hybrid_sdf_guided")
 CPU_SETTINGS = {
     "schedule": {"warmup_iterations": 0, "roar_every": 25, "checkpoint_every": 0, "lr_tail_iterations": 0},
     "sdf": {"levels": 12, "log2_table_size": 16, "fit_steps": 150, "fit_batch": 4096, "fit_pool": 1 << 15},
@@ -173,7 +177,9 @@ def run_experiment(out: Path, sigmas: list[float], iterations: int, resolution: 
                 renders = render_volume(field, held_out, resolution, samples_per_ray=config.render.volume_samples,
                                         bound_radius=config.render.volume_bound_radius)
             else:
-                result = run(sphere_input(), guidance, config, camera_fn=view_batches(train))
+                mesh_weight = 1.0 if method == "hybrid" else 0.0
+                hybrid_config = apply_overrides(config, {"loss": {"guidance_mesh": mesh_weight}})
+                result = run(sphere_input(), guidance, hybrid_config, camera_fn=view_batches(train))
                 frame = Normalization.fit(sphere_input().vertices)
                 renders = render_mesh(frame.to_frame(result.mesh.vertices), result.mesh.faces, held_out, resolution)
             results["errors"][method].append(image_error({k: v.detach() for k, v in renders.items()}, clean))

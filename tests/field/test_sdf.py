@@ -2,6 +2,7 @@
 
 import math
 
+import pytest
 import torch
 
 from magicclay.field.hashgrid import HashGridConfig
@@ -84,3 +85,19 @@ def test_bias_enters_with_exact_value_and_gradient_but_no_graph():
     eikonal = (gradient.norm(dim=-1) - 1).square().mean()
     (table_grad,) = torch.autograd.grad(eikonal, [field.residual.encoding.table])
     assert torch.isfinite(table_grad).all()
+
+
+@pytest.mark.cuda
+def test_constant_point_queries_on_cuda_match_cpu():
+    from magicclay.field.sdf import SDFNetwork, SDFOf
+
+    torch.manual_seed(7)
+    network = SDFNetwork(TINY)
+    with torch.no_grad():
+        network.encoding.table.normal_()
+    field = SDFField(TINY, bias=SDFOf(network))
+    points = torch.rand(200, 3) * 2 - 1
+    expected = field.query(points)
+    got = field.cuda().query(points.cuda())
+    for a, b in zip(got, expected):
+        torch.testing.assert_close(a.cpu(), b.detach(), rtol=1e-4, atol=1e-5)
