@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import functools
 import os
+import shutil
 import warnings
 from pathlib import Path
 
@@ -46,11 +47,21 @@ def _load():
     try:
         from torch.utils import cpp_extension
 
+        _put_ninja_on_path()
         cpp_extension.load(EXTENSION_NAME, [str(SOURCE)], extra_cflags=COMPILE_FLAGS, is_python_module=False,
                            verbose=False)
     except Exception as exc:  # any build or load failure means: use the torch kernels
         return None, f"{type(exc).__name__}: {str(exc).strip().splitlines()[-1] if str(exc).strip() else ''}"
     return getattr(torch.ops, EXTENSION_NAME), None
+
+
+def _put_ninja_on_path() -> None:
+    """torch's builder runs `ninja` from PATH; the ninja wheel (a dependency) installs it next
+    to the interpreter, which is not on PATH when the venv is not activated."""
+    if shutil.which("ninja") is None:
+        import ninja
+
+        os.environ["PATH"] = ninja.BIN_DIR + os.pathsep + os.environ.get("PATH", "")
 
 
 @functools.lru_cache(maxsize=1)
