@@ -122,6 +122,22 @@ void for_each_level(int64_t levels, bool parallel, const Body& body) {
   });
 }
 
+// The Jacobian forward writes point-major (N, 3, L, F) rows: a level-by-level sweep over all
+// points would touch three cache lines per point per level, so it sweeps blocks of points
+// (each block's rows stay cached across its levels); blocks run in parallel, as they write
+// only their own points. (The backward's reads measured faster level by level.)
+constexpr int64_t kPointBlock = 512;
+
+template <typename Body>
+void for_each_point_block(int64_t n, const Body& body, int64_t levels) {
+  at::parallel_for(0, n, kPointBlock, [&](int64_t begin, int64_t end) {
+    for (int64_t start = begin; start < end; start += kPointBlock) {
+      const int64_t stop = start + kPointBlock < end ? start + kPointBlock : end;
+      for (int64_t level = 0; level < levels; ++level) body(level, start, stop);
+    }
+  });
+}
+
 Layout make_layout(const at::Tensor& resolution, const at::Tensor& offset, int64_t dense_levels, int64_t hash_mask) {
   TORCH_CHECK(resolution.device().is_cpu() && resolution.scalar_type() == at::kLong && resolution.is_contiguous(),
               "hashgrid: resolution must be a contiguous cpu int64 tensor");
@@ -357,10 +373,10 @@ void jacobian_forward_kernel(const T* __restrict__ points, const T* __restrict__
                              T* __restrict__ jacobian, int64_t n, int64_t f_runtime, const Layout& layout) {
   const int64_t f = kF > 0 ? kF : f_runtime;
   const int64_t levels = layout.levels;
-  for_each_level(levels, true, [&](int64_t level) {
+  for_each_point_block(n, [&](int64_t level, int64_t begin, int64_t end) {
     Cell<T> cell;
     T weights[kCorners], values[kCorners], gradient[3];
-    for (int64_t i = 0; i < n; ++i) {
+    for (int64_t i = begin; i < end; ++i) {
       make_cell(points + 3 * i, layout, level, cell);
 #pragma GCC unroll 8
       for (int c = 0; c < kCorners; ++c) weights[c] = cell.weight(c);
@@ -378,7 +394,7 @@ void jacobian_forward_kernel(const T* __restrict__ points, const T* __restrict__
         for (int a = 0; a < 3; ++a) j[a * levels * f + k] = gradient[a] * cell.scale[a];
       }
     }
-  });
+  }, levels);
 }
 
 std::tuple<at::Tensor, at::Tensor> hashgrid_jacobian_forward(const at::Tensor& points_in, const at::Tensor& table_in,

@@ -20,7 +20,10 @@ import torch
 SOURCE = Path(__file__).with_name("hashgrid_cpu.cpp")
 EXTENSION_NAME = "magicclay_hashgrid"
 DISABLE_ENV = "MAGICCLAY_NATIVE"
-COMPILE_FLAGS = ["-O3"]
+# OpenMP: at::parallel_for's pragmas are compiled into the extension (torch's own pool is
+# OpenMP); without the flag the kernels run on one thread whatever torch.set_num_threads says.
+COMPILE_FLAGS = ["-O3", "-fopenmp"]
+LINK_FLAGS = ["-fopenmp"]
 
 
 class NativeUnavailable(RuntimeError):
@@ -48,7 +51,8 @@ def _load():
         from torch.utils import cpp_extension
 
         _put_ninja_on_path()
-        cpp_extension.load(EXTENSION_NAME, [str(SOURCE)], extra_cflags=COMPILE_FLAGS, is_python_module=False,
+        cpp_extension.load(EXTENSION_NAME, [str(SOURCE)], extra_cflags=COMPILE_FLAGS, extra_ldflags=LINK_FLAGS,
+                           is_python_module=False,
                            verbose=False)
     except Exception as exc:  # any build or load failure means: use the torch kernels
         return None, f"{type(exc).__name__}: {str(exc).strip().splitlines()[-1] if str(exc).strip() else ''}"

@@ -162,3 +162,32 @@ def test_world_jacobian_of_module_matches_autograd():
     torch.testing.assert_close(features, reference.detach())
     (expected,) = torch.autograd.grad(reference[:, 5].sum(), query)
     torch.testing.assert_close(jacobian[:, :, 5] / grid.unit_extent, expected)
+
+
+def test_native_results_do_not_depend_on_the_thread_count():
+    native_kernels = _native_kernels()
+    grid = HashGrid(HashGridConfig(levels=6, log2_table_size=12))
+    generator = torch.Generator().manual_seed(11)
+    with torch.no_grad():
+        grid.table.normal_(generator=generator)
+    unit = torch.rand(3000, 3, generator=generator)
+    features, jacobian = native_kernels.jacobian_forward(unit, grid.table, grid.layout)
+    grad_out, grad_jacobian = torch.randn_like(features), torch.randn_like(jacobian)
+
+    def passes():
+        return (native_kernels.forward(unit, grid.table, grid.layout),
+                *native_kernels.jacobian_forward(unit, grid.table, grid.layout),
+                native_kernels.jacobian_backward(unit, grid.table, grad_out, grad_jacobian, grid.layout),
+                native_kernels.backward(unit, grid.table, torch.randn(6, 3000, 2, generator=torch.Generator().manual_seed(1)),
+                                        grid.layout, False, True)[1])
+
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        serial = passes()
+        torch.set_num_threads(2)
+        parallel = passes()
+    finally:
+        torch.set_num_threads(threads)
+    for a, b in zip(serial, parallel):
+        assert torch.equal(a, b)
