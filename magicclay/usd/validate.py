@@ -43,10 +43,15 @@ def primvar_problems(mesh: UsdGeom.Mesh) -> list[str]:
 ANONYMOUS_LAYER_MARK = "anon:"
 
 
+# Asset paths the dependency validators cannot resolve by design, and warn about as they go:
+# our in-memory layers, and UDIM patterns (valid USD; the tiles resolve per texel lookup).
+UNRESOLVABLE_BY_DESIGN = (ANONYMOUS_LAYER_MARK, "<UDIM>")
+
+
 @contextlib.contextmanager
-def _without_anonymous_layer_warnings():
-    """The dependency validators also print a warning for every anonymous layer they cannot
-    resolve; those are dropped, any other diagnostic is passed on."""
+def _without_unresolvable_asset_warnings():
+    """Drops the validators' warnings about `UNRESOLVABLE_BY_DESIGN` paths; any other
+    diagnostic is passed on."""
     delegate = UsdUtils.CoalescingDiagnosticDelegate()
     try:
         yield
@@ -54,7 +59,7 @@ def _without_anonymous_layer_warnings():
         diagnostics = delegate.TakeUncoalescedDiagnostics()
         del delegate
         for diagnostic in diagnostics:
-            if ANONYMOUS_LAYER_MARK not in diagnostic.commentary:
+            if not any(mark in diagnostic.commentary for mark in UNRESOLVABLE_BY_DESIGN):
                 Tf.Warn(diagnostic.commentary)
 
 
@@ -63,7 +68,7 @@ def validation_errors(stage: Usd.Stage) -> list[str]:
     registry = UsdValidation.ValidationRegistry()
     validators = registry.GetOrLoadAllValidators()
     context = UsdValidation.ValidationContext(validators)
-    with _without_anonymous_layer_warnings():
+    with _without_unresolvable_asset_warnings():
         errors = context.Validate(stage)
     findings = []
     for error in errors:
