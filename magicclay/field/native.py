@@ -1,9 +1,9 @@
 """Native CPU kernels of the hash grid (`hashgrid_cpu.cpp`), built on first use.
 
 The C++ source is compiled with torch's extension builder (ninja and the system C++
-compiler) into torch's extension cache (`TORCH_EXTENSIONS_DIR`, by default
-~/.cache/torch_extensions), once per machine and source version; later processes only load
-it. Where it cannot be built the hash grid falls back to its torch kernels with one warning,
+compiler) into a folder of torch's extension cache (`TORCH_EXTENSIONS_DIR`, by default
+~/.cache/torch_extensions) named after the torch and Python versions, once per machine and
+source version, with a one-line notice on stderr; later processes only load it. Where it cannot be built the hash grid falls back to its torch kernels with one warning,
 so a machine without a compiler is slower, never broken. MAGICCLAY_NATIVE=0 skips the build.
 """
 
@@ -12,6 +12,7 @@ from __future__ import annotations
 import functools
 import os
 import shutil
+import sys
 import warnings
 from pathlib import Path
 
@@ -51,12 +52,27 @@ def _load():
         from torch.utils import cpp_extension
 
         _put_ninja_on_path()
+        folder = build_directory()
+        folder.mkdir(parents=True, exist_ok=True)
+        if not _built_since_source(folder):
+            sys.stderr.write("magicclay: building the native hash-grid kernels (once per machine and version, ~30 s)\n")
         cpp_extension.load(EXTENSION_NAME, [str(SOURCE)], extra_cflags=COMPILE_FLAGS, extra_ldflags=LINK_FLAGS,
-                           is_python_module=False,
-                           verbose=False)
+                           build_directory=str(folder), is_python_module=False, verbose=False)
     except Exception as exc:  # any build or load failure means: use the torch kernels
         return None, f"{type(exc).__name__}: {str(exc).strip().splitlines()[-1] if str(exc).strip() else ''}"
     return getattr(torch.ops, EXTENSION_NAME), None
+
+
+def build_directory() -> Path:
+    """Where the kernels are built: one folder per torch and Python version."""
+    root = Path(os.environ.get("TORCH_EXTENSIONS_DIR") or Path.home() / ".cache" / "torch_extensions")
+    version = f"torch{torch.__version__}-py{sys.version_info.major}{sys.version_info.minor}"
+    return root / f"{EXTENSION_NAME}-{version.replace('+', '_')}"
+
+
+def _built_since_source(folder: Path) -> bool:
+    source_time = SOURCE.stat().st_mtime
+    return any(library.stat().st_mtime >= source_time for library in folder.glob(f"{EXTENSION_NAME}*.so"))
 
 
 def _put_ninja_on_path() -> None:
