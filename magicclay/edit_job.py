@@ -103,7 +103,7 @@ def _write_report(path: Path | None, report: dict) -> None:
 
 def _edit(request: EditRequest) -> dict:
     from magicclay.hybrid.loop import resolve_device, run
-    from magicclay.usd.bake import Appearance
+    from magicclay.usd.bake import Appearance, frozen_texture
     from magicclay.usd.commit import commit_edit
     from magicclay.usd.history import check_root_can_take_history
 
@@ -118,7 +118,8 @@ def _edit(request: EditRequest) -> dict:
         edit_input = read_edit_input(stage, request.prim, request.selection)
         guidance, provenance = build_guidance(request, edit_input, device)
         checkpoint = history_folder(root_path) / "checkpoints" / f"{_run_key(request, edit_input)}.pt"
-        result = run(edit_input, guidance, request.config, [ProgressPrinter()], checkpoint_path=checkpoint, resume=request.resume)
+        result = run(edit_input, guidance, request.config, [ProgressPrinter()], checkpoint_path=checkpoint,
+                     resume=request.resume, texture=frozen_texture(stage, edit_input))
         label = request.label or request.prompt or (request.reference.stem if request.reference else "edit")
         appearance = Appearance(
             color_fn=result.appearance,

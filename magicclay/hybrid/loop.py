@@ -31,6 +31,7 @@ from magicclay.mesh.adjacency import build_adjacency
 from magicclay.mesh.optim import MeshAdamConfig, adam_step, init_state, strip_state
 from magicclay.mesh.roar import RoarConfig, cleanup_flipped_faces, roar_round
 from magicclay.render.camera import CameraRanges, Cameras, sample_cameras
+from magicclay.render.mesh_renderer import MeshTexture
 
 # Per-iteration subset of the freeze point pool: the pool is drawn once, each step samples
 # this many (the paper's 100k points per step do not fit a CPU budget).
@@ -84,11 +85,15 @@ def run(
     checkpoint_path: Path | None = None,
     resume: bool = False,
     camera_fn: Callable[[int, torch.Generator], Cameras] | None = None,
+    texture=None,
 ) -> EditResult:
     """Optimise the selected region of `edit_input` (anything with `surface_mesh(device)` and
     `up_axis`) toward `guidance`: one backend for both SDF renders, or a (low-res, high-res)
     pair. `camera_fn(iteration, generator)` replaces the random camera rig (e.g. a fixed set
-    of views for reconstruction). Deterministic for a given `config.seed` on CPU."""
+    of views for reconstruction). `texture` (e.g. `magicclay.usd.bake.FrozenTexture`: uv
+    (T,3,2), linear image (H,W,3) row 0 on top, usable (T,) over the input's triangles) draws
+    the kept faces in the mesh render, so the appearance field learns the colours around the
+    selection. Deterministic for a given `config.seed` on CPU."""
     started = time.monotonic()
     device = resolve_device(config.device)
     sinks = list(events)
@@ -104,9 +109,10 @@ def run(
         else:
             state = _start(original, frame, config, device, sinks, stop)
         freeze_pool = _freeze_pool(state.mesh, config, state.generator)
+        look = _KeptLook.of(texture, device)
         while state.iteration < config.schedule.iterations:
             state.iteration += 1
-            event = _step(state, guidance, config, up_axis, freeze_pool, camera_fn)
+            event = _step(state, guidance, config, up_axis, freeze_pool, camera_fn, look)
             state.history(event)
             for sink in sinks:
                 sink(event)
@@ -169,6 +175,28 @@ def _start_shell(original: SurfaceMesh, frame: Normalization, config: EditConfig
     return _State(mesh, field_, optimizer, generator, 0, LossHistory())
 
 
+@dataclass
+class _KeptLook:
+    """The input texture as tensors: uv (T,3,2), image (H,W,3), usable (T,) over input triangles."""
+
+    uv: torch.Tensor
+    image: torch.Tensor
+    usable: torch.Tensor
+
+    @classmethod
+    def of(cls, texture, device) -> "_KeptLook | None":
+        if texture is None:
+            return None
+        return cls(*(torch.as_tensor(a).to(device) for a in (texture.uv, texture.image, texture.usable)))
+
+    def on(self, mesh: SurfaceMesh) -> MeshTexture:
+        """Texture on the mesh's original, fully frozen faces (they never change)."""
+        source = mesh.face_attrs["source_triangle"]
+        picked = source.clamp(min=0)
+        kept = (source >= 0) & mesh.frozen[mesh.faces].all(dim=1) & self.usable[picked]
+        return MeshTexture(uv=self.uv[picked], image=self.image, faces=kept)
+
+
 def _freeze_pool(mesh: SurfaceMesh, config: EditConfig, generator: torch.Generator) -> torch.Tensor:
     """Area-sampled points on fully frozen faces; they never move, so one pool serves the run."""
     frozen_faces = mesh.faces[mesh.frozen[mesh.faces].all(dim=1)]
@@ -178,7 +206,8 @@ def _freeze_pool(mesh: SurfaceMesh, config: EditConfig, generator: torch.Generat
     return sample_surface(mesh.vertices, frozen_faces, config.loss.freeze_samples, pool_generator)
 
 
-def _step(state: _State, guidance, config: EditConfig, up_axis: str, freeze_pool: torch.Tensor, camera_fn) -> IterationEvent:
+def _step(state: _State, guidance, config: EditConfig, up_axis: str, freeze_pool: torch.Tensor, camera_fn,
+          look: "_KeptLook | None") -> IterationEvent:
     schedule = config.schedule
     guided = guidance is not None and state.iteration > schedule.warmup_iterations
     if camera_fn is not None:
@@ -186,7 +215,8 @@ def _step(state: _State, guidance, config: EditConfig, up_axis: str, freeze_pool
     else:
         cameras = sample_cameras(config.render.batch, state.generator, _ranges(config), up_axis=up_axis)
     vertices = state.mesh.vertices.detach().requires_grad_(True)
-    renders = render_all(vertices, state.mesh.faces, state.field, cameras, config.render)
+    texture = look.on(state.mesh) if look is not None else None
+    renders = render_all(vertices, state.mesh.faces, state.field, cameras, config.render, texture)
     terms = _loss_terms(state, renders, vertices, cameras, guidance if guided else None, config, freeze_pool)
     total = sum(weight * value for weight, value in terms.values())
     if not torch.isfinite(total):

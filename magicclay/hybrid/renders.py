@@ -10,7 +10,7 @@ import torch
 from magicclay.field.sdf import SDFField
 from magicclay.hybrid.config import RenderConfig
 from magicclay.render.camera import Cameras
-from magicclay.render.mesh_renderer import render_mesh
+from magicclay.render.mesh_renderer import MeshTexture, render_mesh
 from magicclay.render.volume import DEFAULT_PRUNE_WEIGHT, MeshGuidedConfig, render_mesh_guided, render_volume
 
 
@@ -23,8 +23,10 @@ class RenderSet:
     hit_points: torch.Tensor  # (N, 3) detached mesh hit points (for Eikonal samples)
 
 
-def render_all(vertices: torch.Tensor, faces: torch.Tensor, field: SDFField, cameras: Cameras, config: RenderConfig) -> RenderSet:
-    mesh = render_mesh(vertices, faces, cameras, config.mesh_resolution, color_fn=field.rgb)
+def render_all(vertices: torch.Tensor, faces: torch.Tensor, field: SDFField, cameras: Cameras, config: RenderConfig,
+               texture: MeshTexture | None = None) -> RenderSet:
+    """`texture` colours its faces in the mesh render (the field colours the rest)."""
+    mesh = render_mesh(vertices, faces, cameras, config.mesh_resolution, color_fn=field.rgb, texture=texture)
     covered = mesh["face_id"] >= 0
     sdf_low = render_volume(
         field, cameras, config.sdf_resolution, samples_per_ray=config.volume_samples,

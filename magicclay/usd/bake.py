@@ -426,6 +426,50 @@ def existing_tiles(stage: Usd.Stage, binding: TextureBinding) -> dict[int, str]:
     return tiles
 
 
+@dataclass
+class FrozenTexture:
+    """The input's diffuse texture, for drawing kept faces during the optimisation so that the
+    appearance field learns the colours around the selection (the new faces are baked from it).
+
+    uv (T, 3, 2) float32 texcoords of every input triangle corner (v up); image (H, W, 3)
+    float32 linear, row 0 = top; usable (T,) bool: triangles whose corners address `image`
+    (for a UDIM texture, tile 1001 only).
+    """
+
+    uv: np.ndarray
+    image: np.ndarray
+    usable: np.ndarray
+
+
+def frozen_texture(stage: Usd.Stage, edit_input: EditInput) -> FrozenTexture | None:
+    """The bound diffuse texture as a `FrozenTexture`, or None for untextured inputs."""
+    binding = find_diffuse_texture(stage, edit_input.material_binding)
+    if binding is None or binding.primvar not in edit_input.primvars:
+        return None
+    primvar = edit_input.primvars[binding.primvar]
+    uv = primvar.values[corner_value_ids(primvar, edit_input)[edit_input.tri_corner]].astype(np.float32)
+    is_udim = UDIM_PATTERN in binding.authored_file
+    source = existing_tiles(stage, binding).get(UDIM_ORIGINAL) if is_udim else binding.resolved_file
+    if source is None:
+        return None
+    texels, encoding = _stored_texels(binding, source)
+    if encoding == SRGB:
+        texels = oiio.ImageBufAlgo.colorconvert(oiio.ImageBuf(np.ascontiguousarray(texels)), OIIO_SRGB,
+                                                OIIO_LINEAR).get_pixels(oiio.FLOAT)
+    usable = ((uv >= 0.0) & (uv <= 1.0)).all(axis=(1, 2)) if is_udim else np.ones(len(uv), dtype=bool)
+    # read_texels puts v = 0 in row 0; the renderer's images have row 0 at the top.
+    return FrozenTexture(uv=uv, image=np.ascontiguousarray(texels[::-1, :, :3], dtype=np.float32), usable=usable)
+
+
+def _stored_texels(binding: TextureBinding, resolved_file: str) -> tuple[np.ndarray, str]:
+    """(H, W, C) float32 texels as stored (row 0 at v = 0) of one tile, and their encoding."""
+    with tempfile.TemporaryDirectory() as folder:
+        local = Path(folder) / f"original{Path(binding.authored_file).suffix}"
+        local.write_bytes(asset_bytes(resolved_file))
+        texels, spec = read_texels(local)
+    return texels, _source_encoding(binding.source_color_space, spec)
+
+
 def _original_tile(binding: TextureBinding, name: str, texture_format: str,
                    resolved_file: str | None = None) -> tuple[TextureFile, tuple[int, int]]:
     """A tile of the original texture (`resolved_file`, default the binding's file): its bytes
@@ -433,11 +477,7 @@ def _original_tile(binding: TextureBinding, name: str, texture_format: str,
     resampled). Also returns the tile's (height, width)."""
     data = asset_bytes(resolved_file or binding.resolved_file)
     suffix = Path(binding.authored_file).suffix
-    with tempfile.TemporaryDirectory() as folder:
-        local = Path(folder) / f"original{suffix}"
-        local.write_bytes(data)
-        texels, spec = read_texels(local)
-    encoding = _source_encoding(binding.source_color_space, spec)
+    texels, encoding = _stored_texels(binding, resolved_file or binding.resolved_file)
     size = texels.shape[:2]
     same_format = suffix.lower().lstrip(".") == texture_format and encoding == FORMAT_ENCODING[texture_format]
     if same_format:

@@ -68,6 +68,28 @@ def test_guidance_on_the_mesh_render_is_opt_in():
     assert "guidance_mesh" in history.terms and all(v > 0 for v in history.terms["guidance_mesh"][-2:])
 
 
+def test_kept_faces_drawn_with_the_input_texture_teach_the_field_their_colour():
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from tests.hybrid.helpers import sample_triangles
+
+    mesh = cap_input().mesh
+    kept = mesh.frozen[mesh.faces].all(dim=1)
+    red = SimpleNamespace(uv=np.full((len(mesh.faces), 3, 2), 0.5, dtype=np.float32),
+                          image=np.tile(np.array([1.0, 0.0, 0.0], dtype=np.float32), (4, 4, 1)),
+                          usable=np.ones(len(mesh.faces), dtype=bool))
+    points = sample_triangles(mesh.vertices, mesh.faces[kept], 2000)
+    config = tiny_config(schedule={"iterations": 30})
+    redness = []
+    for texture in (red, None):
+        rgb = run(cap_input(), None, config, texture=texture).appearance(points)
+        redness.append(float((rgb[:, 0] - rgb[:, 1:].mean(dim=1)).mean()))
+    # The untextured field stays near grey; the textured one turns red on the kept surface.
+    assert redness[0] > redness[1] + 0.1, redness
+
+
 def test_same_seed_same_result():
     a = run(cap_input(), _reference_guidance(), tiny_config())
     b = run(cap_input(), _reference_guidance(), tiny_config())

@@ -378,3 +378,37 @@ def test_exr_over_an_srgb_texture_converts_tile_1001_texel_for_texel(tmp_path):
     original, original_spec = linear_texels(shared_data("spot", "spot_texture.png"))
     assert str(spec.format) == "half" and (spec.width, spec.height) == (original_spec.width, original_spec.height)
     np.testing.assert_allclose(converted, original[..., :3], rtol=HALF_RELATIVE_ERROR, atol=1e-7)
+
+
+def test_frozen_texture_of_spot_is_its_linear_texture_on_every_triangle(tmp_path):
+    from magicclay.render.mesh_renderer import MeshTexture, _texture_colors
+    from magicclay.usd.bake import frozen_texture
+
+    stage_path, prim = spot_stage(tmp_path)
+    stage = Usd.Stage.Open(str(stage_path))
+    edit_input = read_edit_input(stage, prim, require_selection=False)
+    look = frozen_texture(stage, edit_input)
+    stored, _ = read_texels(shared_data("spot", "spot_texture.png"))
+    assert look.uv.shape == (len(edit_input.triangles), 3, 2) and look.usable.all()
+    assert look.image.shape == stored[..., :3].shape and look.image.dtype == np.float32
+    # sRGB decoded to linear: darker on average, same extremes, rows flipped to row 0 = top.
+    srgb = stored[::-1, :, :3]
+    linear = np.where(srgb <= 0.04045, srgb / 12.92, ((srgb + 0.055) / 1.055) ** 2.4)
+    np.testing.assert_allclose(look.image, linear, atol=2e-3)
+    # The renderer's texture lookup at a triangle's centroid reads the texel under its st.
+    triangle = 100
+    centre = torch.tensor([[1 / 3, 1 / 3]])
+    mesh_texture = MeshTexture(torch.from_numpy(look.uv), torch.from_numpy(look.image), torch.ones(len(look.uv), dtype=torch.bool))
+    colour = _texture_colors(mesh_texture, torch.tensor([triangle]), centre)[0].numpy()
+    u, v = look.uv[triangle].mean(axis=0)
+    height, width = look.image.shape[:2]
+    texel = look.image[int((1 - v) * height), int(u * width)]
+    np.testing.assert_allclose(colour, texel, atol=0.05)
+
+
+def test_untextured_input_has_no_frozen_texture(tmp_path):
+    from magicclay.usd.bake import frozen_texture
+
+    stage_path, prim = quad_stage(tmp_path)
+    stage = Usd.Stage.Open(str(stage_path))
+    assert frozen_texture(stage, read_edit_input(stage, prim, require_selection=False)) is None
