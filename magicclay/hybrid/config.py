@@ -40,6 +40,10 @@ class FieldSettings:
     fit_steps: int = 800
     fit_batch: int = 1 << 14  # volume and near-surface samples per fit step (as many on the surface)
     fit_pool: int = 1 << 17  # signed-distance samples computed once before the fit
+    # Textured inputs: the appearance field is first fitted to the texture on the kept faces
+    # (the consistency terms alone teach it too slowly for short runs).
+    color_fit_steps: int = 200
+    color_fit_samples: int = 1 << 15
 
 
 @dataclass

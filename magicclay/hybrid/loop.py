@@ -31,11 +31,13 @@ from magicclay.mesh.adjacency import build_adjacency
 from magicclay.mesh.optim import MeshAdamConfig, adam_step, init_state, strip_state
 from magicclay.mesh.roar import RoarConfig, cleanup_flipped_faces, roar_round
 from magicclay.render.camera import CameraRanges, Cameras, sample_cameras
-from magicclay.render.mesh_renderer import MeshTexture
+from magicclay.render.mesh_renderer import MeshTexture, texture_colors
 
 # Per-iteration subset of the freeze point pool: the pool is drawn once, each step samples
 # this many (the paper's 100k points per step do not fit a CPU budget).
 FREEZE_POINTS_PER_STEP = 8192
+# Points per step of the colour fit to the input texture.
+COLOR_FIT_BATCH = 4096
 
 
 @dataclass
@@ -104,12 +106,12 @@ def run(
     up_axis = getattr(edit_input, "up_axis", "Y")
     stop = _StopFlag()
     with stop.installed():
+        look = _KeptLook.of(texture, device)
         if resume and checkpoint_path is not None and checkpoint_path.exists():
             state = _resume(checkpoint_path, original, frame, config, device)
         else:
-            state = _start(original, frame, config, device, sinks, stop)
+            state = _start(original, frame, config, device, sinks, stop, look)
         freeze_pool = _freeze_pool(state.mesh, config, state.generator)
-        look = _KeptLook.of(texture, device)
         while state.iteration < config.schedule.iterations:
             state.iteration += 1
             event = _step(state, guidance, config, up_axis, freeze_pool, camera_fn, look)
@@ -124,28 +126,52 @@ def run(
     return _finish(state, original, frame, started, device)
 
 
-def _start(original: SurfaceMesh, frame: Normalization, config: EditConfig, device, sinks, stop: "_StopFlag") -> _State:
+def _start(original: SurfaceMesh, frame: Normalization, config: EditConfig, device, sinks, stop: "_StopFlag",
+           look: "_KeptLook | None") -> _State:
     torch.manual_seed(config.seed)
     generator = torch.Generator(device=device).manual_seed(config.seed)
     mesh = replace(original, vertices=frame.to_frame(original.vertices))
     field_ = fit_sdf(mesh.vertices, mesh.faces, fit_config(config), generator, _fit_progress(mesh, sinks, stop))
+    if look is not None and config.sdf.color_fit_steps > 0:
+        points, colors = look.samples(mesh, config.sdf.color_fit_samples, generator)
+        fit_colors(field_, points, colors, config, generator, _fit_progress(mesh, sinks, stop, "color_fit"))
     groups = field_.param_groups(config.sdf_optim.grid_lr, config.sdf_optim.mlp_lr)
     optimizer = torch.optim.Adam(groups, betas=config.sdf_optim.betas, eps=config.sdf_optim.eps)
     return _State(init_state(mesh), field_, optimizer, generator, 0, LossHistory())
 
 
-def _fit_progress(mesh: SurfaceMesh, sinks: list[EventSink], stop: "_StopFlag") -> Callable[[int, int, float], None]:
-    """Fit steps go to the sinks as FIT_PHASE events; a stop request ends the fit (nothing to
-    checkpoint yet: a rerun starts over)."""
+def _fit_progress(mesh: SurfaceMesh, sinks: list[EventSink], stop: "_StopFlag",
+                  name: str = "fit") -> Callable[[int, int, float], None]:
+    """Fit steps go to the sinks as FIT_PHASE events with loss `name`; a stop request ends the
+    fit (nothing to checkpoint yet: a rerun starts over)."""
 
     def progress(step: int, steps: int, loss: float) -> None:
-        event = IterationEvent(step, steps, {"fit": loss}, mesh.num_faces, mesh.num_vertices, FIT_PHASE)
+        event = IterationEvent(step, steps, {name: loss}, mesh.num_faces, mesh.num_vertices, FIT_PHASE)
         for sink in sinks:
             sink(event)
         if stop.requested:
             raise Interrupted(f"interrupted during the SDF fit (step {step}/{steps}); nothing to resume, rerun the edit")
 
     return progress
+
+
+def fit_colors(field_: SDFField, points: torch.Tensor, colors: torch.Tensor, config: EditConfig,
+               generator: torch.Generator, progress: Callable[[int, int, float], None] | None = None) -> None:
+    """Fit the field's colour (residual grid + RGB head) to colors (N,3) at points (N,3). The
+    residual's SDF output layer is still zero, so the SDF does not move."""
+    residual = field_.residual
+    optimizer = torch.optim.Adam([{"params": residual.grid_parameters(), "lr": config.sdf_optim.grid_lr},
+                                  {"params": list(residual.rgb_head.parameters()), "lr": config.sdf_optim.mlp_lr}],
+                                 betas=config.sdf_optim.betas, eps=config.sdf_optim.eps)
+    steps = config.sdf.color_fit_steps
+    for step in range(steps):
+        pick = torch.randint(len(points), (min(COLOR_FIT_BATCH, len(points)),), generator=generator, device=points.device)
+        loss = (field_.rgb(points[pick]) - colors[pick]).square().mean()
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        if progress is not None:
+            progress(step + 1, steps, float(loss.detach()))
 
 
 def field_config(config: EditConfig) -> FieldConfig:
@@ -188,6 +214,19 @@ class _KeptLook:
         if texture is None:
             return None
         return cls(*(torch.as_tensor(a).to(device) for a in (texture.uv, texture.image, texture.usable)))
+
+    def samples(self, mesh: SurfaceMesh, count: int, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+        """Area-uniform points (count, 3) on the textured faces of `mesh` and their colours (count, 3)."""
+        texture = self.on(mesh)
+        faces = texture.faces.nonzero().squeeze(1)
+        corners = mesh.vertices[mesh.faces[faces]]
+        area = torch.linalg.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0], dim=-1).norm(dim=-1)
+        pick = torch.multinomial(area, count, replacement=True, generator=generator)
+        bary = torch.rand(count, 2, generator=generator, device=mesh.device, dtype=mesh.vertices.dtype)
+        bary = torch.where(bary.sum(1, keepdim=True) > 1.0, 1.0 - bary, bary)
+        chosen = corners[pick]
+        points = bary[:, :1] * chosen[:, 0] + bary[:, 1:] * chosen[:, 1] + (1.0 - bary.sum(1, keepdim=True)) * chosen[:, 2]
+        return points, texture_colors(texture, faces[pick], bary)
 
     def on(self, mesh: SurfaceMesh) -> MeshTexture:
         """Texture on the mesh's original, fully frozen faces (they never change)."""

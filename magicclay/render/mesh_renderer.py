@@ -180,11 +180,13 @@ def _pixel_colors(vertices, faces, rast, covered, color_fn, mesh_texture, settin
         out = out.index_put((field_px,), field.to(out.dtype))
     if mesh_texture is not None and bool(textured.any()):
         tex_px = textured.nonzero().squeeze(1)
-        out = out.index_put((tex_px,), _texture_colors(mesh_texture, face_id[tex_px], uv[tex_px]).to(out.dtype))
+        out = out.index_put((tex_px,), texture_colors(mesh_texture, face_id[tex_px], uv[tex_px]).to(out.dtype))
     return out
 
 
-def _texture_colors(mesh_texture: MeshTexture, face_id: Tensor, bary: Tensor) -> Tensor:
+def texture_colors(mesh_texture: MeshTexture, face_id: Tensor, bary: Tensor) -> Tensor:
+    """Texture colours (N, C) at points with faces face_id (N,) and barycentrics bary (N, 2) of
+    corners 0 and 1 (corner 2 gets 1 - sum), filtered bilinearly."""
     corner_uv = mesh_texture.uv.to(bary.device)[face_id]
     weights = torch.cat([bary, 1.0 - bary.sum(-1, keepdim=True)], dim=-1)
     uv = (corner_uv * weights[..., None].to(corner_uv.dtype)).sum(1)

@@ -381,7 +381,7 @@ def test_exr_over_an_srgb_texture_converts_tile_1001_texel_for_texel(tmp_path):
 
 
 def test_frozen_texture_of_spot_is_its_linear_texture_on_every_triangle(tmp_path):
-    from magicclay.render.mesh_renderer import MeshTexture, _texture_colors
+    from magicclay.render.mesh_renderer import MeshTexture, texture_colors
     from magicclay.usd.bake import frozen_texture
 
     stage_path, prim = spot_stage(tmp_path)
@@ -399,7 +399,7 @@ def test_frozen_texture_of_spot_is_its_linear_texture_on_every_triangle(tmp_path
     triangle = 100
     centre = torch.tensor([[1 / 3, 1 / 3]])
     mesh_texture = MeshTexture(torch.from_numpy(look.uv), torch.from_numpy(look.image), torch.ones(len(look.uv), dtype=torch.bool))
-    colour = _texture_colors(mesh_texture, torch.tensor([triangle]), centre)[0].numpy()
+    colour = texture_colors(mesh_texture, torch.tensor([triangle]), centre)[0].numpy()
     u, v = look.uv[triangle].mean(axis=0)
     height, width = look.image.shape[:2]
     texel = look.image[int((1 - v) * height), int(u * width)]
