@@ -118,8 +118,9 @@ def _edit(request: EditRequest) -> dict:
         edit_input = read_edit_input(stage, request.prim, request.selection)
         guidance, provenance = build_guidance(request, edit_input, device)
         checkpoint = history_folder(root_path) / "checkpoints" / f"{_run_key(request, edit_input)}.pt"
+        texture = frozen_texture(stage, edit_input)
         result = run(edit_input, guidance, request.config, [ProgressPrinter()], checkpoint_path=checkpoint,
-                     resume=request.resume, texture=frozen_texture(stage, edit_input))
+                     resume=request.resume, texture=texture)
         label = request.label or request.prompt or (request.reference.stem if request.reference else "edit")
         appearance = Appearance(
             color_fn=result.appearance,
@@ -156,7 +157,9 @@ def _edit(request: EditRequest) -> dict:
 
         before = edit_input.surface_mesh()
         after = mesh_to_device(result.mesh, "cpu")
-        report["previews"] = [str(p) for p in write_previews(request.preview, before, after, result.history, edit_input.up_axis)]
+        previews = write_previews(request.preview, before, after, result.history, edit_input.up_axis,
+                                  appearance=result.appearance, texture=texture)
+        report["previews"] = [str(p) for p in previews]
     return report
 
 

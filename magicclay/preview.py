@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import torch
 
 from magicclay.hybrid.events import LossHistory
+from magicclay.hybrid.loop import KeptTexture
 from magicclay.hybrid.normalize import Normalization
 from magicclay.mesh import SurfaceMesh
 from magicclay.mesh.geometry import face_areas
@@ -28,8 +30,13 @@ EDIT_TINT = np.array([1.0, 0.55, 0.25])
 
 
 def turntable(mesh: SurfaceMesh, frame: Normalization, up_axis: str, views: int = TURNTABLE_VIEWS,
-              resolution: int = TURNTABLE_RESOLUTION, face_colors: torch.Tensor | None = None) -> np.ndarray:
-    """(resolution, views·resolution, 3) float image in [0, 1]: Lambert-shaded views around the mesh."""
+              resolution: int = TURNTABLE_RESOLUTION, face_colors: torch.Tensor | None = None,
+              color_fn: Callable[[torch.Tensor], torch.Tensor] | None = None,
+              texture: KeptTexture | None = None) -> np.ndarray:
+    """(resolution, views·resolution, 3) float image in [0, 1]: Lambert-shaded views around the mesh.
+
+    Base colour: white, or `face_colors` (F, 3), or the edit's look: `color_fn` (local points ->
+    linear RGB, the appearance field) with `texture` on the kept faces."""
     vertices = frame.to_frame(mesh.vertices.detach().float())
     azimuth = torch.arange(views, dtype=torch.float32) * (2 * math.pi / views)
     cameras = orbit_cameras(
@@ -40,13 +47,17 @@ def turntable(mesh: SurfaceMesh, frame: Normalization, up_axis: str, views: int 
         up_axis=up_axis,
         device=vertices.device,
     )
+    field = (lambda points: color_fn(frame.to_local(points))) if color_fn is not None else None
     with torch.no_grad():
-        out = render_mesh(vertices, mesh.faces, cameras, resolution)
+        out = render_mesh(vertices, mesh.faces, cameras, resolution, color_fn=field,
+                          texture=texture.on(mesh) if texture is not None else None)
     light = torch.tensor(LIGHT) / torch.tensor(LIGHT).norm()
     camera_light = _camera_space_light(cameras, light)
     shade = AMBIENT + (1 - AMBIENT) * (out["normal"] * camera_light[:, None, None, :]).sum(-1).abs()
     base = torch.ones_like(out["normal"])
-    if face_colors is not None:
+    if color_fn is not None or texture is not None:
+        base = torch.where((out["face_id"] >= 0)[..., None], out["rgb"], base)
+    elif face_colors is not None:
         ids = out["face_id"].clamp(min=0)
         base = torch.where((out["face_id"] >= 0)[..., None], face_colors[ids], base)
     opacity = out["opacity"].clamp(0, 1)
@@ -108,14 +119,19 @@ def loss_plot(history: LossHistory, path: Path) -> None:
     plt.close(figure)
 
 
-def write_previews(folder: Path, before: SurfaceMesh, after: SurfaceMesh, history: LossHistory, up_axis: str) -> list[Path]:
-    """before.png, after.png, density.png, losses.png in `folder`."""
+def write_previews(folder: Path, before: SurfaceMesh, after: SurfaceMesh, history: LossHistory, up_axis: str,
+                   appearance: Callable[[torch.Tensor], torch.Tensor] | None = None, texture=None) -> list[Path]:
+    """before.png, after.png, density.png, losses.png in `folder`; with the edit's
+    `appearance` (and the input's `texture`, e.g. `FrozenTexture`) also after_color.png."""
     frame = Normalization.fit(before.vertices.float())
     paths = {
         "before.png": turntable(before, frame, up_axis, face_colors=region_colors(before)),
         "after.png": turntable(after, frame, up_axis, face_colors=region_colors(after)),
         "density.png": turntable(after, frame, up_axis, face_colors=density_colors(after)),
     }
+    if appearance is not None:
+        kept = KeptTexture.of(texture, after.device)
+        paths["after_color.png"] = turntable(after, frame, up_axis, color_fn=appearance, texture=kept)
     written = []
     for name, image in paths.items():
         write_png(folder / name, image)

@@ -106,7 +106,7 @@ def run(
     up_axis = getattr(edit_input, "up_axis", "Y")
     stop = _StopFlag()
     with stop.installed():
-        look = _KeptLook.of(texture, device)
+        look = KeptTexture.of(texture, device)
         if resume and checkpoint_path is not None and checkpoint_path.exists():
             state = _resume(checkpoint_path, original, frame, config, device)
         else:
@@ -127,7 +127,7 @@ def run(
 
 
 def _start(original: SurfaceMesh, frame: Normalization, config: EditConfig, device, sinks, stop: "_StopFlag",
-           look: "_KeptLook | None") -> _State:
+           look: "KeptTexture | None") -> _State:
     torch.manual_seed(config.seed)
     generator = torch.Generator(device=device).manual_seed(config.seed)
     mesh = replace(original, vertices=frame.to_frame(original.vertices))
@@ -202,15 +202,16 @@ def _start_shell(original: SurfaceMesh, frame: Normalization, config: EditConfig
 
 
 @dataclass
-class _KeptLook:
-    """The input texture as tensors: uv (T,3,2), image (H,W,3), usable (T,) over input triangles."""
+class KeptTexture:
+    """The input texture as tensors (uv (T,3,2), image (H,W,3), usable (T,) over the input's
+    triangles), drawn on the kept faces of any mesh that descends from the input."""
 
     uv: torch.Tensor
     image: torch.Tensor
     usable: torch.Tensor
 
     @classmethod
-    def of(cls, texture, device) -> "_KeptLook | None":
+    def of(cls, texture, device) -> "KeptTexture | None":
         if texture is None:
             return None
         return cls(*(torch.as_tensor(a).to(device) for a in (texture.uv, texture.image, texture.usable)))
@@ -246,7 +247,7 @@ def _freeze_pool(mesh: SurfaceMesh, config: EditConfig, generator: torch.Generat
 
 
 def _step(state: _State, guidance, config: EditConfig, up_axis: str, freeze_pool: torch.Tensor, camera_fn,
-          look: "_KeptLook | None") -> IterationEvent:
+          look: "KeptTexture | None") -> IterationEvent:
     schedule = config.schedule
     guided = guidance is not None and state.iteration > schedule.warmup_iterations
     if camera_fn is not None:
