@@ -2,7 +2,8 @@
 
 The run uses the demo's CPU-sized field and sampling (magicclay.demo.DEMO_SETTINGS) with the
 renders at 128² (64² in quick mode), reference guidance toward Spot-with-a-horn, and times
-guided iterations after a short warm-up; the SDF fit is excluded.
+guided iterations after a short warm-up, with the kept faces textured as in `edit`; the SDF
+and colour fits are excluded.
 """
 
 from __future__ import annotations
@@ -27,7 +28,9 @@ def run_benchmarks(quick: bool, device: str) -> dict:
     from magicclay.demo import DEMO_SETTINGS, build_demo_stage, write_target
     from magicclay.edit_job import EditRequest, build_config, build_guidance
     from magicclay.hybrid.loop import run
+    from magicclay.usd.bake import frozen_texture
     from magicclay.usd.read import read_edit_input
+    from magicclay.usd.stage import open_stage
 
     resolution = QUICK_RESOLUTION if quick else FULL_RESOLUTION
     with tempfile.TemporaryDirectory() as folder:
@@ -39,7 +42,9 @@ def run_benchmarks(quick: bool, device: str) -> dict:
         config = apply_overrides(config, {"schedule": {"warmup_iterations": WARMUP_ITERATIONS, "checkpoint_every": 0},
                                           "render": {"sdf_resolution": min(resolution, config.render.sdf_resolution)}})
         request = EditRequest(stage=stage, prim=prim, reference=target, config=config)
-        edit_input = read_edit_input(stage, prim)
+        opened = open_stage(stage)
+        edit_input = read_edit_input(opened, prim)
+        texture = frozen_texture(opened, edit_input)
         guidance, _ = build_guidance(request, edit_input, torch.device(device))
         stamps: list[float] = []
 
@@ -50,7 +55,7 @@ def run_benchmarks(quick: bool, device: str) -> dict:
                 torch.cuda.synchronize()
             stamps.append(time.perf_counter())
 
-        run(edit_input, guidance, config, [clock])
+        run(edit_input, guidance, config, [clock], texture=texture)
     timed = stamps[WARMUP_ITERATIONS:]
     seconds = (timed[-1] - stamps[WARMUP_ITERATIONS - 1]) / len(timed)
     return {f"hybrid_iter_{resolution}_s": seconds, "hybrid_faces": len(edit_input.counts)}

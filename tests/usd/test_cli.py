@@ -57,3 +57,9 @@ def test_demo_smoke_run(tmp_path, capsys):
     report = json.loads((tmp_path / "demo" / "report.json").read_text())
     assert report["frozen_max_abs_change"] == 0.0 and report["iterations"] == 3
     assert (tmp_path / "demo" / "previews" / "after.png").exists()
+    # The colour preview shows Spot's texture: its dark spots and light body both appear.
+    from magicclay.usd.bake import read_texels
+
+    colour, _ = read_texels(tmp_path / "demo" / "previews" / "after_color.png")
+    body = colour[..., :3].mean(axis=-1)
+    assert (body < 0.2).mean() > 0.005 and ((body > 0.7) & (body < 0.99)).mean() > 0.05

@@ -1,0 +1,18 @@
+"""`magicclay-usd bench --quick --only hybrid` runs the real edit path and reports its keys."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from magicclay.cli import main
+
+
+@pytest.mark.slow
+def test_quick_hybrid_bench_reports_seconds_per_iteration(tmp_path, capsys):
+    report = tmp_path / "bench.json"
+    assert main(["bench", "--quick", "--only", "hybrid", "--json", str(report)]) == 0
+    results = json.loads(report.read_text())
+    assert 0 < results["hybrid_iter_64_s"] < 60 and results["hybrid_faces"] == 5856
+    assert results["hashgrid_kernels"] in ("native", "torch") and results["cpu_threads"] >= 1
