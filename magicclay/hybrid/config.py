@@ -41,8 +41,10 @@ class FieldSettings:
     fit_batch: int = 1 << 14  # volume and near-surface samples per fit step (as many on the surface)
     fit_pool: int = 1 << 17  # signed-distance samples computed once before the fit
     # Textured inputs: the appearance field is first fitted to the texture on the kept faces
-    # (the consistency terms alone teach it too slowly for short runs).
-    color_fit_steps: int = 200
+    # (the consistency terms alone teach it too slowly for short runs). The fit moves the grid
+    # the SDF shares, so it is kept short: on the demo edit 60 steps fit the seam's colours as
+    # well as 200 (error 0.095 vs 0.097) and cost the horn less (Chamfer 58% vs 52% lower).
+    color_fit_steps: int = 60
     color_fit_samples: int = 1 << 15
 
 
