@@ -1,4 +1,4 @@
-"""`run`: the MagicClay optimisation of one edit — read → fit → warm up → guided steps + ROAR.
+"""`run`: the MagicClay optimisation of one edit — read → fit (SDF, then colour on textured inputs) → warm up → guided steps + ROAR.
 
 Data flows one way: the welded input mesh goes in, an edited `SurfaceMesh` in the input's
 coordinates (frozen rows restored bit-for-bit) and an appearance function come out.
