@@ -150,7 +150,8 @@ def _fit_progress(mesh: SurfaceMesh, sinks: list[EventSink], stop: "_StopFlag",
         for sink in sinks:
             sink(event)
         if stop.requested:
-            raise Interrupted(f"interrupted during the SDF fit (step {step}/{steps}); nothing to resume, rerun the edit")
+            what = "SDF fit" if name == "fit" else name.replace("_", " ")
+            raise Interrupted(f"interrupted during the {what} (step {step}/{steps}); nothing to resume, rerun the edit")
 
     return progress
 
