@@ -250,17 +250,14 @@ class SDFField(nn.Module):
         ]
 
 
-def _first_order(sdf_fn: Callable[[Tensor], Tensor], points: Tensor) -> Tensor:
+def _first_order(sdf_fn: nn.Module, points: Tensor) -> Tensor:
     """sdf_fn(points) (N,) whose derivative w.r.t. points is ∇sdf_fn as a constant (no graph
     through sdf_fn): the value plus ∇·(points − points.detach()), which is zero in value."""
     if not (torch.is_grad_enabled() and points.requires_grad):
         with torch.no_grad():
             return sdf_fn(points)
-    with torch.enable_grad():
-        query = points.detach().requires_grad_(True)
-        value = sdf_fn(query)
-        (gradient,) = torch.autograd.grad(value.sum(), query)
-    return value.detach() + (gradient * (points - points.detach())).sum(-1)
+    value, gradient = _value_and_gradient(sdf_fn, points.detach())
+    return value + (gradient * (points - points.detach())).sum(-1)
 
 
 def _value_and_gradient(sdf_fn: nn.Module, points: Tensor) -> tuple[Tensor, Tensor]:
