@@ -66,19 +66,29 @@ def sample_surface(vertices: Tensor, faces: Tensor, count: int, generator: torch
     return sample_surface_with_normals(vertices, faces, count, generator)[0]
 
 
-def sample_surface_with_normals(vertices: Tensor, faces: Tensor, count: int,
-                                generator: torch.Generator | None = None) -> tuple[Tensor, Tensor]:
-    """Area-weighted surface samples (count, 3) and their unit face normals (count, 3)."""
+def sample_barycentrics(vertices: Tensor, faces: Tensor, count: int,
+                        generator: torch.Generator | None = None) -> tuple[Tensor, Tensor, Tensor]:
+    """Area-weighted uniform samples on the triangles: face (count,), corner weights (count, 3)
+    (of corners 0, 1, 2) and points (count, 3)."""
     triangles = vertices[faces.long()]
-    normal = torch.linalg.cross(triangles[:, 1] - triangles[:, 0], triangles[:, 2] - triangles[:, 0], dim=-1)
-    area = normal.norm(dim=-1)
+    area = torch.linalg.cross(triangles[:, 1] - triangles[:, 0], triangles[:, 2] - triangles[:, 0], dim=-1).norm(dim=-1)
     face = torch.multinomial(area, count, replacement=True, generator=generator)
     u, v = torch.rand(2, count, 1, generator=generator, device=vertices.device, dtype=vertices.dtype)
     # sqrt warps the unit square onto the triangle with uniform density (Osada et al.).
     root = u.sqrt()
+    weights = torch.cat((1.0 - root, root * (1.0 - v), root * v), dim=1)
     corners = triangles[face]
-    points = (1.0 - root) * corners[:, 0] + root * (1.0 - v) * corners[:, 1] + root * v * corners[:, 2]
-    return points, normal[face] / area[face, None]
+    points = weights[:, 0:1] * corners[:, 0] + weights[:, 1:2] * corners[:, 1] + weights[:, 2:3] * corners[:, 2]
+    return face, weights, points
+
+
+def sample_surface_with_normals(vertices: Tensor, faces: Tensor, count: int,
+                                generator: torch.Generator | None = None) -> tuple[Tensor, Tensor]:
+    """Area-weighted surface samples (count, 3) and their unit face normals (count, 3)."""
+    face, _, points = sample_barycentrics(vertices, faces, count, generator)
+    triangles = vertices[faces.long()[face]]
+    normal = torch.linalg.cross(triangles[:, 1] - triangles[:, 0], triangles[:, 2] - triangles[:, 0], dim=-1)
+    return points, normal / normal.norm(dim=-1, keepdim=True)
 
 
 def _uniform(low: Tensor, high: Tensor, count: int, generator: torch.Generator | None) -> Tensor:

@@ -43,7 +43,7 @@ class FieldSettings:
     # Textured inputs: the appearance field is first fitted to the texture on the kept faces
     # (the consistency terms alone teach it too slowly for short runs). The fit moves the grid
     # the SDF shares, so it is kept short: on the demo edit 60 steps fit the seam's colours as
-    # well as 200 (error 0.095 vs 0.097) and cost the horn less (Chamfer 58% vs 52% lower).
+    # well as 200 (error 0.094 vs 0.097) and cost the horn less (Chamfer 58% vs 52% lower).
     color_fit_steps: int = 60
     color_fit_samples: int = 1 << 15
 

@@ -16,7 +16,7 @@ from typing import Callable, Iterable
 import torch
 
 from magicclay.errors import Interrupted, OptimizationError
-from magicclay.field.fit import FitConfig, fit_sdf, sample_surface
+from magicclay.field.fit import FitConfig, fit_sdf, sample_barycentrics, sample_surface
 from magicclay.field.hashgrid import HashGridConfig
 from magicclay.field.sdf import FieldConfig, SDFField, SDFNetwork, SDFOf
 from magicclay.guidance.protocol import Guidance
@@ -221,14 +221,8 @@ class KeptTexture:
         """Area-uniform points (count, 3) on the textured faces of `mesh` and their colours (count, 3)."""
         texture = self.on(mesh)
         faces = texture.faces.nonzero().squeeze(1)
-        corners = mesh.vertices[mesh.faces[faces]]
-        area = torch.linalg.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0], dim=-1).norm(dim=-1)
-        pick = torch.multinomial(area, count, replacement=True, generator=generator)
-        bary = torch.rand(count, 2, generator=generator, device=mesh.device, dtype=mesh.vertices.dtype)
-        bary = torch.where(bary.sum(1, keepdim=True) > 1.0, 1.0 - bary, bary)
-        chosen = corners[pick]
-        points = bary[:, :1] * chosen[:, 0] + bary[:, 1:] * chosen[:, 1] + (1.0 - bary.sum(1, keepdim=True)) * chosen[:, 2]
-        return points, texture_colors(texture, faces[pick], bary)
+        pick, weights, points = sample_barycentrics(mesh.vertices, mesh.faces[faces], count, generator)
+        return points, texture_colors(texture, faces[pick], weights[:, :2])
 
     def on(self, mesh: SurfaceMesh) -> MeshTexture:
         """Texture on the mesh's original, fully frozen faces (they never change)."""
