@@ -452,7 +452,7 @@ def frozen_texture(stage: Usd.Stage, edit_input: EditInput) -> FrozenTexture | N
     source = existing_tiles(stage, binding).get(UDIM_ORIGINAL) if is_udim else binding.resolved_file
     if source is None:
         return None
-    texels, encoding = _stored_texels(binding, source)
+    texels, encoding = _stored_texels(binding, asset_bytes(source))
     if encoding == SRGB:
         texels = oiio.ImageBufAlgo.colorconvert(oiio.ImageBuf(np.ascontiguousarray(texels)), OIIO_SRGB,
                                                 OIIO_LINEAR).get_pixels(oiio.FLOAT)
@@ -461,11 +461,11 @@ def frozen_texture(stage: Usd.Stage, edit_input: EditInput) -> FrozenTexture | N
     return FrozenTexture(uv=uv, image=np.ascontiguousarray(texels[::-1, :, :3], dtype=np.float32), usable=usable)
 
 
-def _stored_texels(binding: TextureBinding, resolved_file: str) -> tuple[np.ndarray, str]:
-    """(H, W, C) float32 texels as stored (row 0 at v = 0) of one tile, and their encoding."""
+def _stored_texels(binding: TextureBinding, data: bytes) -> tuple[np.ndarray, str]:
+    """(H, W, C) float32 texels as stored (row 0 at v = 0) of one tile's file bytes, and their encoding."""
     with tempfile.TemporaryDirectory() as folder:
         local = Path(folder) / f"original{Path(binding.authored_file).suffix}"
-        local.write_bytes(asset_bytes(resolved_file))
+        local.write_bytes(data)
         texels, spec = read_texels(local)
     return texels, _source_encoding(binding.source_color_space, spec)
 
@@ -477,7 +477,7 @@ def _original_tile(binding: TextureBinding, name: str, texture_format: str,
     resampled). Also returns the tile's (height, width)."""
     data = asset_bytes(resolved_file or binding.resolved_file)
     suffix = Path(binding.authored_file).suffix
-    texels, encoding = _stored_texels(binding, resolved_file or binding.resolved_file)
+    texels, encoding = _stored_texels(binding, data)
     size = texels.shape[:2]
     same_format = suffix.lower().lstrip(".") == texture_format and encoding == FORMAT_ENCODING[texture_format]
     if same_format:
