@@ -103,9 +103,13 @@ class SDFOptimConfig:
 
 @dataclass
 class MeshOptimConfig:
-    lr: float = 0.1
-    tail_lr: float = 0.05
-    betas: tuple[float, float] = (0.8, 0.8)
+    """The preconditioned mesh step (magicclay.mesh.optim): lr is the largest step of a vertex
+    per iteration in the optimisation frame (the shape fits a sphere of radius 0.7)."""
+
+    lr: float = 3e-3
+    tail_lr: float = 1.5e-3
+    smoothing: float = 20.0
+    betas: tuple[float, float] = (0.9, 0.999)
 
 
 @dataclass

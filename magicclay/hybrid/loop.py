@@ -7,6 +7,7 @@ coordinates (frozen rows restored bit-for-bit) and an appearance function come o
 from __future__ import annotations
 
 import contextlib
+import math
 import signal
 import time
 from dataclasses import dataclass, field, replace
@@ -28,7 +29,7 @@ from magicclay.hybrid.normalize import Normalization
 from magicclay.hybrid.renders import RenderSet, render_all
 from magicclay.mesh import SurfaceMesh
 from magicclay.mesh.adjacency import build_adjacency
-from magicclay.mesh.optim import MeshAdamConfig, adam_step, init_state, strip_state
+from magicclay.mesh.optim import MeshAdamConfig, SmoothingSystem, adam_step, init_state, smoothing_system, strip_state
 from magicclay.mesh.roar import RoarConfig, cleanup_flipped_faces, roar_round
 from magicclay.render.camera import CameraRanges, Cameras, sample_cameras
 from magicclay.render.mesh_renderer import MeshTexture, texture_colors
@@ -61,12 +62,19 @@ class _State:
     # Edge list of `edges_of` (the faces tensor it was built from), rebuilt when the topology changes.
     edges: torch.Tensor | None = None
     edges_of: torch.Tensor | None = None
+    # The mesh step's factorised preconditioner, refactorised when the topology changes.
+    system: SmoothingSystem | None = None
 
     def mesh_edges(self) -> torch.Tensor:
         if self.edges_of is not self.mesh.faces:
             self.edges = build_adjacency(self.mesh.faces, self.mesh.num_vertices).edges
             self.edges_of = self.mesh.faces
         return self.edges
+
+    def mesh_system(self, config: MeshAdamConfig) -> SmoothingSystem:
+        if self.system is None or self.system.faces is not self.mesh.faces:
+            self.system = smoothing_system(self.mesh, config)
+        return self.system
 
 
 def resolve_device(name: str) -> torch.device:
@@ -112,9 +120,10 @@ def run(
         else:
             state = _start(original, frame, config, device, sinks, stop, look)
         freeze_pool = _freeze_pool(state.mesh, config, state.generator)
+        roar = run_roar_config(config, replace(original, vertices=frame.to_frame(original.vertices)))
         while state.iteration < config.schedule.iterations:
             state.iteration += 1
-            event = _step(state, guidance, config, up_axis, freeze_pool, camera_fn, look)
+            event = _step(state, guidance, config, up_axis, freeze_pool, camera_fn, look, roar)
             state.history(event)
             for sink in sinks:
                 sink(event)
@@ -242,7 +251,7 @@ def _freeze_pool(mesh: SurfaceMesh, config: EditConfig, generator: torch.Generat
 
 
 def _step(state: _State, guidance, config: EditConfig, up_axis: str, freeze_pool: torch.Tensor, camera_fn,
-          look: "KeptTexture | None") -> IterationEvent:
+          look: "KeptTexture | None", roar: RoarConfig) -> IterationEvent:
     schedule = config.schedule
     guided = guidance is not None and state.iteration > schedule.warmup_iterations
     if camera_fn is not None:
@@ -259,11 +268,12 @@ def _step(state: _State, guidance, config: EditConfig, up_axis: str, freeze_pool
     state.optimizer.zero_grad(set_to_none=True)
     total.backward()
     state.optimizer.step()
-    state.mesh = adam_step(state.mesh, vertices.grad, state.iteration, _mesh_adam(config, state.iteration))
+    step_config = _mesh_adam(config, state.iteration)
+    state.mesh = adam_step(state.mesh, vertices.grad, state.iteration, step_config, state.mesh_system(step_config))
     state.mesh, _ = cleanup_flipped_faces(state.mesh)
     remeshed = guided and (state.iteration - schedule.warmup_iterations) % schedule.roar_every == 0
     if remeshed:
-        state.mesh, _ = roar_round(state.mesh, _sdf_fn(state.field), _roar_config(config, state))
+        state.mesh, _ = roar_round(state.mesh, _sdf_fn(state.field), roar)
     return IterationEvent(
         iteration=state.iteration,
         iterations=schedule.iterations,
@@ -331,12 +341,23 @@ def _ranges(config: EditConfig) -> CameraRanges:
 def _mesh_adam(config: EditConfig, iteration: int) -> MeshAdamConfig:
     tail = iteration > config.schedule.iterations - config.schedule.lr_tail_iterations
     lr = config.mesh_optim.tail_lr if tail else config.mesh_optim.lr
-    return MeshAdamConfig(lr=lr, betas=config.mesh_optim.betas)
+    return MeshAdamConfig(lr=lr, smoothing=config.mesh_optim.smoothing, betas=config.mesh_optim.betas)
 
 
-def _roar_config(config: EditConfig, state: _State) -> RoarConfig:
-    """The face budget is pinned to the input's face count for the whole run."""
-    return replace(config.roar, max_faces=state.history.faces[0] + config.roar.extra_faces)
+def run_roar_config(config: EditConfig, start: SurfaceMesh) -> RoarConfig:
+    """`config.roar` with the run's limits: the face budget pinned to the input's face count,
+    the edge-length floor at `min_edge_pixels` of the mesh render's pixel footprint (at the
+    middle of the camera ranges), the limit at `max_edge_growth` times the median edge of the
+    editable region of `start` (the input in the optimisation frame)."""
+    roar = config.roar
+    distance = sum(config.cameras.distance) / 2
+    fov = math.radians(sum(config.cameras.fov_deg) / 2)
+    pixel = 2.0 * distance * math.tan(fov / 2) / config.render.mesh_resolution
+    edges = build_adjacency(start.faces, start.num_vertices).edges
+    editable = edges[(~start.frozen[edges]).any(dim=1)]
+    median = float((start.vertices[editable[:, 0]] - start.vertices[editable[:, 1]]).norm(dim=-1).median())
+    return replace(roar, max_faces=start.num_faces + roar.extra_faces, min_edge_length=roar.min_edge_pixels * pixel,
+                   max_edge_length=roar.max_edge_growth * median)
 
 
 def _finish(state: _State, original: SurfaceMesh, frame: Normalization, started: float, device) -> EditResult:

@@ -1,9 +1,19 @@
-"""Per-vertex Adam mesh step in the style of Continuous Remeshing, with remeshing-proof state.
+"""The mesh step: Laplacian-preconditioned uniform Adam ("large steps", Nicolet et al. 2021)
+with the frozen vertices as a fixed boundary.
+
+Gradients and updates pass through (I + λL)⁻¹ restricted to the editable vertices, where L is
+the combinatorial Laplacian; frozen neighbours enter as Dirichlet data, so they never move and
+the region stays attached to them smoothly. The preconditioner damps the high-frequency part of
+a gradient by up to 1 / (1 + λ·12) while leaving smooth motion almost untouched: noisy
+per-vertex gradients (pixel-sized render differences, a face too small to be seen) no longer
+become spikes and folds. The second moment is normalised by its maximum (uniform Adam), since a
+per-vertex normalisation would undo the smoothing.
 
 The moments live in the mesh's vertex attribute table (float columns), so ROAR carries them
-through every split, collapse and flip like any other attribute: a new vertex starts from
-the blend of its parents' moments instead of from zero. Steps are scaled by each vertex's
-local edge length, so a fine region moves by finer steps than a coarse one.
+through every split, collapse and flip like any other attribute.
+
+largesteps (the authors' package) builds its matrix on CUDA only and has no fixed boundary, so
+the reduced system is built here and factorised with its solver, cholespy.
 """
 
 from __future__ import annotations
@@ -11,9 +21,9 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 
 import torch
+from cholespy import CholeskySolverF, MatrixType
 
 from magicclay.mesh.adjacency import build_adjacency
-from magicclay.mesh.geometry import vertex_edge_length
 from magicclay.mesh.surface import SurfaceMesh
 
 FIRST_MOMENT = "_adam_first_moment"
@@ -23,20 +33,53 @@ STATE_COLUMNS = (FIRST_MOMENT, SECOND_MOMENT)
 
 @dataclass(frozen=True)
 class MeshAdamConfig:
-    """lr: step in units of the local edge length (paper: 0.1, 0.05 for the last 500 steps).
-    betas: decay of the first and second moments (authors: 0.8, 0.8).
-    eps: added to the root second moment; small next to any real gradient."""
+    """lr: the largest step of a vertex per iteration, in the mesh's units.
+    smoothing: λ of the preconditioner (I + λL); 0 is plain uniform Adam.
+    betas: decay of the first and second moments.
+    eps: added to the root of the largest second moment."""
 
-    lr: float = 0.1
-    betas: tuple[float, float] = (0.8, 0.8)
+    lr: float = 3e-3
+    smoothing: float = 20.0
+    betas: tuple[float, float] = (0.9, 0.999)
     eps: float = 1e-12
 
 
+class SmoothingSystem:
+    """(I + λL) over the editable vertices of one topology, factorised once.
+
+    faces (F, 3) int64; frozen (V,) bool. `solve(b)` takes (E, 3) rows in the order of
+    `editable` (the editable vertex ids) and returns (I + λL)_EE⁻¹ b, on b's device.
+    """
+
+    def __init__(self, faces: torch.Tensor, frozen: torch.Tensor, smoothing: float):
+        self.faces = faces
+        self.editable = torch.nonzero(~frozen).squeeze(1)
+        num = self.editable.numel()
+        edges = build_adjacency(faces, frozen.numel()).edges
+        local = torch.full((frozen.numel(),), -1, dtype=torch.int64, device=faces.device)
+        local[self.editable] = torch.arange(num, device=faces.device)
+        degree = torch.bincount(edges.reshape(-1), minlength=frozen.numel()).to(torch.float64)
+        inner = edges[(local[edges] >= 0).all(dim=1)]
+        rows = torch.cat((torch.arange(num, device=faces.device), local[inner[:, 0]], local[inner[:, 1]]))
+        cols = torch.cat((torch.arange(num, device=faces.device), local[inner[:, 1]], local[inner[:, 0]]))
+        off = torch.full((2 * len(inner),), -smoothing, dtype=torch.float64, device=faces.device)
+        values = torch.cat((1.0 + smoothing * degree[self.editable], off))
+        self._solver = CholeskySolverF(num, rows.to(torch.int32).contiguous(), cols.to(torch.int32).contiguous(),
+                                       values.contiguous(), MatrixType.COO) if num else None
+
+    def solve(self, b: torch.Tensor) -> torch.Tensor:
+        rhs = b.to(torch.float32).contiguous()
+        out = torch.zeros_like(rhs)
+        if self._solver is not None:
+            self._solver.solve(rhs, out)
+        return out.to(b.dtype)
+
+
 def init_state(mesh: SurfaceMesh) -> SurfaceMesh:
-    """Mesh with zero moment columns added: first (V, 3), second (V, 1), vertices' dtype."""
+    """Mesh with zero moment columns added: first and second (V, 3), vertices' dtype."""
     attrs = dict(mesh.vertex_attrs)
     attrs[FIRST_MOMENT] = torch.zeros_like(mesh.vertices)
-    attrs[SECOND_MOMENT] = mesh.vertices.new_zeros(mesh.num_vertices, 1)
+    attrs[SECOND_MOMENT] = torch.zeros_like(mesh.vertices)
     return replace(mesh, vertex_attrs=attrs)
 
 
@@ -50,32 +93,36 @@ def has_state(mesh: SurfaceMesh) -> bool:
     return all(name in mesh.vertex_attrs for name in STATE_COLUMNS)
 
 
-def adam_step(mesh: SurfaceMesh, grad: torch.Tensor, step: int, config: MeshAdamConfig = MeshAdamConfig()) -> SurfaceMesh:
-    """One Adam update of the editable vertices.
+def smoothing_system(mesh: SurfaceMesh, config: MeshAdamConfig) -> SmoothingSystem:
+    return SmoothingSystem(mesh.faces, mesh.frozen, config.smoothing)
+
+
+def adam_step(mesh: SurfaceMesh, grad: torch.Tensor, step: int, config: MeshAdamConfig = MeshAdamConfig(),
+              system: SmoothingSystem | None = None) -> SurfaceMesh:
+    """One preconditioned uniform-Adam update of the editable vertices.
 
     mesh: `SurfaceMesh` (state columns are added when missing); grad: (V, 3) float loss
-    gradient w.r.t. mesh.vertices; step: 1-based iteration count for bias correction.
-    The second moment is one scalar per vertex (mean over x, y, z) so that a step keeps the
-    gradient's direction. Frozen vertices keep their positions and moment rows bit for bit.
-    Returns a new mesh; no autograd graph is kept.
+    gradient w.r.t. mesh.vertices; step: 1-based iteration count for bias correction;
+    system: `smoothing_system(mesh, config)` when the caller keeps one per topology.
+    Frozen vertices keep their positions and moment rows bit for bit. Returns a new mesh; no
+    autograd graph is kept.
     """
     if not has_state(mesh):
         mesh = init_state(mesh)
+    system = smoothing_system(mesh, config) if system is None or system.faces is not mesh.faces else system
     beta1, beta2 = config.betas
+    editable = system.editable
     with torch.no_grad():
-        grad = grad.to(mesh.vertices.dtype)
-        first = mesh.vertex_attrs[FIRST_MOMENT]
-        second = mesh.vertex_attrs[SECOND_MOMENT]
-        new_first = beta1 * first + (1.0 - beta1) * grad
-        new_second = beta2 * second + (1.0 - beta2) * grad.square().mean(dim=1, keepdim=True)
-        corrected_first = new_first / (1.0 - beta1**step)
-        corrected_second = new_second / (1.0 - beta2**step)
-        edges = build_adjacency(mesh.faces, mesh.num_vertices).edges
-        scale = config.lr * vertex_edge_length(mesh.vertices, edges)[:, None]
-        update = scale * corrected_first / (corrected_second.sqrt() + config.eps)
-        frozen = mesh.frozen[:, None]
-        vertices = torch.where(frozen, mesh.vertices, mesh.vertices - update)
+        if not editable.numel():
+            return mesh
+        smooth_grad = system.solve(grad.to(mesh.vertices.dtype)[editable])
+        first = beta1 * mesh.vertex_attrs[FIRST_MOMENT][editable] + (1.0 - beta1) * smooth_grad
+        second = beta2 * mesh.vertex_attrs[SECOND_MOMENT][editable] + (1.0 - beta2) * smooth_grad.square()
+        corrected_first = first / (1.0 - beta1**step)
+        largest = (second.max() / (1.0 - beta2**step)).sqrt()
+        update = system.solve(config.lr * corrected_first / (largest + config.eps))
+        vertices = mesh.vertices.index_put((editable,), mesh.vertices[editable] - update)
         attrs = dict(mesh.vertex_attrs)
-        attrs[FIRST_MOMENT] = torch.where(frozen, first, new_first)
-        attrs[SECOND_MOMENT] = torch.where(frozen, second, new_second)
+        attrs[FIRST_MOMENT] = attrs[FIRST_MOMENT].index_put((editable,), first)
+        attrs[SECOND_MOMENT] = attrs[SECOND_MOMENT].index_put((editable,), second)
     return replace(mesh, vertices=vertices, vertex_attrs=attrs)

@@ -5,20 +5,29 @@ One round (`roar_round`):
      SDF zero set (Newton steps p <- p - s(p) grad / |grad|^2);
   2. score each face by how folded its projected patch is: 1 - mean dot of the sub-triangle
      normals with the patch's mean normal, using only successfully projected points;
-  3. pick the highest-scoring faces to split (within the face budget), protect their vertices;
-  4. collapse low-cost edges (area-normalised QSlim quadric cost, target = one endpoint)
+  3. collapse low-cost edges (area-normalised QSlim quadric cost, target = one endpoint)
      in batches of vertex-independent edges, vetoing collapses that break the link condition,
-     flip or sliver a face, or create a fully frozen face;
-  5. split the chosen faces 1 -> 3 at their projected centroids and flip the old edges shared
-     by two split faces (sqrt(3) subdivision);
-  6. flip edges that bring valences closer to 6 (4 on boundaries).
+     flip or sliver a face, create a fully frozen face or an edge above the length limit;
+     the vertices of faces that want a split stay;
+  4. split, longest first, the longest edge of every high-scoring face still above the
+     length floor, and every edge above the length limit (2 faces -> 4, the midpoint moved a
+     bounded distance toward the zero set);
+  5. flip edges that bring valences closer to 6 (4 on boundaries) across near-planar pairs;
+  6. relax vertices tangentially so triangles even out.
 `cleanup_flipped_faces` collapses away faces folded over by a mesh step; call it every step.
+
+The authors split faces 1 -> 3 at their centroid projected onto the zero set. Measured on the
+demo edit, that placement folds 12% of the region's edges past 60 degrees in the first round
+(the mesh lags behind the SDF, so projected vertices stand up as tents) and 1 -> 3 children
+are slivers; edge bisection with a bounded offset, the length floor (no refinement below what
+the renders resolve) and the relaxation keep the region clean (docs/architecture.md).
 
 Frozen rules: frozen vertices never move and keep their attribute rows; a face with three
 frozen vertices is never split, flipped or collapsed, and no operation creates a new one;
 an edge collapses onto a frozen endpoint only, never between two frozen endpoints; a flip
-needs both endpoints or one opposite vertex editable. Boundary edges never collapse or flip,
-and boundary vertices never move (a collapse may only end on them).
+needs both endpoints or one opposite vertex editable; an edge of a fully frozen face never
+splits. Boundary edges never split, collapse or flip, and boundary vertices never move (a
+collapse may only end on them).
 
 Every selection is a batch of independent operations chosen by comparing unique priorities
 over vertex neighbourhoods, so one round costs a handful of O(V + F) tensor passes.
@@ -26,14 +35,17 @@ over vertex neighbourhoods, so one round costs a handful of O(V + F) tensor pass
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 from typing import Callable
+
 
 import torch
 
 from magicclay.mesh.adjacency import MeshAdjacency, build_adjacency, edge_keys
 from magicclay.mesh.attributes import blend_rows, concat_rows, select_rows
-from magicclay.mesh.geometry import NORMAL_EPS, face_area_normals, face_normals, normalize, sliver_ratio, triangle_corners
+from magicclay.mesh.geometry import (NORMAL_EPS, face_area_normals, face_areas, face_normals, normalize, sliver_ratio,
+                                     triangle_corners, vertex_normals)
 from magicclay.mesh.surface import SurfaceMesh
 
 SdfFn = Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
@@ -53,7 +65,6 @@ MIN_BOUNDARY_OPPOSITE_VALENCE = 3
 LINK_COMMON_NEIGHBOURS = 2
 # An interior flip endpoint keeps at least three edges.
 MIN_INTERIOR_FLIP_VALENCE = 4
-CENTROID_WEIGHT = 1.0 / 3.0
 UNSELECTED = torch.iinfo(torch.int64).max
 # Luby-style sweeps of independent-set selection; each sweep is O(V + E) and a handful
 # already reach a maximal set on meshes.
@@ -72,7 +83,14 @@ class RoarConfig:
     max_projection_distance: ... and it moved at most this x the face's mean edge length.
     min_valid_fraction: faces with fewer valid sub-triangles than this fraction score 0
         (too little of the patch was found to judge its curvature).
-    split_threshold: faces scoring above it are split (highest first).
+    split_threshold: faces scoring above it have their longest edge split ...
+    min_edge_length: ... while that edge is longer than this (the optimisation loop sets it
+        to `min_edge_pixels` times the mesh render's pixel footprint: finer detail is not seen).
+    max_edge_length: edges longer than this split whatever their score, and no collapse
+        creates one (the loop sets it to `max_edge_growth` times the region's median edge).
+    split_max_offset: a split vertex moves from the edge midpoint toward the zero set by at
+        most this x the edge length ...
+    max_split_tilt_deg: ... and only when no child face tilts more than this from its parent.
     collapse_threshold: edges whose QSlim cost (mean squared sine between the edge and the
         planes around it) is below it may collapse ...
     collapse_max_face_score: ... when both faces at the edge also score below this, so a
@@ -80,11 +98,15 @@ class RoarConfig:
     max_faces: face budget; None means the current face count plus `extra_faces`
         (use `RoarConfig.for_input` to pin it to the input mesh for a whole run).
     extra_faces: faces allowed above the input count (the authors use 5000).
-    max_splits: most faces split in one round (the authors use 4000).
+    max_splits: most edges split in one round (each adds two faces).
     max_sliver_ratio: circumradius / (2 inradius) above which a collapse or flip is refused.
     min_normal_dot: a collapse or flip must keep every changed face within this cosine of
         its old normal (0.2 is about 78 degrees).
-    collapse_passes / flip_passes: independent batches per round.
+    max_flip_dihedral_deg: a flip needs its two faces within this angle of each other (a flip
+        across a crease would carve a zigzag into it).
+    relax_iterations / relax_weight: tangential relaxation steps at the end of a round and
+        the fraction of the way to the one-ring centroid each moves.
+    collapse_passes / split_passes / flip_passes: independent batches per round.
     """
 
     subdivisions: int = 3
@@ -93,6 +115,12 @@ class RoarConfig:
     max_projection_distance: float = 1.0
     min_valid_fraction: float = 0.5
     split_threshold: float = 0.01
+    min_edge_length: float = 0.0
+    max_edge_length: float = math.inf
+    min_edge_pixels: float = 2.0
+    max_edge_growth: float = 1.5
+    split_max_offset: float = 0.1
+    max_split_tilt_deg: float = 20.0
     collapse_threshold: float = 0.002
     collapse_max_face_score: float = 0.0025
     max_faces: int | None = None
@@ -100,7 +128,11 @@ class RoarConfig:
     max_splits: int = 4000
     max_sliver_ratio: float = 5.0
     min_normal_dot: float = 0.2
+    max_flip_dihedral_deg: float = 20.0
+    relax_iterations: int = 3
+    relax_weight: float = 0.5
     collapse_passes: int = 1
+    split_passes: int = 3
     flip_passes: int = 1
 
     @classmethod
@@ -166,10 +198,15 @@ def project_to_zero_set(points: torch.Tensor, sdf_fn: SdfFn, steps: int) -> tupl
     return points, torch.where(finite, sdf, torch.full_like(sdf, float("inf")))
 
 
+def face_edge_lengths(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
+    """(F, 3) float length of every face's edges, edge k from corner k to corner k + 1."""
+    p0, p1, p2 = triangle_corners(vertices, faces)
+    return torch.stack(((p1 - p0).norm(dim=-1), (p2 - p1).norm(dim=-1), (p0 - p2).norm(dim=-1)), dim=1)
+
+
 def face_edge_length(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
     """(F,) float mean edge length of every face."""
-    p0, p1, p2 = triangle_corners(vertices, faces)
-    return ((p1 - p0).norm(dim=-1) + (p2 - p1).norm(dim=-1) + (p0 - p2).norm(dim=-1)) / 3.0
+    return face_edge_lengths(vertices, faces).mean(dim=1)
 
 
 def projection_succeeded(
@@ -326,7 +363,8 @@ def spread_minimum(best: torch.Tensor, edges: torch.Tensor) -> torch.Tensor:
 def select_independent(priority: torch.Tensor, members: torch.Tensor, num_vertices: int, edges: torch.Tensor | None) -> torch.Tensor:
     """(C,) bool: a maximal set of non-conflicting candidates, favouring low priority.
 
-    priority (C,) int64 distinct; members (C, M) int64. With `edges` (E, 2) two candidates
+    priority (C,) int64 distinct; members (C, M) int64 ids below `num_vertices` (vertices, or
+    any other elements, e.g. faces, with `edges` None). With `edges` (E, 2) two candidates
     conflict when a vertex of one is in the closed one-ring of a vertex of the other, so
     winners' one-rings share no face; without, when they share a vertex. Each sweep keeps
     the candidates that win every vertex they touch (Luby-style) and drops their rivals.
@@ -418,7 +456,8 @@ def topology_allows_collapse(
 def geometry_allows_collapse(
     mesh: SurfaceMesh, removed: torch.Tensor, kept: torch.Tensor, config: RoarConfig, reference_normals: torch.Tensor | None = None
 ) -> torch.Tensor:
-    """(C,) bool: no surviving face of a collapse flips, slivers or becomes fully frozen.
+    """(C,) bool: no surviving face of a collapse flips, slivers, becomes fully frozen or gets
+    an edge longer than `max_edge_length`.
 
     The collapses must have disjoint one-rings, so every changed face has one owner.
     reference_normals: (F, 3) float unit normals the changed faces must stay close to;
@@ -436,6 +475,7 @@ def geometry_allows_collapse(
     old_normals = None if reference_normals is None else reference_normals[changed]
     bad = ~faces_stay_healthy(mesh.vertices, old_faces, moved_faces, config, old_normals)
     bad |= mesh.frozen[moved_faces].all(dim=1)
+    bad |= face_edge_lengths(mesh.vertices, moved_faces).amax(dim=1) > config.max_edge_length
     veto = torch.zeros(removed.numel(), dtype=torch.bool, device=mesh.device)
     veto[owner[changed][bad]] = True
     return ~veto
@@ -515,46 +555,117 @@ def collapse_pass(
 # --------------------------------------------------------------------------- splits
 
 
-def split_faces(mesh: SurfaceMesh, face_ids: torch.Tensor, positions: torch.Tensor) -> SurfaceMesh:
-    """Split faces 1 -> 3 around one new editable vertex each.
+def edge_lengths(vertices: torch.Tensor, edges: torch.Tensor) -> torch.Tensor:
+    """(E,) float length of every (E, 2) edge."""
+    return (vertices[edges[:, 0]] - vertices[edges[:, 1]]).norm(dim=-1)
 
-    face_ids (S,) int64 distinct; positions (S, 3) float of the new vertices. Face f = (a, b, c)
-    becomes (a, b, m) in place, with (b, c, m) and (c, a, m) appended in that order (all S of
-    the first kind, then all S of the second). New vertex rows blend the corners equally;
-    children inherit the parent's face rows.
+
+def split_candidates(mesh: SurfaceMesh, adj: MeshAdjacency, scores: torch.Tensor, config: RoarConfig
+                     ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Edges worth splitting (C,) int64 and their lengths (C,) float.
+
+    scores: (F,) float of the current faces, or None (no score-driven splits). The longest
+    edge of every face scoring above `split_threshold` qualifies while it is longer than
+    `min_edge_length` (finer than that the renders cannot see the detail), and every edge
+    longer than `max_edge_length`. Boundary edges and edges of fully frozen faces never split.
     """
-    corners = mesh.faces[face_ids]
-    num_new = face_ids.numel()
-    new_ids = mesh.num_vertices + torch.arange(num_new, device=mesh.device)
-    a, b, c = corners.unbind(dim=1)
+    lengths = edge_lengths(mesh.vertices, adj.edges)
+    wanted = lengths > config.max_edge_length
+    if scores is not None:
+        longest = adj.face_edges.gather(1, lengths[adj.face_edges].argmax(dim=1, keepdim=True)).squeeze(1)
+        scored = (scores > config.split_threshold) & (lengths[longest] > config.min_edge_length)
+        wanted[longest[scored]] = True
+    kept_face = mesh.fully_frozen_faces()[adj.edge_faces.clamp(min=0)].any(dim=1)
+    edge_ids = torch.nonzero(wanted & ~adj.boundary_edge & ~kept_face).squeeze(1)
+    return edge_ids, lengths[edge_ids]
+
+
+def split_positions(mesh: SurfaceMesh, adj: MeshAdjacency, edge_ids: torch.Tensor, sdf_fn: SdfFn,
+                    config: RoarConfig) -> torch.Tensor:
+    """(S, 3) float new-vertex positions: each edge's midpoint moved toward the zero set by at
+    most `split_max_offset` of the edge length, where the projection succeeded and no child
+    face tilts from its parent by more than `max_split_tilt_deg`; else the midpoint."""
+    ends = mesh.vertices[adj.edges[edge_ids]]
+    midpoint = ends.mean(dim=1)
+    length = (ends[:, 0] - ends[:, 1]).norm(dim=-1)
+    projected, sdf = project_to_zero_set(midpoint, sdf_fn, config.projection_steps)
+    ok = projection_succeeded(midpoint, projected, sdf, length, config)
+    offset = torch.where(ok[:, None], projected - midpoint, torch.zeros_like(midpoint))
+    limit = (config.split_max_offset * length / offset.norm(dim=-1).clamp(min=NORMAL_EPS)).clamp(max=1.0)
+    moved = midpoint + offset * limit[:, None]
+    old, new = split_geometry(mesh, adj, edge_ids)
+    vertices = torch.cat((mesh.vertices, moved))
+    parent = face_normals(vertices, old.reshape(-1, 3)).repeat_interleave(2, dim=0)
+    child = face_normals(vertices, new.reshape(-1, 3))
+    tilt_ok = ((parent * child).sum(dim=-1) >= math.cos(math.radians(config.max_split_tilt_deg))).reshape(-1, 4).all(dim=1)
+    return torch.where(tilt_ok[:, None], moved, midpoint)
+
+
+def split_geometry(mesh: SurfaceMesh, adj: MeshAdjacency, edge_ids: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The two faces of each interior edge before (S, 2, 3) and the four after (S, 4, 3), new
+    vertex i numbered V + i: (a, b, c), (b, a, d) become (a, m, c), (b, m, d), (m, b, c),
+    (m, a, d) (the first two keep their parents' slots)."""
+    pair = adj.edge_faces[edge_ids]
+    corner = adj.edge_corner[edge_ids]
+    first, second = mesh.faces[pair[:, 0]], mesh.faces[pair[:, 1]]
+    pick = lambda face, k: face.gather(1, (k % 3)[:, None]).squeeze(1)  # noqa: E731
+    a, b, c = pick(first, corner[:, 0]), pick(first, corner[:, 0] + 1), pick(first, corner[:, 0] + 2)
+    d = pick(second, corner[:, 1] + 2)
+    m = mesh.num_vertices + torch.arange(edge_ids.numel(), device=mesh.device)
+    old = torch.stack((torch.stack((a, b, c), 1), torch.stack((b, a, d), 1)), dim=1)
+    new = torch.stack((torch.stack((a, m, c), 1), torch.stack((b, m, d), 1), torch.stack((m, b, c), 1),
+                       torch.stack((m, a, d), 1)), dim=1)
+    return old, new
+
+
+def split_edges(mesh: SurfaceMesh, adj: MeshAdjacency, edge_ids: torch.Tensor, positions: torch.Tensor) -> SurfaceMesh:
+    """Split face-disjoint interior edges at one new editable vertex each (2 faces -> 4).
+
+    edge_ids (S,) int64; positions (S, 3) float. New vertex rows blend the edge's endpoints
+    equally; the children inherit their parent's face rows (see `split_geometry` for the order).
+    """
+    pair = adj.edge_faces[edge_ids]
+    _, new = split_geometry(mesh, adj, edge_ids)
     faces = mesh.faces.clone()
-    faces[face_ids] = torch.stack((a, b, new_ids), dim=1)
-    appended = torch.cat((torch.stack((b, c, new_ids), dim=1), torch.stack((c, a, new_ids), dim=1)))
-    equal = torch.full(corners.shape, CENTROID_WEIGHT, dtype=mesh.vertices.dtype, device=mesh.device)
-    parent_faces = torch.cat((face_ids, face_ids))
+    faces[pair[:, 0]], faces[pair[:, 1]] = new[:, 0], new[:, 1]
+    halves = torch.full((edge_ids.numel(), 2), 0.5, dtype=mesh.vertices.dtype, device=mesh.device)
+    num_new = edge_ids.numel()
     return SurfaceMesh(
         vertices=torch.cat((mesh.vertices, positions.to(mesh.vertices.dtype))),
-        faces=torch.cat((faces, appended)),
+        faces=torch.cat((faces, new[:, 2], new[:, 3])),
         frozen=torch.cat((mesh.frozen, torch.zeros(num_new, dtype=torch.bool, device=mesh.device))),
-        vertex_attrs=concat_rows(mesh.vertex_attrs, blend_rows(mesh.vertex_attrs, corners, equal)),
-        face_attrs=concat_rows(mesh.face_attrs, select_rows(mesh.face_attrs, parent_faces)),
+        vertex_attrs=concat_rows(mesh.vertex_attrs, blend_rows(mesh.vertex_attrs, adj.edges[edge_ids], halves)),
+        face_attrs=concat_rows(mesh.face_attrs, select_rows(mesh.face_attrs, torch.cat((pair[:, 0], pair[:, 1])))),
     )
 
 
-def split_positions(mesh: SurfaceMesh, face_ids: torch.Tensor, sdf_fn: SdfFn, config: RoarConfig) -> torch.Tensor:
-    """(S, 3) float new-vertex positions: the projected centroid where projection succeeded
-    and none of the three children would turn against the parent's normal, else the centroid."""
-    corners = mesh.vertices[mesh.faces[face_ids]]
-    centroid = corners.mean(dim=1)
-    projected, sdf = project_to_zero_set(centroid, sdf_fn, config.projection_steps)
-    scale = face_edge_length(mesh.vertices, mesh.faces[face_ids])
-    ok = projection_succeeded(centroid, projected, sdf, scale, config)
-    parent_normal = normalize(torch.linalg.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]))
-    for k in range(3):
-        p, q = corners[:, k], corners[:, (k + 1) % 3]
-        child_normal = normalize(torch.linalg.cross(q - p, projected - p))
-        ok &= (child_normal * parent_normal).sum(dim=-1) >= config.min_normal_dot
-    return torch.where(ok[:, None], projected, centroid)
+def split_pass(mesh: SurfaceMesh, scores: torch.Tensor | None, sdf_fn: SdfFn, config: RoarConfig, room: int
+               ) -> tuple[SurfaceMesh, torch.Tensor | None, int]:
+    """Split a face-disjoint batch of the candidates, longest first, at most `room` of them.
+    Returns the mesh, the scores carried to its faces (children inherit) and the count."""
+    adj = build_adjacency(mesh.faces, mesh.num_vertices)
+    edge_ids, lengths = split_candidates(mesh, adj, scores, config)
+    if not edge_ids.numel() or room <= 0:
+        return mesh, scores, 0
+    winners = select_independent(unique_priority(-lengths), adj.edge_faces[edge_ids], mesh.num_faces, None)
+    edge_ids = edge_ids[winners][torch.argsort(-lengths[winners], stable=True)[:room]]
+    pair = adj.edge_faces[edge_ids]
+    split = split_edges(mesh, adj, edge_ids, split_positions(mesh, adj, edge_ids, sdf_fn, config))
+    if scores is not None:
+        scores = torch.cat((scores, scores[pair[:, 0]], scores[pair[:, 1]]))
+    return split, scores, int(edge_ids.numel())
+
+
+def split_stage(mesh: SurfaceMesh, scores: torch.Tensor, sdf_fn: SdfFn, config: RoarConfig) -> tuple[SurfaceMesh, int]:
+    """`split_passes` batches of edge splits within the split cap and the face budget."""
+    splits = 0
+    for _ in range(config.split_passes):
+        room = min(config.max_splits - splits, (config.face_budget(mesh.num_faces) - mesh.num_faces) // 2)
+        mesh, scores, done = split_pass(mesh, scores, sdf_fn, config, room)
+        splits += done
+        if not done:
+            break
+    return mesh, splits
 
 
 # --------------------------------------------------------------------------- flips
@@ -579,7 +690,7 @@ def flip_geometry(mesh: SurfaceMesh, adj: MeshAdjacency, edge_ids: torch.Tensor)
 
 
 def flip_allowed(mesh: SurfaceMesh, adj: MeshAdjacency, edge_ids: torch.Tensor, config: RoarConfig) -> torch.Tensor:
-    """(C,) bool: frozen rules, boundary, no existing diagonal, healthy new faces."""
+    """(C,) bool: frozen rules, boundary, no existing diagonal, a near-planar pair, healthy new faces."""
     pair, old, new = flip_geometry(mesh, adj, edge_ids)
     a, b, c, d = old[:, 0, 0], old[:, 0, 1], old[:, 0, 2], old[:, 1, 2]
     frozen = mesh.frozen
@@ -589,8 +700,10 @@ def flip_allowed(mesh: SurfaceMesh, adj: MeshAdjacency, edge_ids: torch.Tensor, 
     diagonal = edge_keys(torch.stack((c, d), dim=1), mesh.num_vertices)
     exists = keys[torch.searchsorted(keys, diagonal).clamp(max=keys.numel() - 1)] == diagonal
     healthy = faces_stay_healthy(mesh.vertices, old.reshape(-1, 3), new.reshape(-1, 3), config).reshape(-1, 2).all(dim=1)
+    before = face_normals(mesh.vertices, old.reshape(-1, 3)).reshape(-1, 2, 3)
+    planar = (before[:, 0] * before[:, 1]).sum(dim=-1) >= math.cos(math.radians(config.max_flip_dihedral_deg))
     interior = ~adj.boundary_edge[edge_ids]
-    return interior & rule & untouched_frozen & ~exists & (c != d) & healthy
+    return interior & rule & untouched_frozen & ~exists & (c != d) & healthy & planar
 
 
 def apply_flips(mesh: SurfaceMesh, adj: MeshAdjacency, edge_ids: torch.Tensor) -> SurfaceMesh:
@@ -626,21 +739,6 @@ def valence_flip_pass(mesh: SurfaceMesh, config: RoarConfig) -> tuple[SurfaceMes
     members = torch.stack((old[:, 0, 0], old[:, 0, 1], old[:, 0, 2], old[:, 1, 2]), dim=1)
     winners = select_independent(unique_priority(-gain.to(mesh.vertices.dtype)), members, mesh.num_vertices, None)
     return apply_flips(mesh, adj, candidates[winners]), int(winners.sum())
-
-
-def sqrt3_flips(mesh: SurfaceMesh, split_mask: torch.Tensor, num_old_vertices: int, config: RoarConfig) -> tuple[SurfaceMesh, int]:
-    """Flip every allowed old edge between two faces split this round (sqrt(3) subdivision).
-
-    split_mask (F,) bool marks the children of split faces; vertices from `num_old_vertices`
-    on are the new centres. Each child holds exactly one old edge, so the flips are
-    face-disjoint and run in one batch.
-    """
-    adj = build_adjacency(mesh.faces, mesh.num_vertices)
-    old_edge = (adj.edges < num_old_vertices).all(dim=1)
-    both = split_mask[adj.edge_faces.clamp(min=0)].all(dim=1) & ~adj.boundary_edge & old_edge
-    candidates = torch.nonzero(both).squeeze(1)
-    candidates = candidates[flip_allowed(mesh, adj, candidates, config)]
-    return apply_flips(mesh, adj, candidates), int(candidates.numel())
 
 
 # --------------------------------------------------------------------------- cleanup
@@ -689,29 +787,49 @@ def cleanup_flipped_faces(mesh: SurfaceMesh, config: RoarConfig = RoarConfig()) 
     return cleaned, done
 
 
+# --------------------------------------------------------------------------- relaxation
+
+
+def relax_tangentially(mesh: SurfaceMesh, config: RoarConfig) -> SurfaceMesh:
+    """`relax_iterations` steps moving every editable interior vertex `relax_weight` of the way
+    to the area-weighted centroid of its one-ring, within its tangent plane: triangles even out
+    (slivers from splits and collapses relax) while the surface stays where it is to first
+    order. A step is taken back at the vertices of any face it would turn by more than
+    `min_normal_dot` or make a worse sliver."""
+    adj = build_adjacency(mesh.faces, mesh.num_vertices)
+    movable = ~mesh.frozen & ~adj.boundary_vertex
+    corners = mesh.faces.reshape(-1)
+    vertices = mesh.vertices
+    for _ in range(config.relax_iterations):
+        area = face_areas(vertices, mesh.faces)
+        centroid = vertices[mesh.faces].mean(dim=1)
+        weight = torch.zeros(mesh.num_vertices, dtype=vertices.dtype, device=mesh.device).index_add(0, corners, area.repeat_interleave(3))
+        target = torch.zeros_like(vertices).index_add(0, corners, (area[:, None] * centroid).repeat_interleave(3, dim=0))
+        target = target / weight.clamp(min=NORMAL_EPS)[:, None]
+        normal = vertex_normals(vertices, mesh.faces)
+        delta = target - vertices
+        delta = delta - (delta * normal).sum(dim=-1, keepdim=True) * normal
+        moved = torch.where(movable[:, None], vertices + config.relax_weight * delta, vertices)
+        bad = ~faces_stay_healthy(moved, mesh.faces, mesh.faces, config, face_normals(vertices, mesh.faces))
+        bad |= sliver_ratio(*triangle_corners(moved, mesh.faces)) > sliver_ratio(*triangle_corners(vertices, mesh.faces)).clamp(min=config.max_sliver_ratio)
+        undo = torch.zeros(mesh.num_vertices, dtype=torch.bool, device=mesh.device)
+        undo[mesh.faces[bad].reshape(-1)] = True
+        vertices = torch.where(undo[:, None], vertices, moved)
+    return mesh.with_vertices(vertices)
+
+
 # --------------------------------------------------------------------------- rounds
 
 
-def choose_splits(mesh: SurfaceMesh, scores: torch.Tensor, config: RoarConfig) -> torch.Tensor:
-    """(S,) int64 highest-scoring splittable faces within the split cap and face budget."""
-    splittable = (scores > config.split_threshold) & ~mesh.fully_frozen_faces()
-    room = max(0, (config.face_budget(mesh.num_faces) - mesh.num_faces) // 2)
-    count = min(int(splittable.sum()), config.max_splits, room)
-    masked = torch.where(splittable, scores, torch.full_like(scores, -1.0))
-    return torch.topk(masked, count).indices
+def collapse_stage(mesh: SurfaceMesh, adj: MeshAdjacency, scores: torch.Tensor, config: RoarConfig
+                   ) -> tuple[SurfaceMesh, torch.Tensor, int]:
+    """Collapse passes over flat patches; the vertices of faces that want a split stay.
 
-
-def collapse_stage(
-    mesh: SurfaceMesh, adj: MeshAdjacency, scores: torch.Tensor, split_ids: torch.Tensor, config: RoarConfig
-) -> tuple[SurfaceMesh, torch.Tensor, int]:
-    """Collapse passes that leave the faces chosen for splitting (and their vertices) alone.
-
-    Returns the mesh, the (F',) bool mask of the chosen faces in it, and the collapse count.
+    Returns the mesh, the scores carried to its faces and the collapse count.
     """
-    marked = torch.zeros(mesh.num_faces, dtype=torch.bool, device=mesh.device)
-    marked[split_ids] = True
+    edge_ids, _ = split_candidates(mesh, adj, scores, config)
     protected = torch.zeros(mesh.num_vertices, dtype=torch.bool, device=mesh.device)
-    protected[mesh.faces[split_ids].reshape(-1)] = True
+    protected[adj.edges[edge_ids].reshape(-1)] = True
     collapses = 0
     for collapse_round in range(config.collapse_passes):
         if collapse_round:
@@ -720,24 +838,9 @@ def collapse_stage(
         flat = scores < config.collapse_max_face_score
         candidates = collapse_candidates(mesh, adj, costs, flat, protected, config.collapse_threshold)
         mesh, face_ids, keep_vertex, done = collapse_pass(mesh, adj, *candidates, config)
-        protected, scores, marked = protected[keep_vertex], scores[face_ids], marked[face_ids]
+        protected, scores = protected[keep_vertex], scores[face_ids]
         collapses += done
-    return mesh, marked, collapses
-
-
-def split_stage(mesh: SurfaceMesh, marked: torch.Tensor, sdf_fn: SdfFn, config: RoarConfig) -> tuple[SurfaceMesh, int, int]:
-    """sqrt(3) refinement of the marked (F,) bool faces. Returns mesh, splits, flips."""
-    split_ids = torch.nonzero(marked).squeeze(1)
-    if not split_ids.numel():
-        return mesh, 0, 0
-    positions = split_positions(mesh, split_ids, sdf_fn, config)
-    num_faces, num_vertices = mesh.num_faces, mesh.num_vertices
-    mesh = split_faces(mesh, split_ids, positions)
-    children = torch.zeros(mesh.num_faces, dtype=torch.bool, device=mesh.device)
-    children[split_ids] = True
-    children[num_faces:] = True
-    mesh, flips = sqrt3_flips(mesh, children, num_vertices, config)
-    return mesh, int(split_ids.numel()), flips
+    return mesh, scores, collapses
 
 
 def roar_round(mesh: SurfaceMesh, sdf_fn: SdfFn, config: RoarConfig = RoarConfig()) -> tuple[SurfaceMesh, RoarStats]:
@@ -750,12 +853,13 @@ def roar_round(mesh: SurfaceMesh, sdf_fn: SdfFn, config: RoarConfig = RoarConfig
     with torch.no_grad():
         adj = build_adjacency(mesh.faces, mesh.num_vertices)
         scores, projected = face_scores(mesh.vertices, mesh.faces, sdf_fn, config, adj)
-        split_ids = choose_splits(mesh, scores, config)
-        current, marked, collapses = collapse_stage(mesh, adj, scores, split_ids, config)
-        current, splits, flips = split_stage(current, marked, sdf_fn, config)
+        current, carried, collapses = collapse_stage(mesh, adj, scores, config)
+        current, splits = split_stage(current, carried, sdf_fn, config)
+        flips = 0
         for _ in range(config.flip_passes):
             current, done = valence_flip_pass(current, config)
             flips += done
+        current = relax_tangentially(current, config)
 
     has_faces = scores.numel() > 0
     stats = RoarStats(

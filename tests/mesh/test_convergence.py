@@ -10,7 +10,7 @@ import torch
 from magicclay.mesh import SurfaceMesh
 from magicclay.mesh.adjacency import build_adjacency, uniform_laplacian
 from magicclay.mesh.geometry import face_areas
-from magicclay.mesh.optim import adam_step
+from magicclay.mesh.optim import MeshAdamConfig, adam_step
 from magicclay.mesh.roar import RoarConfig, cleanup_flipped_faces, roar_round
 from magicclay.mesh.surface import frozen_from_selection
 from tests.mesh.helpers import (
@@ -28,6 +28,9 @@ from tests.mesh.helpers import (
 ITERATIONS = 80
 ROAR_EVERY = 10
 SMOOTHNESS = 0.5
+# The horn is one unit tall with a sharp tip on a coarse sphere: long, lightly smoothed steps
+# grow it within the budget.
+STEP = MeshAdamConfig(lr=0.05, smoothing=5.0)
 TARGET_POINTS = 1200
 EVAL_POINTS = 6000
 SPHERE_SHARE = 0.7
@@ -76,7 +79,7 @@ def fit(mesh: SurfaceMesh, target: torch.Tensor) -> SurfaceMesh:
         edges = build_adjacency(mesh.faces, mesh.num_vertices).edges
         loss = chamfer(vertices, target) + SMOOTHNESS * uniform_laplacian(vertices, edges).square().sum(dim=1).mean()
         (grad,) = torch.autograd.grad(loss, vertices)
-        mesh = adam_step(mesh, grad, iteration)
+        mesh = adam_step(mesh, grad, iteration, STEP)
         mesh, _ = cleanup_flipped_faces(mesh, config)
         if iteration % ROAR_EVERY == 0:
             mesh, _ = roar_round(mesh, sdf_fn, config)

@@ -1,41 +1,64 @@
 import torch
 
 from magicclay.mesh.adjacency import build_adjacency
-from magicclay.mesh.geometry import vertex_edge_length
-from magicclay.mesh.optim import FIRST_MOMENT, SECOND_MOMENT, MeshAdamConfig, adam_step, init_state, strip_state
+from magicclay.mesh.optim import (
+    FIRST_MOMENT,
+    SECOND_MOMENT,
+    MeshAdamConfig,
+    adam_step,
+    init_state,
+    smoothing_system,
+    strip_state,
+)
 from magicclay.mesh.roar import RoarConfig, roar_round
 from tests.mesh.helpers import icosphere, sphere_value, with_grad
 
 
-def reference_adam(grads, lr_scale, betas, eps):
-    """Textbook Adam with a per-vertex scalar second moment, in float64, one vertex."""
-    m = torch.zeros(3, dtype=torch.float64)
-    v = torch.zeros((), dtype=torch.float64)
-    position = torch.zeros(3, dtype=torch.float64)
-    for t, g in enumerate(grads, start=1):
-        m = betas[0] * m + (1 - betas[0]) * g
-        v = betas[1] * v + (1 - betas[1]) * g.square().mean()
-        position = position - lr_scale * (m / (1 - betas[0] ** t)) / ((v / (1 - betas[1] ** t)).sqrt() + eps)
-    return position
-
-
-def test_adam_step_matches_reference_and_scales_with_edge_length():
-    mesh = icosphere(1, dtype=torch.float64)
-    config = MeshAdamConfig()
-    grads = [torch.randn(mesh.num_vertices, 3, dtype=torch.float64) for _ in range(4)]
-    # A fixed mesh shape keeps edge lengths fixed, so compare displacements on a copy that
-    # never moves: apply the steps, then undo position changes to read the pure update.
+def dense_system(mesh, smoothing: float) -> torch.Tensor:
+    """(I + λL) restricted to the editable vertices, dense float64, L the combinatorial Laplacian."""
     edges = build_adjacency(mesh.faces, mesh.num_vertices).edges
-    scale = config.lr * vertex_edge_length(mesh.vertices, edges)
+    laplacian = torch.zeros(mesh.num_vertices, mesh.num_vertices, dtype=torch.float64)
+    laplacian[edges[:, 0], edges[:, 1]] = -1.0
+    laplacian[edges[:, 1], edges[:, 0]] = -1.0
+    laplacian -= torch.diag(laplacian.sum(dim=1))
+    editable = torch.nonzero(~mesh.frozen).squeeze(1)
+    system = torch.eye(mesh.num_vertices, dtype=torch.float64) + smoothing * laplacian
+    return system[editable][:, editable]
+
+
+def half_frozen_sphere():
+    mesh = icosphere(2, dtype=torch.float64)
+    mesh.frozen[mesh.vertices[:, 1] < -0.2] = True
+    return mesh
+
+
+def test_smoothing_system_solves_the_reduced_system():
+    mesh = half_frozen_sphere()
+    system = smoothing_system(mesh, MeshAdamConfig(smoothing=20.0))
+    rhs = torch.randn(system.editable.numel(), 3, dtype=torch.float64)
+    solution = system.solve(rhs)
+    assert torch.allclose(dense_system(mesh, 20.0) @ solution, rhs, atol=1e-4)
+
+
+def test_step_matches_the_dense_reference():
+    mesh = half_frozen_sphere()
+    config = MeshAdamConfig(lr=0.01, smoothing=10.0)
+    dense = dense_system(mesh, config.smoothing)
+    editable = ~mesh.frozen
+    beta1, beta2 = config.betas
+    first = torch.zeros(int(editable.sum()), 3, dtype=torch.float64)
+    second = torch.zeros_like(first)
+    expected = mesh.vertices.clone()
     state = mesh
-    total = torch.zeros_like(mesh.vertices)
-    for t, g in enumerate(grads, start=1):
-        stepped = adam_step(state, g, t, config)
-        total += stepped.vertices - state.vertices
-        state = stepped.with_vertices(mesh.vertices)
-    for vertex in (0, 5, 11):
-        expected = reference_adam([g[vertex] for g in grads], float(scale[vertex]), config.betas, config.eps)
-        assert torch.allclose(total[vertex], expected)
+    for t in range(1, 5):
+        grad = torch.randn(mesh.num_vertices, 3, dtype=torch.float64)
+        smooth = torch.linalg.solve(dense, grad[editable])
+        first = beta1 * first + (1 - beta1) * smooth
+        second = beta2 * second + (1 - beta2) * smooth.square()
+        step = config.lr * (first / (1 - beta1**t)) / (second.max() / (1 - beta2**t)).sqrt()
+        expected[editable] -= torch.linalg.solve(dense, step)
+        state = adam_step(state, grad, t, config)
+    assert torch.allclose(state.vertices, expected, atol=1e-6)
 
 
 def test_frozen_vertices_get_exactly_zero_update():
@@ -51,6 +74,22 @@ def test_frozen_vertices_get_exactly_zero_update():
     assert torch.equal(state.vertex_attrs[FIRST_MOMENT][frozen], before_first[frozen])
     assert (state.vertex_attrs[SECOND_MOMENT][frozen] == 0).all()
     assert (state.vertices[~frozen] != before_vertices[~frozen]).any(dim=1).all()
+
+
+def roughness(mesh, displacement: torch.Tensor) -> float:
+    """Mean squared difference of the displacement across edges, over its mean square."""
+    edges = build_adjacency(mesh.faces, mesh.num_vertices).edges
+    jump = (displacement[edges[:, 0]] - displacement[edges[:, 1]]).square().sum(dim=1).mean()
+    return float(jump / displacement.square().sum(dim=1).mean())
+
+
+def test_noisy_gradients_give_smooth_bounded_steps():
+    mesh = half_frozen_sphere()
+    noise = torch.randn(mesh.num_vertices, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    plain = adam_step(mesh, noise, 1, MeshAdamConfig(lr=0.01, smoothing=0.0)).vertices - mesh.vertices
+    smooth = adam_step(mesh, noise, 1, MeshAdamConfig(lr=0.01, smoothing=20.0)).vertices - mesh.vertices
+    assert roughness(mesh, smooth) < 0.1 * roughness(mesh, plain)
+    assert smooth.abs().max() <= 0.01 + 1e-9 and plain.abs().max() <= 0.01 + 1e-9
 
 
 def test_state_survives_remeshing_and_strips_cleanly():

@@ -1,4 +1,4 @@
-"""Single topology operations: splits, sqrt(3) flips, collapse guards, flip rules, cleanup."""
+"""Single topology operations: edge splits, collapse guards, flip rules, relaxation, cleanup."""
 
 import pytest
 import torch
@@ -13,46 +13,100 @@ from magicclay.mesh.roar import (
     faces_stay_healthy,
     flip_allowed,
     flipped_faces,
+    relax_tangentially,
     roar_round,
-    split_faces,
+    split_candidates,
+    split_edges,
+    split_positions,
     valence_flip_pass,
 )
+from magicclay.mesh.quality import min_corner_angles
 from tests.mesh.helpers import check_manifold, grid_mesh, icosphere, plane_value, sphere_value, with_grad
 
 NO_COLLAPSE = dict(collapse_threshold=0.0)
 
 
-def test_split_blends_vertex_rows_and_inherits_face_rows():
+def face_disjoint_edges(mesh, count):
+    """`count` interior edges of `mesh` no two of which share a face."""
+    adj = build_adjacency(mesh.faces, mesh.num_vertices)
+    used, chosen = set(), []
+    for edge in range(adj.num_edges):
+        faces = set(adj.edge_faces[edge].tolist())
+        if -1 not in faces and not faces & used:
+            chosen.append(edge)
+            used |= faces
+        if len(chosen) == count:
+            break
+    return adj, torch.tensor(chosen)
+
+
+def test_edge_split_blends_vertex_rows_and_inherits_face_rows():
     mesh = icosphere(1)
     mesh.vertex_attrs["rest"] = mesh.vertices.clone()
     mesh.vertex_attrs["tag"] = torch.ones(mesh.num_vertices, dtype=torch.bool)
-    face_ids = torch.tensor([0, 5, 7])
-    centroids = mesh.vertices[mesh.faces[face_ids]].mean(dim=1)
-    split = split_faces(mesh, face_ids, centroids)
+    adj, edge_ids = face_disjoint_edges(mesh, 3)
+    midpoints = mesh.vertices[adj.edges[edge_ids]].mean(dim=1)
+    split = split_edges(mesh, adj, edge_ids, midpoints)
     check_manifold(split)
     assert split.num_faces == mesh.num_faces + 6 and split.num_vertices == mesh.num_vertices + 3
     assert torch.equal(split.vertex_attrs["source_index"][-3:], torch.full((3,), -1))
     assert not split.vertex_attrs["tag"][-3:].any() and not split.frozen[-3:].any()
-    assert torch.allclose(split.vertex_attrs["rest"][-3:], centroids)
-    assert torch.equal(split.face_attrs["face_id"][face_ids], face_ids)
-    assert torch.equal(split.face_attrs["face_id"][mesh.num_faces :], torch.cat((face_ids, face_ids)))
+    assert torch.allclose(split.vertex_attrs["rest"][-3:], midpoints)
+    parents = adj.edge_faces[edge_ids].reshape(-1)
     children_area = face_areas(split.vertices, split.faces)
     parent_area = face_areas(mesh.vertices, mesh.faces)
-    for parent in face_ids.tolist():
-        assert torch.isclose(children_area[split.face_attrs["face_id"] == parent].sum(), parent_area[parent])
+    for parent in parents.tolist():
+        children = split.face_attrs["face_id"] == parent
+        assert int(children.sum()) == 2
+        assert torch.isclose(children_area[children].sum(), parent_area[parent])
+        assert (face_normals(split.vertices, split.faces)[children] @ face_normals(mesh.vertices, mesh.faces)[parent] > 0.999).all()
 
 
-def test_full_round_of_splits_is_sqrt3_subdivision():
-    mesh = icosphere(0)
-    config = RoarConfig(split_threshold=0.0, flip_passes=0, **NO_COLLAPSE)
-    out, stats = roar_round(mesh, with_grad(sphere_value(radius=1.2)), config)
+def test_split_candidates_follow_scores_length_limits_and_rules():
+    mesh = grid_mesh(4)
+    mesh.frozen[:5] = True  # the first row of vertices: the faces of the first row are kept
+    adj = build_adjacency(mesh.faces, mesh.num_vertices)
+    scores = torch.ones(mesh.num_faces)
+    edge_ids, _ = split_candidates(mesh, adj, scores, RoarConfig())
+    assert edge_ids.numel() > 0
+    assert not adj.boundary_edge[edge_ids].any(), "boundary edges never split"
+    assert not mesh.fully_frozen_faces()[adj.edge_faces[edge_ids]].any(), "kept faces never change"
+    floor, _ = split_candidates(mesh, adj, scores, RoarConfig(min_edge_length=1.0))
+    assert floor.numel() == 0, "below the length floor a score does not split"
+    long, _ = split_candidates(mesh, adj, torch.zeros(mesh.num_faces), RoarConfig(max_edge_length=0.3))
+    lengths = (mesh.vertices[adj.edges[long, 0]] - mesh.vertices[adj.edges[long, 1]]).norm(dim=-1)
+    assert long.numel() > 0 and (lengths > 0.3).all(), "edges above the limit split without a score"
+
+
+def test_split_offset_toward_the_zero_set_is_bounded():
+    mesh = icosphere(1)
+    adj, edge_ids = face_disjoint_edges(mesh, 10)
+    config = RoarConfig(split_max_offset=0.1, max_projection_distance=10.0, max_split_tilt_deg=90.0)
+    positions = split_positions(mesh, adj, edge_ids, with_grad(sphere_value(radius=1.3)), config)
+    ends = mesh.vertices[adj.edges[edge_ids]]
+    offset = (positions - ends.mean(dim=1)).norm(dim=-1)
+    length = (ends[:, 0] - ends[:, 1]).norm(dim=-1)
+    assert (offset <= 0.1 * length + 1e-6).all() and (offset > 0.09 * length).all()
+    tilted = split_positions(mesh, adj, edge_ids, with_grad(sphere_value(radius=1.3)), replace_tilt(config, 1.0))
+    assert torch.allclose(tilted, ends.mean(dim=1)), "a tilting split stays at the midpoint"
+
+
+def replace_tilt(config, degrees):
+    from dataclasses import replace
+
+    return replace(config, max_split_tilt_deg=degrees)
+
+
+def test_splits_refine_a_curved_patch_without_folding():
+    mesh = icosphere(1)
+    config = RoarConfig(split_threshold=0.0, flip_passes=0, relax_iterations=0, **NO_COLLAPSE)
+    out, stats = roar_round(mesh, with_grad(sphere_value(radius=1.0)), config)
     check_manifold(out)
-    assert stats.splits == 20 and stats.flips == 30
+    assert stats.splits > 0 and out.num_faces == mesh.num_faces + 2 * stats.splits
     adj = build_adjacency(out.faces, out.num_vertices)
-    old = out.vertex_attrs["source_index"] >= 0
-    assert not old[adj.edges].all(dim=1).any(), "every old edge was flipped"
-    assert (adj.valence[~old] == 6).all() and (adj.valence[old] == 5).all()
-    assert torch.allclose(out.vertices[~old].norm(dim=1), torch.full((20,), 1.2), atol=1e-5)
+    normals = face_normals(out.vertices, out.faces)
+    cosine = (normals[adj.edge_faces[:, 0]] * normals[adj.edge_faces[:, 1]]).sum(dim=-1)
+    assert (cosine > 0.5).all(), "no edge folds"
 
 
 def test_tetrahedron_never_collapses():
@@ -178,6 +232,34 @@ def valence_energy(mesh: SurfaceMesh) -> int:
     adj = build_adjacency(mesh.faces, mesh.num_vertices)
     target = torch.where(adj.boundary_vertex, 4, 6)
     return int((adj.valence - target).square().sum())
+
+
+def test_flip_across_a_crease_is_refused():
+    mesh, edge = quad([])
+    assert flip_allowed(mesh, build_adjacency(mesh.faces, mesh.num_vertices), edge, RoarConfig())
+    adj = build_adjacency(mesh.faces, mesh.num_vertices)
+    c = adj.opposite_vertices(mesh.faces)[edge, 0]
+    mesh.vertices[c, 2] = 0.6  # lift one side: the pair now meets at a crease
+    assert not flip_allowed(mesh, build_adjacency(mesh.faces, mesh.num_vertices), edge, RoarConfig())
+
+
+def test_relaxation_evens_out_triangles_in_their_plane_and_keeps_frozen():
+    mesh = grid_mesh(6)
+    generator = torch.Generator().manual_seed(0)
+    adj = build_adjacency(mesh.faces, mesh.num_vertices)
+    mesh.frozen[:3] = True
+    inner = ~adj.boundary_vertex
+    # At most 0.04 per axis on a 1/6 grid: no vertex can cross the opposite edge of a face.
+    jitter = 0.08 * (torch.rand(mesh.num_vertices, 2, generator=generator) - 0.5)
+    mesh.vertices[inner, :2] += jitter[inner]
+    assert (face_normals(mesh.vertices, mesh.faces)[:, 2] > 0).all(), "jittered, not folded"
+    before = min_corner_angles(mesh.vertices, mesh.faces)
+    relaxed = relax_tangentially(mesh, RoarConfig(relax_iterations=5))
+    after = min_corner_angles(relaxed.vertices, relaxed.faces)
+    assert after.min() > before.min() and after.mean() > before.mean()
+    assert torch.equal(relaxed.vertices[:, 2], mesh.vertices[:, 2]), "vertices stay in the tangent plane"
+    fixed = mesh.frozen | adj.boundary_vertex
+    assert torch.equal(relaxed.vertices[fixed], mesh.vertices[fixed])
 
 
 def test_valence_flips_lower_the_valence_energy():

@@ -83,7 +83,13 @@ configs = st.builds(
     extra_faces=st.integers(0, 200),
     max_sliver_ratio=st.sampled_from([5.0, 50.0]),
     min_normal_dot=st.sampled_from([0.2, -0.5]),
+    min_edge_length=st.sampled_from([0.0, 0.05, 0.2]),
+    max_edge_length=st.sampled_from([float("inf"), 0.3, 0.15]),
+    split_max_offset=st.sampled_from([0.0, 0.1, 0.5]),
+    max_flip_dihedral_deg=st.sampled_from([20.0, 180.0]),
+    relax_iterations=st.integers(0, 3),
     collapse_passes=st.integers(1, 3),
+    split_passes=st.integers(1, 3),
     flip_passes=st.integers(0, 2),
 )
 
