@@ -158,7 +158,7 @@ def _run_bench(args) -> int:
 
 
 def _add_collect(sub) -> None:
-    p = sub.add_parser("collect", help="gather wedge candidates (seed-N.usda) into one variant set, plus a contact sheet")
+    p = sub.add_parser("collect", help="gather wedge candidates (seed-N.usda) into one variant set, best quality first, plus a contact sheet")
     p.add_argument("output", type=Path, help="the collected stage to write, e.g. OUT/collected.usda")
     p.add_argument("--candidates", type=Path, required=True, help="folder of seed-N.usda shot layers, seed-N.json reports, seed-N/ previews")
     p.add_argument("--prim", help="the edited mesh prim (default: the only mesh); its model root gets the variant set")
@@ -166,9 +166,11 @@ def _add_collect(sub) -> None:
 
 
 def _run_collect(args) -> int:
-    from magicclay.usd.variants import VARIANT_SET, collect_candidates, contact_sheet_path, find_candidates, write_contact_sheet
+    from magicclay.usd.variants import (VARIANT_SET, collect_candidates, contact_sheet_path, find_candidates, rank_by_quality,
+                                        write_contact_sheet)
 
     candidates, skipped = find_candidates(args.candidates)
+    candidates = rank_by_quality(candidates)
     sheet = contact_sheet_path(args.output)
     result = collect_candidates(args.output, candidates, args.prim, notes={"contact_sheet": sheet.name, "skipped": skipped})
     warnings = skipped + write_contact_sheet(sheet, candidates)
@@ -194,6 +196,10 @@ def _add_edit_options(p) -> None:
     p.add_argument("--texture-format", choices=("png", "exr"), default="png", help="baked texture: 8-bit sRGB PNG or half linear EXR")
     p.add_argument("--texture-resolution", type=int, help="texels per side of the baked tile (default: the original's density)")
     p.add_argument("--colors", choices=("texture", "displaycolor"), default="texture", help="untextured inputs: bake a texture or author displayColor")
+    p.add_argument("--no-texture-transfer", dest="texture_transfer", action="store_false",
+                   help="bake the appearance field's colours everywhere, also where the new surface lies on the old one")
+    p.add_argument("--no-quality-gate", dest="quality_gate", action="store_false",
+                   help="write the edit even when a quality figure leaves its bounds ([quality] in --config)")
 
 
 def _add_edit(sub) -> None:
@@ -218,10 +224,11 @@ def _request(args, stage: Path, **extra):
         report=args.json,
         preview=args.preview,
         resume=args.resume,
-        config=build_config(args.config, args.seed, args.device, args.iterations, args.resolution),
+        config=build_config(args.config, args.seed, args.device, args.iterations, args.resolution, args.quality_gate),
         texture_format=args.texture_format,
         texture_resolution=args.texture_resolution,
         colors=args.colors,
+        texture_transfer=args.texture_transfer,
         **extra,
     )
 

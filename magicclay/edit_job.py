@@ -15,10 +15,11 @@ import numpy as np
 import torch
 
 from magicclay import __version__
-from magicclay.errors import InputError, MagicClayError
+from magicclay.errors import InputError, MagicClayError, QualityGateError
 from magicclay.hybrid.config import EditConfig, load_config
 from magicclay.hybrid.events import ProgressPrinter
 from magicclay.hybrid.normalize import Normalization
+from magicclay.mesh.quality import measure_quality
 from magicclay.mesh.weld import edge_statistics
 from magicclay.usd.atomic import stage_lock, write_bytes
 from magicclay.usd.history import history_folder, slugify
@@ -49,6 +50,7 @@ class EditRequest:
     texture_format: str = "png"
     texture_resolution: int | None = None
     colors: str = "texture"
+    texture_transfer: bool = True
 
     def check_guidance_options(self) -> None:
         """Fail before any work when the guidance options cannot make a guidance."""
@@ -65,9 +67,10 @@ class EditRequest:
             raise InputError(f"--noise {self.noise_sigma}: must be >= 0")
 
 
-def build_config(config_file: Path | None, seed, device, iterations, resolution) -> EditConfig:
+def build_config(config_file: Path | None, seed, device, iterations, resolution, quality_gate: bool = True) -> EditConfig:
     """The `--config` file with CLI flags on top; `--resolution R` sets the mesh render size and
-    caps the low-resolution SDF render at R."""
+    caps the low-resolution SDF render at R; `quality_gate=False` (`--no-quality-gate`) turns the
+    gate off."""
     overrides: dict = {"seed": seed, "device": device}
     config = load_config(config_file, **overrides)
     nested: dict = {}
@@ -75,6 +78,8 @@ def build_config(config_file: Path | None, seed, device, iterations, resolution)
         nested["schedule"] = {"iterations": iterations}
     if resolution is not None:
         nested["render"] = {"mesh_resolution": resolution, "sdf_resolution": min(resolution, config.render.sdf_resolution)}
+    if not quality_gate:
+        nested["quality"] = {"gate": False}
     from magicclay.hybrid.config import apply_overrides
 
     return apply_overrides(config, nested, where="options")
@@ -92,6 +97,8 @@ def run_edit(request: EditRequest) -> dict:
         return report
     except MagicClayError as exc:
         report.update({"error": str(exc), "exit_code": exc.exit_code, "seconds": round(time.monotonic() - started, 3)})
+        if isinstance(exc, QualityGateError):
+            report["quality"] = exc.figures
         _write_report(request.report, report)
         raise
 
@@ -127,10 +134,13 @@ def _edit(request: EditRequest) -> dict:
             texture_format=request.texture_format,
             texture_resolution=request.texture_resolution,
             colors=request.colors,
+            transfer_from=texture if request.texture_transfer else None,
         )
+        quality = measure_quality(result.mesh, edit_input.surface_mesh()).to_dict()
+        gate = request.config.quality.bounds() if request.config.quality.gate else None
         committed = commit_edit(
             request.stage, edit_input, result.mesh, {**provenance, **_counts(edit_input, result.mesh)}, label,
-            output=request.output, appearance=appearance,
+            output=request.output, appearance=appearance, quality=quality, gate=gate,
         )
         checkpoint.unlink(missing_ok=True)
     report = {
@@ -150,6 +160,7 @@ def _edit(request: EditRequest) -> dict:
                     "transferred": committed.summary.transferred, "blocked": committed.summary.blocked},
         "textures": list(committed.summary.bake.file_names) if committed.summary.bake else [],
         "warnings": committed.summary.warnings,
+        "quality": committed.quality,
         "final_losses": {k: v[-1] for k, v in result.history.terms.items()} if result.history.terms else {},
     }
     if request.preview is not None:

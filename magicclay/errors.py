@@ -29,6 +29,14 @@ class OptimizationError(MagicClayError):
     exit_code = EXIT_OPTIMIZATION_FAILED
 
 
+class QualityGateError(OptimizationError):
+    """The edit's quality figures leave the configured bounds; nothing was written."""
+
+    def __init__(self, message: str, figures: dict):
+        super().__init__(message)
+        self.figures = figures
+
+
 class Interrupted(MagicClayError):
     """SIGINT/SIGTERM arrived; a checkpoint was written."""
 

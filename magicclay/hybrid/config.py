@@ -113,6 +113,32 @@ class MeshOptimConfig:
 
 
 @dataclass
+class QualityConfig:
+    """The quality gate (on by default): an edit whose figures (magicclay.mesh.quality and the
+    bake's texture figures) leave these bounds fails with exit 3 before anything is written, so
+    a farm never publishes a torn mesh. Fractions are of the edited region's faces or edges."""
+
+    gate: bool = True
+    max_self_intersecting: float = 0.005
+    max_folded_edges: float = 0.01
+    max_slivers: float = 0.02
+    max_seam_ridge_deg: float = 10.0
+    max_charts_per_1000_faces: float = 10.0
+    texel_density_ratio: tuple[float, float] = (0.8, 1.25)
+
+    def bounds(self) -> dict[str, tuple[float | None, float | None]]:
+        """figure name -> (low, high), None for an open side."""
+        return {
+            "self_intersecting": (None, self.max_self_intersecting),
+            "folded_edges": (None, self.max_folded_edges),
+            "slivers": (None, self.max_slivers),
+            "seam_ridge_p95_deg": (None, self.max_seam_ridge_deg),
+            "charts_per_1000_faces": (None, self.max_charts_per_1000_faces),
+            "texel_density_ratio": self.texel_density_ratio,
+        }
+
+
+@dataclass
 class EditConfig:
     """One edit's settings. `seed` drives every random choice (cameras, noise, timesteps)."""
 
@@ -126,6 +152,7 @@ class EditConfig:
     sdf_optim: SDFOptimConfig = field(default_factory=SDFOptimConfig)
     mesh_optim: MeshOptimConfig = field(default_factory=MeshOptimConfig)
     roar: RoarConfig = field(default_factory=RoarConfig)  # max_faces is set per run: input faces + extra_faces
+    quality: QualityConfig = field(default_factory=QualityConfig)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

@@ -57,7 +57,8 @@ class ProgressPrinter:
     """One line every couple of seconds: iteration (or fit step), losses, faces, speed, ETA.
     Speed and ETA restart when the run moves from the SDF fit to the iterations."""
 
-    def __init__(self, stream: TextIO = sys.stderr, every_seconds: float = PRINT_EVERY_SECONDS):
+    def __init__(self, stream: TextIO | None = None, every_seconds: float = PRINT_EVERY_SECONDS):
+        # None: sys.stderr as it is when a line is written (a host or pytest may swap it).
         self.stream, self.every = stream, every_seconds
         self.started = time.monotonic()
         self.first_iteration: int | None = None
@@ -78,11 +79,12 @@ class ProgressPrinter:
         rate = steps / elapsed if steps and elapsed > 0 else 0.0
         eta = (event.iterations - event.iteration) / rate if rate > 0 else float("inf")
         losses = "  ".join(f"{k} {v:.4g}" for k, v in event.losses.items())
-        self.stream.write(
+        stream = self.stream or sys.stderr
+        stream.write(
             f"[{event.phase}] iter {event.iteration}/{event.iterations}  {losses}  faces {event.faces}  "
             f"{rate:.2f} it/s  ETA {_clock(eta)}\n"
         )
-        self.stream.flush()
+        stream.flush()
 
 
 def _clock(seconds: float) -> str:

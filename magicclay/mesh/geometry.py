@@ -65,3 +65,34 @@ def vertex_edge_length(vertices: torch.Tensor, edges: torch.Tensor) -> torch.Ten
     total = total.index_add(0, ends, lengths.repeat_interleave(2))
     count = torch.bincount(ends, minlength=vertices.shape[0]).to(vertices.dtype)
     return total / count.clamp(min=1)
+
+
+def closest_points_on_triangles(points: torch.Tensor, corners: torch.Tensor) -> torch.Tensor:
+    """(N, 3) float barycentrics (of corners 0, 1, 2) of the point of each triangle closest to
+    each point: points (N, 3), corners (N, 3, 3). Degenerate triangles fall back to their
+    closest edge point."""
+    a, b, c = corners.unbind(dim=1)
+    ab, ac = b - a, c - a
+    # Project onto the plane in the (ab, ac) basis, then clamp into the triangle: inside points
+    # keep their projection, outside ones go to the closest of the three edges.
+    gram = torch.stack((torch.stack(((ab * ab).sum(-1), (ab * ac).sum(-1)), -1),
+                        torch.stack(((ab * ac).sum(-1), (ac * ac).sum(-1)), -1)), -2)
+    rhs = torch.stack((((points - a) * ab).sum(-1), ((points - a) * ac).sum(-1)), -1)
+    det = gram[:, 0, 0] * gram[:, 1, 1] - gram[:, 0, 1] ** 2
+    ok = det > torch.finfo(points.dtype).eps * (gram[:, 0, 0] * gram[:, 1, 1]).clamp(min=torch.finfo(points.dtype).tiny)
+    safe = torch.where(ok, det, torch.ones_like(det))
+    v = (gram[:, 1, 1] * rhs[:, 0] - gram[:, 0, 1] * rhs[:, 1]) / safe
+    w = (gram[:, 0, 0] * rhs[:, 1] - gram[:, 0, 1] * rhs[:, 0]) / safe
+    inside = ok & (v >= 0) & (w >= 0) & (v + w <= 1)
+    best = torch.stack((1 - v - w, v, w), dim=-1)
+    best_distance = torch.where(inside, torch.zeros_like(v), torch.full_like(v, float("inf")))
+    for start, end in ((0, 1), (1, 2), (2, 0)):
+        p, q = corners[:, start], corners[:, end]
+        t = (((points - p) * (q - p)).sum(-1) / (q - p).square().sum(-1).clamp(min=torch.finfo(points.dtype).tiny)).clamp(0, 1)
+        distance = (p + t[:, None] * (q - p) - points).norm(dim=-1)
+        closer = ~inside & (distance < best_distance)
+        weights = torch.zeros_like(best)
+        weights[:, start], weights[:, end] = 1 - t, t
+        best = torch.where(closer[:, None], weights, best)
+        best_distance = torch.where(closer, distance, best_distance)
+    return best

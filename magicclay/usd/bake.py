@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import os
 import tempfile
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable
 
@@ -22,9 +22,12 @@ import OpenImageIO as oiio
 import torch
 import torch.nn.functional as F
 import xatlas
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 from pxr import Ar, Sdf, Tf, Usd, UsdGeom, UsdShade
 
 from magicclay.errors import InputError
+from magicclay.mesh.charts import patch_charts
 from magicclay.render.raster import interpolate, rasterize
 from magicclay.usd.assets import define_textured_material
 from magicclay.usd.atomic import temporary_path, write_bytes
@@ -40,10 +43,11 @@ UDIM_NEW = 1002
 UDIM_DIGITS = 4
 # Tile 1002 is tile 1001 shifted one unit along u.
 DEFAULT_RESOLUTION = 1024
-# Tile 1002 defaults to the original's texel density over the new faces' area; xatlas fills
-# roughly this fraction of a tile, and tiles stay powers of two in this range.
-PACKING_EFFICIENCY = 0.5
-MIN_TILE_RESOLUTION = 64
+# Tile 1002 takes the original's texel density: xatlas packs the charts at that many texels per
+# unit length and sizes the tile to fit, up to this many texels a side (beyond, the charts are
+# scaled into it and the density ratio in the quality figures shows the loss).
+MAX_TILE_RESOLUTION = 8192
+STRETCH_PERCENTILE = 95
 # Texture samples per texel along each axis: the appearance field is averaged over them.
 SUPERSAMPLE = 2
 # Texels of colour grown outward from every chart so bilinear and mip lookups at chart
@@ -82,6 +86,8 @@ class Appearance:
     (half, linear). texture_resolution: texels per side of a baked tile; None matches the
     original texture's texel density (textured inputs) or takes DEFAULT_RESOLUTION. colors: "texture" or
     "displaycolor" (untextured inputs only: a vertex displayColor instead of a texture).
+    transfer_from: the input's `FrozenTexture`; new faces near the input surface then keep its
+    colours (`magicclay.usd.texture_transfer`); None bakes the field's colours everywhere.
     """
 
     color_fn: ColorFn
@@ -90,6 +96,7 @@ class Appearance:
     colors: str = "texture"
     supersample: int = SUPERSAMPLE
     device: str | torch.device = "cpu"
+    transfer_from: object | None = None
 
     def __post_init__(self):
         if self.texture_format not in TEXTURE_FORMATS:
@@ -103,11 +110,39 @@ class Appearance:
 @dataclass
 class Charts:
     """A UV atlas of triangles: values (U, 2) float32 in [0, 1]², indices (M, 3) int64 into
-    values, point (U,) int64: the mesh point each UV vertex sits on (xatlas splits at seams)."""
+    values, point (U,) int64: the mesh point each UV vertex sits on (xatlas splits at seams),
+    size: the tile's (width, height) in texels."""
 
     values: np.ndarray
     indices: np.ndarray
     point: np.ndarray
+    size: tuple[int, int]
+
+    def figures(self, points: np.ndarray) -> dict:
+        """uv_charts, charts_per_1000_faces and uv_stretch_p95 (the 95th percentile over faces of
+        the ratio of the UV map's singular values: 1 = no stretch) of charts on `points` (N, 3)."""
+        count, _ = connected_components(coo_matrix(
+            (np.ones(self.indices.size), (np.repeat(self.indices[:, 0], 3), self.indices.ravel())),
+            shape=(len(self.values),) * 2), directed=False)
+        used = len(np.unique(self.indices))
+        charts = count - (len(self.values) - used)
+        return {"uv_charts": int(charts), "charts_per_1000_faces": 1000.0 * charts / max(len(self.indices), 1),
+                "uv_stretch_p95": uv_stretch(points[self.point][self.indices], self.values[self.indices] * np.array(self.size))}
+
+
+def uv_stretch(corners: np.ndarray, uv: np.ndarray) -> float:
+    """95th percentile of σmax / σmin of the map from triangles (T, 3, 3) to their uv (T, 3, 2)."""
+    corners, uv = corners.astype(np.float64), uv.astype(np.float64)
+    e1, e2 = corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]
+    x = e1 / np.linalg.norm(e1, axis=1, keepdims=True).clip(np.finfo(np.float64).tiny)
+    normal = np.cross(e1, e2)
+    y = np.cross(normal / np.linalg.norm(normal, axis=1, keepdims=True).clip(np.finfo(np.float64).tiny), x)
+    planar = np.stack([np.stack([(e1 * x).sum(1), (e1 * y).sum(1)], 1), np.stack([(e2 * x).sum(1), (e2 * y).sum(1)], 1)], 2)
+    mapped = np.stack([uv[:, 1] - uv[:, 0], uv[:, 2] - uv[:, 0]], 2)
+    healthy = np.abs(np.linalg.det(planar)) > 0
+    singular = np.linalg.svd(mapped[healthy] @ np.linalg.inv(planar[healthy]), compute_uv=False)
+    ratio = singular[:, 0] / singular[:, 1].clip(np.finfo(np.float64).tiny)
+    return float(np.percentile(ratio, STRETCH_PERCENTILE)) if len(ratio) else 1.0
 
 
 @dataclass
@@ -144,6 +179,8 @@ class BakeResult:
     source_color_space: str | None = None
     new_material: str | None = None
     warnings: list[str] = field(default_factory=list)
+    # Texture quality figures (`Charts.figures`, texel_density_ratio on textured inputs).
+    figures: dict = field(default_factory=dict)
 
     @property
     def file_names(self) -> list[str]:
@@ -186,45 +223,62 @@ class BakeResult:
 # --------------------------------------------------------------------------- unwrapping
 
 
-def unwrap(points: np.ndarray, triangles: np.ndarray, resolution: int) -> Charts:
-    """xatlas charts of `triangles` ((M, 3) int64 into points (N, 3) float32), packed for a
-    `resolution`² tile. Face order and each face's corner order are kept: xatlas corner k of
-    face m sits on point triangles[m, k]."""
-    used, local = np.unique(triangles, return_inverse=True)
-    local = local.reshape(-1, 3).astype(np.uint32)
+def unwrap(points: np.ndarray, triangles: np.ndarray, resolution: int | None = None,
+           texels_per_unit: float | None = None) -> Charts:
+    """Charts of `triangles` ((M, 3) int64 into points (N, 3) float32): `magicclay.mesh.charts`
+    cuts and maps them, xatlas packs them for a `resolution`² tile, or at `texels_per_unit`
+    texels per unit length into a tile sized to fit (at most MAX_TILE_RESOLUTION a side). Face
+    order and each face's corner order are kept: corner k of face m sits on point triangles[m, k]."""
+    chart, corner_uv = patch_charts(points, triangles)
+    # One packing vertex per (chart, point): charts stay connected inside and apart from each other.
+    keys, vertex = np.unique(np.stack([np.repeat(chart, 3), triangles.ravel()], axis=1), axis=0, return_inverse=True)
+    vertex = vertex.ravel()
+    uv = np.zeros((len(keys), 2), dtype=np.float32)
+    uv[vertex] = corner_uv.reshape(-1, 2)
     atlas = xatlas.Atlas()
-    atlas.add_mesh(np.ascontiguousarray(points[used], dtype=np.float32), local)
+    atlas.add_mesh(np.ascontiguousarray(points[keys[:, 1]], dtype=np.float32), vertex.reshape(-1, 3).astype(np.uint32), uvs=uv)
+    options = xatlas.ChartOptions()
+    options.use_input_mesh_uvs = True
     pack = xatlas.PackOptions()
-    pack.resolution = resolution
     pack.padding = CHART_PADDING_TEXELS
     pack.bilinear = True
-    atlas.generate(xatlas.ChartOptions(), pack)
+    if texels_per_unit is not None:
+        pack.texels_per_unit = texels_per_unit
+        pack.max_chart_size = MAX_TILE_RESOLUTION - 2 * CHART_PADDING_TEXELS
+    else:
+        pack.resolution = resolution
+    atlas.generate(options, pack)
+    if texels_per_unit is not None and max(atlas.width, atlas.height) > MAX_TILE_RESOLUTION:
+        return unwrap(points, triangles, resolution=MAX_TILE_RESOLUTION)
     if atlas.atlas_count != 1:
         raise RuntimeError(f"xatlas packed the charts into {atlas.atlas_count} atlases; expected one tile")
     vmapping, indices, uvs = atlas[0]
-    if not np.array_equal(vmapping[indices], local):
+    if not np.array_equal(vmapping[indices], vertex.reshape(-1, 3)):
         raise RuntimeError("xatlas reordered face corners")
-    return Charts(values=uvs.astype(np.float32), indices=indices.astype(np.int64), point=used[vmapping.astype(np.int64)])
+    return Charts(values=uvs.astype(np.float32), indices=indices.astype(np.int64), point=keys[vmapping.astype(np.int64), 1],
+                  size=(int(atlas.width), int(atlas.height)))
 
 
 # --------------------------------------------------------------------------- baking
 
 
 def bake_texels(color_fn: ColorFn, points: torch.Tensor, uv: torch.Tensor, triangles: torch.Tensor,
-                resolution: int, supersample: int = SUPERSAMPLE) -> torch.Tensor:
+                size: int | tuple[int, int], supersample: int = SUPERSAMPLE) -> torch.Tensor:
     """Rasterize charts in UV space and fill texels from the appearance field.
 
     points (U, 3) float32 and uv (U, 2) float in [0, 1]² per chart vertex, triangles (M, 3)
-    int64, all on one device. Returns (R, R, 3) float32 linear RGB, row 0 at v = 0, every
-    texel filled: covered texels average `color_fn` over their covered supersamples, the
-    next DILATION_TEXELS rings copy their neighbours, the rest of the tile takes the mean.
+    int64, all on one device; size: the tile's side, or its (width, height). Returns (H, W, 3)
+    float32 linear RGB, row 0 at v = 0, every texel filled: covered texels average `color_fn`
+    over their covered supersamples, the next DILATION_TEXELS rings copy their neighbours,
+    the rest of the tile takes the mean.
     """
-    size = resolution * supersample
+    width, height = (size, size) if isinstance(size, int) else size
+    rows, cols = height * supersample, width * supersample
     clip = torch.cat([uv.float() * 2.0 - 1.0, torch.zeros_like(uv[:, :1]), torch.ones_like(uv[:, :1])], dim=1)
-    rast = rasterize(clip[None].float(), triangles, (size, size))
+    rast = rasterize(clip[None].float(), triangles, (rows, cols))
     covered = rast[0, ..., 3] > 0
     positions = interpolate(points[None].float(), rast, triangles)[0]
-    colors = torch.zeros(size, size, 3, dtype=torch.float32, device=points.device)
+    colors = torch.zeros(rows, cols, 3, dtype=torch.float32, device=points.device)
     colors[covered] = evaluate_field(color_fn, positions[covered])
     weight = covered.float()[None, None]
     summed = F.avg_pool2d((colors * covered[..., None]).permute(2, 0, 1)[None], supersample)
@@ -485,18 +539,11 @@ def _original_tile(binding: TextureBinding, name: str, texture_format: str,
     return TextureFile(name=name, format=texture_format, texels=texels[..., :3], encoding=encoding), size
 
 
-def matched_resolution(uv: np.ndarray, corners: np.ndarray, new_corners: np.ndarray, size: tuple[int, int]) -> int:
-    """Tile side that gives new triangles the original texture's texel density.
-
-    uv (T, 3, 2) and corners (T, 3, 3): the input triangles in UV and 3-D; new_corners
-    (M, 3, 3); size: the original texture's (height, width). Density is texels per unit of
-    surface area; the side is a power of two in [MIN_TILE_RESOLUTION, max(width, MIN)].
-    """
-    texel_area = _triangle_areas(uv * np.array([size[1], size[0]])).sum()
-    density = texel_area / max(_triangle_areas(corners).sum(), np.finfo(np.float64).tiny)
-    needed = np.sqrt(density * _triangle_areas(new_corners).sum() / PACKING_EFFICIENCY)
-    side = 2 ** int(np.ceil(np.log2(max(needed, MIN_TILE_RESOLUTION))))
-    return int(min(side, max(size[1], MIN_TILE_RESOLUTION)))
+def texel_density(uv: np.ndarray, corners: np.ndarray, size: tuple[int, int]) -> float:
+    """Texels per unit of surface area of triangles (T, 3, 3) mapped to uv (T, 3, 2) on a tile of
+    size (width, height)."""
+    texel_area = _triangle_areas(uv * np.array(size, dtype=np.float64)).sum()
+    return float(texel_area / max(_triangle_areas(corners).sum(), np.finfo(np.float64).tiny))
 
 
 def _triangle_areas(corners: np.ndarray) -> np.ndarray:
@@ -552,23 +599,39 @@ def bake_textured(stage: Usd.Stage, edit_input: EditInput, layout: OutputLayout,
         result.warnings.append("the input is textured: colors=displaycolor ignored, the new faces are baked into the texture")
     if len(layout.new_triangles):
         uv = primvar.values[corner_value_ids(primvar, edit_input)[edit_input.tri_corner]]
-        corners, new_corners = edit_input.points[edit_input.triangles], layout.points[layout.new_triangles]
-        resolution = appearance.texture_resolution or matched_resolution(uv, corners, new_corners, (height, width))
-        charts = unwrap(layout.points, layout.new_triangles, resolution)
-        texels = _bake_charts(appearance, layout.points, charts, resolution)
+        corners = edit_input.points[edit_input.triangles]
+        density = texel_density(uv, corners, (width, height))
+        if appearance.texture_resolution is not None:
+            charts = unwrap(layout.points, layout.new_triangles, resolution=appearance.texture_resolution)
+        else:
+            charts = unwrap(layout.points, layout.new_triangles, texels_per_unit=float(np.sqrt(density)))
+        new_uv, new_corners = charts.values[charts.indices], layout.points[layout.new_triangles]
+        result.figures = {**charts.figures(layout.points),
+                          "texel_density_ratio": texel_density(new_uv, new_corners, charts.size) / density}
+        texels = _bake_charts(_transferred(appearance, edit_input), layout.points, charts)
         result.textures.append(TextureFile(name=tile_name.replace(UDIM_PATTERN, str(new_tile)), format=fmt, texels=texels))
         result.primvars[binding.primvar] = extended_texcoords(primvar, edit_input, layout, charts, new_tile)
     return result
 
 
-def _bake_charts(appearance: Appearance, points: np.ndarray, charts: Charts, resolution: int) -> np.ndarray:
+def _transferred(appearance: Appearance, edit_input: EditInput) -> Appearance:
+    """`appearance` whose colour function keeps the input's texture near the input surface."""
+    from magicclay.usd.texture_transfer import TextureSource
+
+    if appearance.transfer_from is None:
+        return appearance
+    source = TextureSource.of(edit_input.points, edit_input.triangles, edit_input.selected_triangles, appearance.transfer_from)
+    return appearance if source is None else replace(appearance, color_fn=source.blend(appearance.color_fn))
+
+
+def _bake_charts(appearance: Appearance, points: np.ndarray, charts: Charts) -> np.ndarray:
     device = torch.device(appearance.device)
     texels = bake_texels(
         appearance.color_fn,
         torch.from_numpy(points[charts.point]).to(device),
         torch.from_numpy(charts.values).to(device),
         torch.from_numpy(charts.indices).to(device),
-        resolution,
+        charts.size,
         appearance.supersample,
     )
     return texels.cpu().numpy()
@@ -592,8 +655,9 @@ def bake_untextured(edit_input: EditInput, layout: OutputLayout, appearance: App
     name = SPARE_TEXCOORD if BAKED_TEXCOORD in edit_input.primvars else BAKED_TEXCOORD
     texcoord = PrimvarData(name, Sdf.ValueTypeNames.TexCoord2fArray, UsdGeom.Tokens.faceVarying, 1, charts.values, charts.indices.ravel())
     file_name = f"{stem}.{fmt}"
-    texels = _bake_charts(appearance, layout.points, charts, resolution)
+    texels = _bake_charts(appearance, layout.points, charts)
     result = BakeResult(
+        figures=charts.figures(layout.points),
         primvars={name: texcoord},
         textures=[TextureFile(name=file_name, format=fmt, texels=texels)],
         texture_file=f"./{file_name}",

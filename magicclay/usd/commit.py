@@ -7,7 +7,8 @@ from pathlib import Path
 
 from pxr import Sdf, Usd
 
-from magicclay.errors import OptimizationError
+from magicclay.errors import OptimizationError, QualityGateError
+from magicclay.mesh.quality import out_of_bounds
 from magicclay.mesh import SurfaceMesh
 from magicclay.usd.history import (
     apply_edit_api,
@@ -33,6 +34,7 @@ class CommittedEdit:
     layer_path: Path
     root_path: Path
     summary: WriteSummary
+    quality: dict
 
 
 def compose_with(stage: Usd.Stage, edit_layer: Sdf.Layer) -> Usd.Stage:
@@ -54,10 +56,15 @@ def commit_edit(
     label: str,
     output: Path | None = None,
     appearance: Appearance | None = None,
+    quality: dict | None = None,
+    gate: dict | None = None,
 ) -> CommittedEdit:
     """Write `mesh` as the next edit of the stage at `stage_path` (or of a new shot layer `output`).
 
     With `appearance`, baked textures are written beside the edit layer before it is saved.
+    `quality` (the geometry figures) joins the bake's texture figures in the layer's provenance;
+    with `gate` (figure -> (low, high), see `QualityConfig.bounds`) a figure out of bounds
+    raises QualityGateError before anything is written.
     """
     stage = open_stage(stage_path)
     check_root_can_take_history(stage, edit_input.prim_path, output)
@@ -67,7 +74,12 @@ def commit_edit(
     edit_id, edit_layer = new_edit_layer(number, label, provenance)
     composed = compose_with(stage, edit_layer)
     summary = author_edit(composed, edit_input, mesh, appearance=appearance, texture_stem=edit_id)
-    record_counts(edit_layer, {"faces_after": summary.faces, "points_after": summary.points})
+    figures = {**(quality or {}), **(summary.bake.figures if summary.bake is not None else {})}
+    failures = out_of_bounds(figures, gate or {})
+    if failures:
+        raise QualityGateError(f"{edit_input.prim_path}: the edit fails the quality gate: {'; '.join(failures)} "
+                               f"(nothing written; bounds in [quality], gate = false turns the gate off)", figures)
+    record_counts(edit_layer, {"faces_after": summary.faces, "points_after": summary.points, "quality": figures})
     apply_edit_api(composed.GetPrimAtPath(edit_input.prim_path), edit_id, number, provenance)
     problems = check_mesh(composed, edit_input.prim_path, baseline_errors=validation_errors(stage))
     if problems:
@@ -75,4 +87,5 @@ def commit_edit(
     if summary.bake is not None:
         summary.bake.write(history_folder(root_path))
     layer_path, root_path = save_edit(stage, edit_layer, edit_id, output, comment=f"magicclay-usd {edit_id}")
-    return CommittedEdit(edit_id=edit_id, number=number, layer_path=layer_path, root_path=root_path, summary=summary)
+    return CommittedEdit(edit_id=edit_id, number=number, layer_path=layer_path, root_path=root_path, summary=summary,
+                         quality=figures)

@@ -55,15 +55,17 @@ def corners_of_faces(edit_input: EditInput, faces: np.ndarray) -> np.ndarray:
 def layout_output(edit_input: EditInput, mesh: SurfaceMesh) -> OutputLayout:
     """Place `mesh` (welded, with SOURCE_INDEX / SOURCE_TRIANGLE columns) into the authored layout.
 
-    Faces come out in input polygon order: an intact polygon (every triangle still present)
-    stays verbatim, the triangles that replace a changed polygon take its place.
+    Faces come out in input polygon order: an intact polygon (every triangle still present and
+    none of its points moved) stays verbatim, with its face-varying data; the triangles that
+    replace a changed or moved polygon take its place (their UVs and normals are regenerated:
+    the input's would be stretched over the new shape).
     """
     vertices = mesh.vertices.detach().cpu().numpy().astype(np.float32)
     source = mesh.vertex_attrs[SOURCE_INDEX].cpu().numpy()
     faces = mesh.faces.cpu().numpy()
     _check_frozen_bits(edit_input, vertices, source)
     points, point_source, vertex_point = _place_points(edit_input, vertices, source)
-    kept_faces, is_kept_triangle = _match_kept_faces(edit_input, faces, source)
+    kept_faces, is_kept_triangle = _match_kept_faces(edit_input, faces, source, vertices)
     parent = mesh.face_attrs[SOURCE_TRIANGLE].cpu().numpy()[~is_kept_triangle]
     order = np.argsort(edit_input.tri_face[parent], kind="stable")
     new_faces, parent = faces[~is_kept_triangle][order], parent[order]
@@ -145,11 +147,15 @@ def _place_points(edit_input: EditInput, vertices: np.ndarray, source: np.ndarra
     return points, point_source, vertex_point
 
 
-def _match_kept_faces(edit_input: EditInput, faces: np.ndarray, source: np.ndarray):
-    """Intact input polygons (every unselected one must be) and which mesh triangles belong to them."""
+def _match_kept_faces(edit_input: EditInput, faces: np.ndarray, source: np.ndarray, vertices: np.ndarray):
+    """Intact input polygons (every unselected one must be) and which mesh triangles belong to
+    them; a triangle with a moved vertex is not intact."""
     input_keys = _canonical(edit_input.point_to_welded[edit_input.triangles])
     mesh_welded = source[faces]
-    valid = (mesh_welded >= 0).all(axis=1)
+    present = source >= 0
+    unmoved = present.copy()
+    unmoved[present] = (edit_input.welded_points[source[present]].view(np.uint32) == vertices[present].view(np.uint32)).all(axis=1)
+    valid = (mesh_welded >= 0).all(axis=1) & unmoved[faces].all(axis=1)
     mesh_keys = _canonical(np.where(valid[:, None], mesh_welded, -1 - np.arange(len(faces))[:, None]))
     _, inverse = np.unique(np.concatenate([input_keys, mesh_keys]), axis=0, return_inverse=True)
     input_ids, mesh_ids = inverse.ravel()[: len(input_keys)], inverse.ravel()[len(input_keys):]

@@ -1,4 +1,4 @@
-"""Wedge collection: candidate shot layers (one per seed) gathered into one variant set.
+"""Wedge collection: candidate shot layers (one per seed) gathered into one variant set, best first.
 
 A wedge writes, per seed N, `candidates/seed-N.usda` (a shot layer whose sublayers are the
 edit layer over the untouched asset), `candidates/seed-N.json` (the edit report) and
@@ -28,6 +28,9 @@ from magicclay.usd.validate import check_mesh, validation_errors
 
 VARIANT_SET = "magicclayCandidate"
 CANDIDATE_PATTERN = re.compile(r"^seed-(\d+)\.usd[ac]?$")
+# Candidates are offered best first, compared on the quality figures of their reports in this
+# order: the flaw an artist rejects a mesh for first decides, the next breaks ties.
+QUALITY_RANKING = ("self_intersecting", "folded_edges", "slivers", "seam_ridge_p95_deg", "charts_per_1000_faces")
 
 
 @dataclass
@@ -45,6 +48,32 @@ class Candidate:
     @property
     def preview_dir(self) -> Path:
         return self.root_layer.with_suffix("")
+
+    @property
+    def quality(self) -> dict | None:
+        return (self.report or {}).get("quality") or None
+
+    def quality_line(self) -> str:
+        """The figures an artist looks at first, for the contact sheet ('' without a report)."""
+        q = self.quality
+        if q is None:
+            return ""
+        return (f"intersect {100 * q['self_intersecting']:.1f}%  fold {100 * q['folded_edges']:.1f}%  "
+                f"sliver {100 * q['slivers']:.1f}%  ridge {q['seam_ridge_p95_deg']:.1f} deg  "
+                f"charts/1k {q.get('charts_per_1000_faces', float('nan')):.1f}")
+
+
+def rank_by_quality(candidates: list[Candidate]) -> list[Candidate]:
+    """Candidates best first: by their figures in QUALITY_RANKING order, then by seed; those
+    whose report has no figures come last, by seed."""
+
+    def key(candidate: Candidate):
+        figures = candidate.quality
+        if figures is None:
+            return (1, (), candidate.seed)
+        return (0, tuple(figures.get(name, float("inf")) for name in QUALITY_RANKING), candidate.seed)
+
+    return sorted(candidates, key=key)
 
 
 @dataclass
@@ -206,7 +235,8 @@ def write_contact_sheet(path: Path, candidates: list[Candidate], tile: int = TIL
     for row, candidate in enumerate(candidates):
         for name, left, width in zip(names, lefts, widths):
             label = f"{candidate.variant_name} {Path(name).stem}"
-            image, problem = _cell(candidate.preview_dir / name if name else None, width, tile, label)
+            detail = candidate.quality_line() if left == 0 else ""
+            image, problem = _cell(candidate.preview_dir / name if name else None, width, tile, label, detail)
             if problem and _previews_of(candidate):
                 warnings.append(f"{candidate.preview_dir / name}: {problem}; placeholder tile")
             oiio.ImageBufAlgo.paste(sheet, left, row * tile, 0, 0, image)
@@ -232,7 +262,7 @@ def column_width(images: list[Path], tile: int) -> int:
     return round(tile * min(max(aspects), MAX_TILE_ASPECT))
 
 
-def _cell(image_path: Path | None, width: int, height: int, label: str):
+def _cell(image_path: Path | None, width: int, height: int, label: str, detail: str = ""):
     """A (height, width) RGB float cell of the image (letterboxed) or a placeholder; and what went wrong."""
     import OpenImageIO as oiio
 
@@ -255,4 +285,6 @@ def _cell(image_path: Path | None, width: int, height: int, label: str):
         image = oiio.ImageBufAlgo.fill(LETTERBOX_RGB, roi=roi)
         oiio.ImageBufAlgo.paste(image, 0, 0, 0, 0, fitted)  # lands at its own data-window origin
     oiio.ImageBufAlgo.render_text(image, LABEL_MARGIN, LABEL_MARGIN + LABEL_PIXELS, label, LABEL_PIXELS, textcolor=LABEL_RGB)
+    if detail:
+        oiio.ImageBufAlgo.render_text(image, LABEL_MARGIN, height - LABEL_MARGIN, detail, LABEL_PIXELS, textcolor=LABEL_RGB)
     return image, problem

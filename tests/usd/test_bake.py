@@ -10,7 +10,7 @@ from pxr import Sdf, Usd, UsdGeom, UsdShade, UsdSkel, Vt
 
 from magicclay.render.raster import texture
 from magicclay.usd.assets import build_stage, load_obj
-from magicclay.usd.bake import MIN_TILE_RESOLUTION, PACKING_EFFICIENCY, Appearance, asset_bytes, bake_texels, dilate, matched_resolution, read_texels, unwrap
+from magicclay.usd.bake import Appearance, asset_bytes, bake_texels, dilate, frozen_texture, read_texels, texel_density, unwrap
 from magicclay.usd.commit import commit_edit
 from magicclay.usd.read import read_edit_input
 from magicclay.usd.selection import faces_in_sphere
@@ -20,6 +20,7 @@ from tests.conftest import shared_data
 from tests.usd.helpers import CESIUM_MAN, quad_stage, spot_stage, split_selected
 
 TILE_RESOLUTION = 256
+SMALL_TILE = 64
 SAMPLES_PER_FACE = 16
 MIN_FIELD_PSNR_DB = 30.0
 # A field with another phase must score far below the bar, or the PSNR test proves nothing.
@@ -328,15 +329,73 @@ def test_blend_shape_follows_the_split(tmp_path):
     assert check_mesh(stage, prim) == []
 
 
-def test_matched_resolution_keeps_texel_density():
-    # A unit square mapped onto a whole 512² texture: 512² texels per unit area. New faces of
-    # area 1/8 need 512² / 8 / PACKING_EFFICIENCY texels, i.e. a 256² tile.
+def test_texel_density_of_a_unit_square():
+    # A unit square mapped onto a whole 512² texture: 512² texels per unit area.
     square = np.array([[[0, 0, 0], [1, 0, 0], [1, 1, 0]], [[0, 0, 0], [1, 1, 0], [0, 1, 0]]], dtype=np.float32)
-    new = square[:1] * np.float32(0.5)
-    assert PACKING_EFFICIENCY == 0.5
-    assert matched_resolution(square[..., :2], square, new, (512, 512)) == 256
-    assert matched_resolution(square[..., :2], square, square * 100, (512, 512)) == 512
-    assert matched_resolution(square[..., :2], square, new * 0.01, (512, 512)) == MIN_TILE_RESOLUTION
+    assert np.isclose(texel_density(square[..., :2], square, (512, 512)), 512.0**2)
+    assert np.isclose(texel_density(square[..., :2], square * 2, (512, 256)), 512.0 * 256 / 4)
+
+
+def test_new_tile_matches_the_original_density_with_few_charts(spot_baked):
+    _, committed, _, _ = spot_baked
+    figures = committed.summary.bake.figures
+    assert 0.95 < figures["texel_density_ratio"] < 1.05
+    assert figures["uv_charts"] >= 1 and figures["charts_per_1000_faces"] == 1000 * figures["uv_charts"] / committed.summary.new_faces
+    assert 1.0 <= figures["uv_stretch_p95"] < 1.5
+    assert committed.quality == figures, "the texture figures reach the provenance"
+
+
+def test_new_faces_on_the_old_surface_keep_the_input_texture(tmp_path):
+    """Split faces lie on the input surface: with the transfer on, tile 1002 shows the input's
+    texels there; with it off, the field's flat grey."""
+    stage_path, prim = spot_stage(tmp_path)
+    edit_input = read_edit_input(stage_path, prim, require_selection=False)
+    select(edit_input, edit_input.points[0], SPOT_REGION_RADIUS)
+    texture = frozen_texture(Usd.Stage.Open(str(stage_path)), edit_input)
+    edited = split_selected(edit_input.surface_mesh(), edit_input.selected_triangles)
+    grey = lambda points: torch.full((len(points), 3), 0.5)  # noqa: E731
+    scores = {}
+    for transfer in (True, False):
+        appearance = Appearance(grey, transfer_from=texture if transfer else None)
+        committed = commit_edit(stage_path, edit_input, edited, {}, "keep", output=tmp_path / f"shot-{transfer}.usda",
+                                appearance=appearance)
+        stage = Usd.Stage.Open(str(committed.root_path))
+        texels, _ = linear_texels(tile_paths(stage, "/Spot/Materials/Surface/DiffuseTexture")["1002"])
+        scores[transfer] = input_texture_psnr(stage, prim, edit_input, texture, texels)
+    assert scores[True] >= MIN_FIELD_PSNR_DB and scores[False] < MAX_WRONG_FIELD_PSNR_DB
+
+
+def input_texture_psnr(stage, prim, edit_input, texture, texels) -> float:
+    """PSNR of tile 1002 at random points of the new faces against the input texture at the same
+    points, looked up on the selected input triangle that contains each point."""
+    mesh, values, indices, _ = texcoords(stage, prim)
+    points = np.asarray(mesh.GetPointsAttr().Get(), dtype=np.float64)
+    corners = np.asarray(mesh.GetFaceVertexIndicesAttr().Get()).reshape(-1, 3)
+    uv_corners = values[indices.reshape(-1, 3)]
+    new_faces = uv_corners[..., 0].min(axis=1) >= 1.0
+    weights = random_barycentrics(int(new_faces.sum()), np.random.default_rng(0))
+    positions = np.einsum("fsk,fkc->fsc", weights, points[corners[new_faces]]).reshape(-1, 3)
+    uv = np.einsum("fsk,fkc->fsc", weights, uv_corners[new_faces] - np.array([1.0, 0.0], dtype=np.float32)).reshape(-1, 2)
+    parents = np.nonzero(edit_input.selected_triangles)[0]
+    parent_corners = edit_input.points[edit_input.triangles[parents]].astype(np.float64)
+    bary = _barycentrics(positions, parent_corners)
+    inside = (bary > -1e-4).all(axis=2).argmax(axis=1)
+    rows = np.arange(len(positions))
+    expected_uv = np.einsum("nk,nkc->nc", bary[rows, inside], texture.uv[parents[inside]])
+    expected = sample(np.ascontiguousarray(texture.image[::-1]), expected_uv)
+    return psnr(sample(texels, uv), expected)
+
+
+def _barycentrics(points: np.ndarray, corners: np.ndarray) -> np.ndarray:
+    """(N, T, 3) barycentrics of every point (N, 3) in the plane of every triangle (T, 3, 3)."""
+    a, b, c = corners[:, 0], corners[:, 1], corners[:, 2]
+    v0, v1, v2 = b - a, c - a, points[:, None] - a[None]
+    d00, d01, d11 = (v0 * v0).sum(-1), (v0 * v1).sum(-1), (v1 * v1).sum(-1)
+    d20, d21 = (v2 * v0).sum(-1), (v2 * v1).sum(-1)
+    denominator = d00 * d11 - d01 * d01
+    v = (d11 * d20 - d01 * d21) / denominator
+    w = (d00 * d21 - d01 * d20) / denominator
+    return np.stack([1.0 - v - w, v, w], axis=-1)
 
 
 def _small_charts():
@@ -367,7 +426,7 @@ def test_exr_over_an_srgb_texture_converts_tile_1001_texel_for_texel(tmp_path):
     stage_path, prim = spot_stage(tmp_path)
     edit_input = select(read_edit_input(stage_path, prim, require_selection=False), np.zeros(3), SPOT_REGION_RADIUS)
     edited = split_selected(edit_input.surface_mesh(), edit_input.selected_triangles)
-    appearance = Appearance(color_field, texture_format="exr", texture_resolution=MIN_TILE_RESOLUTION)
+    appearance = Appearance(color_field, texture_format="exr", texture_resolution=SMALL_TILE)
     committed = commit_edit(stage_path, edit_input, edited, {}, "exr", appearance=appearance)
     assert any("converted texel for texel" in w for w in committed.summary.warnings)
     stage = Usd.Stage.Open(str(committed.root_path))

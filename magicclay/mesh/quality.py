@@ -1,0 +1,245 @@
+"""Quality figures of an edited region, as an artist would judge it in a DCC.
+
+The region R is every face with an editable vertex (the faces an edit may have changed); the
+kept faces K are the rest, which never change. Figures (fractions in [0, 1], angles in
+degrees):
+
+* self_intersecting: R faces that cross another face of the mesh (`self_intersecting_faces`);
+* folded_edges: edges of R whose dihedral angle (between the two face normals) exceeds
+  FOLD_ANGLE_DEG;
+* slivers: R faces with a corner below SLIVER_ANGLE_DEG;
+* seam_ridge_p95_deg: along the selection border (edges of R at a kept vertex), the 95th
+  percentile of how much sharper each edge is than the input's nearest border edge.
+
+Texture figures (charts per 1000 faces, texel-density ratio) come from the bake
+(`magicclay.usd.bake`). Everything is O(F) tensor passes plus a uniform-grid broad phase.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import torch
+
+from magicclay.mesh.adjacency import build_adjacency
+from magicclay.mesh.geometry import face_normals, triangle_corners
+from magicclay.mesh.surface import SurfaceMesh
+
+FOLD_ANGLE_DEG = 60.0
+SLIVER_ANGLE_DEG = 10.0
+RIDGE_PERCENTILE = 0.95
+# Gaps and parameters within this fraction of a pair's size count as touching.
+OVERLAP_TOLERANCE = 1e-6
+# Broad-phase cells are this many times the median bounding-box size of the region's faces.
+CELL_SIZE_FACES = 2.0
+# Candidate pairs tested at once by the narrow phase.
+PAIR_CHUNK = 1 << 18
+
+
+@dataclass(frozen=True)
+class MeshQuality:
+    region_faces: int
+    self_intersecting: float
+    folded_edges: float
+    slivers: float
+    seam_ridge_p95_deg: float
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def measure_quality(result: SurfaceMesh, original: SurfaceMesh) -> MeshQuality:
+    """Figures of the edited `result` against the `original` it came from (same frozen set:
+    the frozen vertices of both are the selection's border and everything outside)."""
+    with torch.no_grad():
+        vertices = result.vertices.detach().double()
+        region = ~result.frozen[result.faces].all(dim=1)
+        count = int(region.sum())
+        if count == 0:
+            return MeshQuality(0, 0.0, 0.0, 0.0, 0.0)
+        crossing = self_intersecting_faces(vertices, result.faces, region)
+        angles, edges, edge_region = dihedral_angles(vertices, result.faces, region)
+        ridge = seam_ridge(result, angles, edges, edge_region, original)
+        return MeshQuality(
+            region_faces=count,
+            self_intersecting=float(crossing[region].double().mean()),
+            folded_edges=float((angles[edge_region] > FOLD_ANGLE_DEG).double().mean()) if edge_region.any() else 0.0,
+            slivers=float((min_corner_angles(vertices, result.faces)[region] < SLIVER_ANGLE_DEG).double().mean()),
+            seam_ridge_p95_deg=ridge,
+        )
+
+
+def min_corner_angles(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
+    """(F,) float smallest corner angle of every face, in degrees (0 on degenerate faces)."""
+    p = triangle_corners(vertices, faces)
+    smallest = None
+    for k in range(3):
+        a, b = p[(k + 1) % 3] - p[k], p[(k + 2) % 3] - p[k]
+        cosine = (a * b).sum(-1) / (a.norm(dim=-1) * b.norm(dim=-1)).clamp(min=torch.finfo(a.dtype).tiny)
+        angle = torch.rad2deg(torch.arccos(cosine.clamp(-1.0, 1.0)))
+        smallest = angle if smallest is None else torch.minimum(smallest, angle)
+    return smallest
+
+
+def dihedral_angles(vertices: torch.Tensor, faces: torch.Tensor, region: torch.Tensor
+                    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Angle (E,) in degrees between the normals of each interior edge's faces (0 = flat; 0 on
+    boundary edges), the edges (E, 2), and (E,) bool: the edge has a face in `region`."""
+    adj = build_adjacency(faces, vertices.shape[0])
+    normals = face_normals(vertices, faces)
+    pair = adj.edge_faces.clamp(min=0)
+    interior = (adj.edge_faces >= 0).all(dim=1)
+    cosine = (normals[pair[:, 0]] * normals[pair[:, 1]]).sum(-1).clamp(-1.0, 1.0)
+    angles = torch.where(interior, torch.rad2deg(torch.arccos(cosine)), torch.zeros_like(cosine))
+    return angles, adj.edges, interior & region[pair].any(dim=1)
+
+
+def seam_ridge(result: SurfaceMesh, angles: torch.Tensor, edges: torch.Tensor, edge_region: torch.Tensor,
+               original: SurfaceMesh) -> float:
+    """p95 of max(0, dihedral − the input's dihedral at the nearest border edge) over the
+    border edges of R (edges of R with a frozen endpoint)."""
+    border = edge_region & result.frozen[edges].any(dim=1)
+    vertices = original.vertices.detach().double()
+    region_in = ~original.frozen[original.faces].all(dim=1)
+    angles_in, edges_in, edge_region_in = dihedral_angles(vertices, original.faces, region_in)
+    border_in = edge_region_in & original.frozen[edges_in].any(dim=1)
+    if not border.any() or not border_in.any():
+        return 0.0
+    midpoints = result.vertices.detach().double()[edges[border]].mean(dim=1)
+    midpoints_in = vertices[edges_in[border_in]].mean(dim=1)
+    nearest = torch.cdist(midpoints, midpoints_in).argmin(dim=1)
+    increase = (angles[border] - angles_in[border_in][nearest]).clamp(min=0.0)
+    return float(torch.quantile(increase, RIDGE_PERCENTILE))
+
+
+# --------------------------------------------------------------------------- self-intersections
+
+
+def self_intersecting_faces(vertices: torch.Tensor, faces: torch.Tensor, region: torch.Tensor) -> torch.Tensor:
+    """(F,) bool: faces that cross another face, tested for every pair with a face in `region`.
+
+    Faces sharing an edge never count (a fold between them is a dihedral, see
+    `dihedral_angles`); faces sharing one vertex count when an edge of one crosses the other
+    away from that vertex; other pairs when the closed triangles overlap (separating axes).
+    """
+    flagged = torch.zeros(faces.shape[0], dtype=torch.bool, device=faces.device)
+    first, second = candidate_pairs(vertices, faces, region)
+    for a, b in zip(first.split(PAIR_CHUNK), second.split(PAIR_CHUNK)):
+        hit = pairs_intersect(vertices, faces[a], faces[b])
+        flagged[a[hit]] = True
+        flagged[b[hit]] = True
+    return flagged
+
+
+def candidate_pairs(vertices: torch.Tensor, faces: torch.Tensor, region: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Face pairs (P,), (P,) int64 with overlapping bounding boxes and a face in `region`,
+    from a uniform grid over the region's bounding box; each pair once, first < second."""
+    corners = vertices[faces]
+    low, high = corners.amin(dim=1), corners.amax(dim=1)
+    region_low, region_high = low[region].amin(dim=0), high[region].amax(dim=0)
+    near = ((high >= region_low) & (low <= region_high)).all(dim=1)
+    ids = torch.nonzero(near).squeeze(1)
+    cell = float((high - low)[region].amax(dim=1).median()) * CELL_SIZE_FACES
+    first_cell = torch.floor((low[ids].clamp(min=region_low) - region_low) / cell).long()
+    last_cell = torch.floor((high[ids].clamp(max=region_high) - region_low) / cell).long()
+    span = last_cell - first_cell + 1
+    grid = torch.floor((region_high - region_low) / cell).long() + 1
+    counts = span.prod(dim=1)
+    owner = torch.repeat_interleave(torch.arange(ids.numel(), device=ids.device), counts)
+    local = torch.arange(owner.numel(), device=ids.device) - (counts.cumsum(0) - counts)[owner]
+    sx, sy = span[owner, 0], span[owner, 1]
+    offset = torch.stack((local % sx, (local // sx) % sy, local // (sx * sy)), dim=1)
+    cells = first_cell[owner] + offset
+    key = (cells[:, 0] * grid[1] + cells[:, 1]) * grid[2] + cells[:, 2]
+    key, order = torch.sort(key, stable=True)
+    member = ids[owner[order]]
+    _, size = torch.unique_consecutive(key, return_counts=True)
+    start = size.cumsum(0) - size
+    pair_counts = size * size
+    group = torch.repeat_interleave(torch.arange(size.numel(), device=ids.device), pair_counts)
+    within = torch.arange(group.numel(), device=ids.device) - (pair_counts.cumsum(0) - pair_counts)[group]
+    a = member[start[group] + within // size[group]]
+    b = member[start[group] + within % size[group]]
+    keep = (a < b) & (region[a] | region[b])
+    keep &= ((low[a] <= high[b]) & (low[b] <= high[a])).all(dim=1)
+    unique = torch.unique(a[keep] * faces.shape[0] + b[keep])
+    return unique // faces.shape[0], unique % faces.shape[0]
+
+
+def pairs_intersect(vertices: torch.Tensor, first: torch.Tensor, second: torch.Tensor) -> torch.Tensor:
+    """(P,) bool for face pairs given as (P, 3) vertex triples; see `self_intersecting_faces`."""
+    shared = (first[:, :, None] == second[:, None, :])
+    shared_count = shared.sum(dim=(1, 2))
+    p, q = vertices[first], vertices[second]
+    result = torch.zeros(first.shape[0], dtype=torch.bool, device=first.device)
+    apart = shared_count == 0
+    if apart.any():
+        result[apart] = triangles_overlap(p[apart], q[apart])
+    one = shared_count == 1
+    if one.any():
+        result[one] = _cross_beyond_shared_vertex(p[one], q[one], shared[one])
+    return result
+
+
+def triangles_overlap(p: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+    """(P,) bool: closed triangles p and q (P, 3, 3) meet: no gap wider than OVERLAP_TOLERANCE
+    of their size on any of the 17 candidate separating axes (both normals, the 9 edge-edge
+    crosses and the 6 in-plane edge normals, which settle coplanar pairs)."""
+    ep, eq = p.roll(-1, dims=1) - p, q.roll(-1, dims=1) - q
+    np_ = torch.linalg.cross(ep[:, 0], ep[:, 1])[:, None]
+    nq = torch.linalg.cross(eq[:, 0], eq[:, 1])[:, None]
+    crosses = torch.linalg.cross(ep[:, :, None].expand(-1, 3, 3, 3), eq[:, None].expand(-1, 3, 3, 3)).flatten(1, 2)
+    in_plane = torch.cat((torch.linalg.cross(np_.expand(-1, 3, 3), ep), torch.linalg.cross(nq.expand(-1, 3, 3), eq)), dim=1)
+    axes = torch.cat((np_, nq, crosses, in_plane), dim=1)
+    axes = axes / axes.norm(dim=-1, keepdim=True).clamp(min=torch.finfo(axes.dtype).tiny)
+    proj_p, proj_q = torch.einsum("pak,pvk->pav", axes, p), torch.einsum("pak,pvk->pav", axes, q)
+    overlap = torch.minimum(proj_p.amax(-1), proj_q.amax(-1)) - torch.maximum(proj_p.amin(-1), proj_q.amin(-1))
+    scale = torch.cat((ep, eq), dim=1).norm(dim=-1).amax(dim=1, keepdim=True)
+    return (overlap >= -OVERLAP_TOLERANCE * scale).all(dim=1)
+
+
+def _cross_beyond_shared_vertex(p: torch.Tensor, q: torch.Tensor, shared: torch.Tensor) -> torch.Tensor:
+    """(P,) bool for triangles sharing exactly one corner: the edge of either one facing the
+    shared corner crosses the other triangle."""
+    corner_p = shared.any(dim=2).long().argmax(dim=1)
+    corner_q = shared.any(dim=1).long().argmax(dim=1)
+    return _segment_hits(_opposite_edge(p, corner_p), q) | _segment_hits(_opposite_edge(q, corner_q), p)
+
+
+def _opposite_edge(tri: torch.Tensor, corner: torch.Tensor) -> torch.Tensor:
+    """(P, 2, 3) the edge of each (P, 3, 3) triangle that does not touch `corner` (P,)."""
+    rows = torch.arange(tri.shape[0], device=tri.device)
+    return torch.stack((tri[rows, (corner + 1) % 3], tri[rows, (corner + 2) % 3]), dim=1)
+
+
+def _segment_hits(segment: torch.Tensor, tri: torch.Tensor) -> torch.Tensor:
+    """(P,) bool: segments (P, 2, 3) pass strictly through triangles (P, 3, 3) (Möller–Trumbore)."""
+    origin, direction = segment[:, 0], segment[:, 1] - segment[:, 0]
+    e1, e2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
+    h = torch.linalg.cross(direction, e2)
+    det = (e1 * h).sum(-1)
+    ok = det.abs() > torch.finfo(det.dtype).eps * (e1.norm(dim=-1) * h.norm(dim=-1)).clamp(min=torch.finfo(det.dtype).tiny)
+    inv = 1.0 / torch.where(ok, det, torch.ones_like(det))
+    s = origin - tri[:, 0]
+    u = (s * h).sum(-1) * inv
+    qv = torch.linalg.cross(s, e1)
+    v = (direction * qv).sum(-1) * inv
+    t = (e2 * qv).sum(-1) * inv
+    eps = OVERLAP_TOLERANCE
+    return ok & (u > eps) & (v > eps) & (u + v < 1 - eps) & (t > eps) & (t < 1 - eps)
+
+
+def out_of_bounds(figures: dict, bounds: dict) -> list[str]:
+    """One line per figure outside its bounds ((low, high), either None for open); figures that
+    are missing or None (e.g. a texel-density ratio without kept faces) are not judged."""
+    failures = []
+    for name, (low, high) in bounds.items():
+        value = figures.get(name)
+        if value is None or math.isnan(value):
+            continue
+        if low is not None and value < low:
+            failures.append(f"{name} {value:.4g} < {low:g}")
+        elif high is not None and value > high:
+            failures.append(f"{name} {value:.4g} > {high:g}")
+    return failures

@@ -1,0 +1,80 @@
+"""Quality figures: self-intersections against MeshLab's (pymeshlab) as the oracle, folds,
+slivers and the seam ridge on constructed cases."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pymeshlab
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from magicclay.mesh import SurfaceMesh
+from magicclay.mesh.quality import measure_quality, min_corner_angles, self_intersecting_faces
+from tests.mesh.helpers import grid_mesh, icosphere
+
+
+def meshlab_self_intersections(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
+    meshes = pymeshlab.MeshSet()
+    meshes.add_mesh(pymeshlab.Mesh(vertices.double().numpy(), faces.numpy().astype(np.int32)))
+    meshes.compute_selection_by_self_intersections_per_face()
+    return torch.from_numpy(meshes.current_mesh().face_selection_array().copy())
+
+
+def crumpled_sphere(seed: int, amplitude: float, subdivisions: int = 2) -> SurfaceMesh:
+    """An icosphere whose vertices were pushed along random directions: folds and crossings."""
+    mesh = icosphere(subdivisions, dtype=torch.float64)
+    generator = torch.Generator().manual_seed(seed)
+    mesh.vertices += amplitude * torch.randn(mesh.vertices.shape, generator=generator, dtype=torch.float64)
+    return mesh
+
+
+@settings(max_examples=12, deadline=None)
+@given(st.integers(0, 2**16), st.sampled_from([0.0, 0.02, 0.05, 0.1, 0.3]))
+def test_self_intersections_match_meshlab(seed, amplitude):
+    mesh = crumpled_sphere(seed, amplitude)
+    everything = torch.ones(mesh.num_faces, dtype=torch.bool)
+    ours = self_intersecting_faces(mesh.vertices, mesh.faces, everything)
+    assert torch.equal(ours, meshlab_self_intersections(mesh.vertices, mesh.faces))
+
+
+def test_region_restricts_the_faces_tested_not_the_partners():
+    mesh = crumpled_sphere(3, 0.1)
+    region = mesh.vertices[mesh.faces].mean(dim=1)[:, 1] > 0
+    ours = self_intersecting_faces(mesh.vertices, mesh.faces, region)
+    assert torch.equal(ours[region], meshlab_self_intersections(mesh.vertices, mesh.faces)[region])
+
+
+def test_clean_sphere_scores_zero_everywhere():
+    mesh = icosphere(3, dtype=torch.float64)
+    mesh.frozen[mesh.vertices[:, 2] < 0.3] = True
+    figures = measure_quality(mesh, mesh)
+    assert figures.region_faces > 0
+    assert figures.self_intersecting == 0 and figures.folded_edges == 0 and figures.slivers == 0
+    assert figures.seam_ridge_p95_deg == 0
+
+
+def test_fold_sliver_and_ridge_figures_on_a_grid():
+    original = grid_mesh(8, dtype=torch.float64)
+    centre = original.vertices[:, :2] - 0.5
+    inside = centre.abs().amax(dim=1) < 0.3
+    original.frozen = ~inside
+    result = SurfaceMesh(original.vertices.clone(), original.faces, original.frozen.clone(), {}, {})
+    # The first ring inside the border rises steeply: a ridge along the seam, folds across it.
+    ring = inside & (centre.abs().amax(dim=1) > 0.2)
+    result.vertices[ring, 2] = 0.2
+    figures = measure_quality(result, original)
+    assert figures.seam_ridge_p95_deg > 40
+    assert 0 < figures.folded_edges < 1
+    assert figures.self_intersecting == 0 and figures.slivers == 0
+    flat = measure_quality(original, original)
+    assert flat.seam_ridge_p95_deg == 0 and flat.folded_edges == 0
+
+
+def test_min_corner_angles():
+    vertices = torch.tensor([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0.5, 0.05, 0]], dtype=torch.float64)
+    angles = min_corner_angles(vertices, torch.tensor([[0, 1, 2], [0, 1, 3]]))
+    assert math.isclose(float(angles[0]), 45.0, rel_tol=1e-9)
+    assert math.isclose(float(angles[1]), math.degrees(math.atan(0.1)), rel_tol=1e-6)
