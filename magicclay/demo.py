@@ -29,6 +29,9 @@ HORN_AXIS = np.array([0.0, 0.8, -0.6])
 HORN_RADIUS = 0.09
 HORN_HEIGHT = 0.35
 HORN_SECTIONS = 24
+# The horn-region score: samples per surface and the margin around the selection ball.
+HORN_EVAL_SAMPLES = 20_000
+HORN_EVAL_MARGIN = 0.1
 DEMO_ITERATIONS = 200
 DEMO_RESOLUTION = 64
 # A CPU-sized run of the paper's schedule: a smaller field and fit, a shorter warm-up and
@@ -57,6 +60,36 @@ def spot_with_horn() -> tuple[np.ndarray, np.ndarray]:
     horn = horn_mesh()
     vertices = np.concatenate([points, np.asarray(horn.vertices, dtype=np.float32)])
     return vertices, np.concatenate([faces, np.asarray(horn.faces) + len(points)])
+
+
+def horn_region_chamfer(points: np.ndarray, triangles: np.ndarray, samples: int = HORN_EVAL_SAMPLES, seed: int = 0) -> float:
+    """Two-sided Chamfer distance between the head region (the selection ball plus a margin) of
+    a mesh (points (N, 3), triangles (T, 3), Spot's local space) and of the concept model, on
+    area-uniform samples; the boundary of Spot ∪ horn is sampled as each part outside the other."""
+    import torch
+
+    from magicclay.field.fit import sample_surface
+    from magicclay.field.winding import winding_number
+    from magicclay.mesh.metrics import chamfer_distance
+
+    obj, _ = bundled_spot()
+    spot_points, spot_faces, _ = load_obj(obj)
+    horn = horn_mesh()
+    parts = [(torch.from_numpy(spot_points), torch.from_numpy(spot_faces)),
+             (torch.tensor(horn.vertices, dtype=torch.float32), torch.tensor(horn.faces))]
+    target = []
+    for i, (vertices, faces) in enumerate(parts):
+        sampled = sample_surface(vertices, faces, samples, torch.Generator().manual_seed(seed + 1 + i))
+        other_vertices, other_faces = parts[1 - i]
+        target.append(sampled[winding_number(sampled, other_vertices, other_faces) < 0.5])
+    result = sample_surface(torch.as_tensor(points, dtype=torch.float32), torch.as_tensor(triangles, dtype=torch.long),
+                            samples, torch.Generator().manual_seed(seed))
+    centre = torch.tensor(HEAD_CENTRE, dtype=torch.float32)
+
+    def region(p):
+        return p[(p - centre).norm(dim=1) < HEAD_RADIUS + HORN_EVAL_MARGIN]
+
+    return chamfer_distance(region(result), region(torch.cat(target)))
 
 
 def write_target(path: Path) -> Path:

@@ -137,10 +137,9 @@ def _edit(request: EditRequest) -> dict:
             transfer_from=texture if request.texture_transfer else None,
         )
         quality = measure_quality(result.mesh, edit_input.surface_mesh()).to_dict()
-        gate = request.config.quality.bounds() if request.config.quality.gate else None
         committed = commit_edit(
             request.stage, edit_input, result.mesh, {**provenance, **_counts(edit_input, result.mesh)}, label,
-            output=request.output, appearance=appearance, quality=quality, gate=gate,
+            output=request.output, appearance=appearance, quality=quality, gate=request.config.quality.failures,
         )
         checkpoint.unlink(missing_ok=True)
     report = {

@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from magicclay.errors import InputError
+from magicclay.mesh.quality import out_of_bounds
 from magicclay.mesh.roar import RoarConfig
 
 
@@ -106,17 +107,18 @@ class MeshOptimConfig:
     """The preconditioned mesh step (magicclay.mesh.optim): lr is the largest step of a vertex
     per iteration in the optimisation frame (the shape fits a sphere of radius 0.7)."""
 
-    lr: float = 3e-3
-    tail_lr: float = 1.5e-3
-    smoothing: float = 20.0
-    betas: tuple[float, float] = (0.9, 0.999)
+    lr: float = 1e-2
+    tail_lr: float = 5e-3
+    smoothing: float = 5.0
+    betas: tuple[float, float] = (0.9, 0.99)
 
 
 @dataclass
 class QualityConfig:
     """The quality gate (on by default): an edit whose figures (magicclay.mesh.quality and the
     bake's texture figures) leave these bounds fails with exit 3 before anything is written, so
-    a farm never publishes a torn mesh. Fractions are of the edited region's faces or edges."""
+    a farm never publishes a torn mesh. Fractions are of the edited region's faces or edges;
+    folds and slivers are judged above the input region's own (input_folded_edges, input_slivers)."""
 
     gate: bool = True
     max_self_intersecting: float = 0.005
@@ -124,18 +126,33 @@ class QualityConfig:
     max_slivers: float = 0.02
     max_seam_ridge_deg: float = 10.0
     max_charts_per_1000_faces: float = 10.0
+    # A region of a few hundred faces may take this many charts whatever the rate above says.
+    min_charts_allowed: int = 2
     texel_density_ratio: tuple[float, float] = (0.8, 1.25)
 
     def bounds(self) -> dict[str, tuple[float | None, float | None]]:
         """figure name -> (low, high), None for an open side."""
         return {
             "self_intersecting": (None, self.max_self_intersecting),
-            "folded_edges": (None, self.max_folded_edges),
-            "slivers": (None, self.max_slivers),
+            "folded_edges_added": (None, self.max_folded_edges),
+            "slivers_added": (None, self.max_slivers),
             "seam_ridge_p95_deg": (None, self.max_seam_ridge_deg),
-            "charts_per_1000_faces": (None, self.max_charts_per_1000_faces),
             "texel_density_ratio": self.texel_density_ratio,
         }
+
+    def failures(self, figures: dict) -> list[str]:
+        """One line per figure out of bounds (none when the gate is off)."""
+        if not self.gate:
+            return []
+        judged = {**figures}
+        for name in ("folded_edges", "slivers"):
+            if name in figures:
+                judged[f"{name}_added"] = max(0.0, figures[name] - figures.get(f"input_{name}", 0.0))
+        failures = out_of_bounds(judged, self.bounds())
+        charts, rate = figures.get("uv_charts"), figures.get("charts_per_1000_faces")
+        if charts is not None and charts > self.min_charts_allowed and rate > self.max_charts_per_1000_faces:
+            failures.append(f"charts_per_1000_faces {rate:.4g} > {self.max_charts_per_1000_faces:g} ({charts} charts)")
+        return failures
 
 
 @dataclass

@@ -1,6 +1,6 @@
-"""A few large UV charts for a surface patch: least-squares conformal maps (LSCM, Lévy et al.
-2002), each chart split by the direction its normals spread in until it is a disk whose map
-keeps areas within MAX_AREA_DISTORTION.
+"""A few large UV charts for a surface patch: the patch is cut at its creases, then each piece
+gets a least-squares conformal map (LSCM, Lévy et al. 2002), split by plane cuts until it is a
+disk whose map keeps areas within MAX_AREA_DISTORTION.
 
 xatlas alone grows charts only while their normals stay within a fixed cone, so a rounded patch
 such as an edited head breaks into many charts however its cost weights are set; here a patch
@@ -20,6 +20,8 @@ MAX_AREA_DISTORTION = 4.0
 AREA_PERCENTILES = (5, 95)
 # Charts this small are accepted as they are: there is nothing left to split.
 MIN_SPLIT_FACES = 8
+# Edges whose faces meet at more than this angle cut charts (a cylinder's rim, a box's edges).
+CREASE_ANGLE_DEG = 60.0
 
 
 def patch_charts(points: np.ndarray, triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -27,7 +29,7 @@ def patch_charts(points: np.ndarray, triangles: np.ndarray) -> tuple[np.ndarray,
     uv (M, 3, 2) float64 per corner, each chart in its own (unscaled) plane coordinates."""
     chart = np.full(len(triangles), -1, dtype=np.int64)
     uv = np.zeros((len(triangles), 3, 2))
-    pending = list(_components(triangles, np.arange(len(triangles))))
+    pending = _components(triangles, np.arange(len(triangles)), _smooth_edges(points, triangles))
     count = 0
     while pending:
         faces = pending.pop()
@@ -38,22 +40,42 @@ def patch_charts(points: np.ndarray, triangles: np.ndarray) -> tuple[np.ndarray,
                 pending.extend(halves)
                 continue
         if mapped is None:
-            mapped = _fallback_map(points, triangles[faces])
+            mapped = _planar_map(points, triangles[faces])
         chart[faces], uv[faces] = count, mapped
         count += 1
     return chart, uv
 
 
-def _components(triangles: np.ndarray, faces: np.ndarray) -> list[np.ndarray]:
-    """The edge-connected pieces of `faces` (ids into triangles)."""
+def _edge_ids(triangles: np.ndarray) -> np.ndarray:
+    """(T, 3) id of every triangle's edges (corner k to k + 1), shared ids for shared edges."""
+    edges = np.sort(np.stack([triangles, np.roll(triangles, -1, axis=1)], axis=2).reshape(-1, 2), axis=1)
+    _, edge_id = np.unique(edges, axis=0, return_inverse=True)
+    return edge_id.reshape(-1, 3)
+
+
+def _smooth_edges(points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """(T, 3) bool: the edge is not a crease (its faces meet within CREASE_ANGLE_DEG)."""
+    corners = points[triangles].astype(np.float64)
+    normal = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    normal /= np.linalg.norm(normal, axis=1, keepdims=True).clip(np.finfo(np.float64).tiny)
+    edge_id = _edge_ids(triangles).ravel()
+    summed = np.zeros((edge_id.max() + 1, 3))
+    np.add.at(summed, edge_id, np.repeat(normal, 3, axis=0))
+    count = np.bincount(edge_id)
+    # Two unit normals at angle a sum to length 2 cos(a / 2).
+    crease = (count == 2) & (np.linalg.norm(summed, axis=1) < 2.0 * np.cos(np.radians(CREASE_ANGLE_DEG) / 2.0))
+    return ~crease[edge_id].reshape(-1, 3)
+
+
+def _components(triangles: np.ndarray, faces: np.ndarray, joins: np.ndarray | None = None) -> list[np.ndarray]:
+    """The pieces of `faces` (ids into triangles) connected through shared edges; `joins` (T, 3)
+    bool over all triangles keeps only the marked edges as connections."""
     if len(faces) == 0:
         return []
-    corners = triangles[faces]
-    edges = np.sort(np.concatenate([corners[:, [0, 1]], corners[:, [1, 2]], corners[:, [2, 0]]]), axis=1)
-    owner = np.tile(np.arange(len(faces)), 3)
-    _, edge_id = np.unique(edges, axis=0, return_inverse=True)
-    edge_id = edge_id.ravel()
-    incidence = csr_matrix((np.ones(len(owner)), (owner, edge_id)), shape=(len(faces), edge_id.max() + 1))
+    edge_id = _edge_ids(triangles[faces]).ravel()
+    owner = np.repeat(np.arange(len(faces)), 3)
+    keep = np.ones(len(edge_id), dtype=bool) if joins is None else joins[faces].ravel()
+    incidence = csr_matrix((np.ones(int(keep.sum())), (owner[keep], edge_id[keep])), shape=(len(faces), edge_id.max() + 1))
     count, labels = connected_components(incidence @ incidence.T, directed=False)
     return [faces[labels == label] for label in range(count)]
 
@@ -134,27 +156,45 @@ def _far_pair(points: np.ndarray) -> np.ndarray:
 
 
 def _split(points: np.ndarray, triangles: np.ndarray, faces: np.ndarray) -> list[np.ndarray]:
-    """The pieces of `faces` on either side of the plane through their area centroid across
-    their longest principal axis: a cut across a curved patch halves the angle its normals span,
-    and a plane cut leaves contiguous halves (noisy normals would not)."""
+    """The pieces of `faces` on either side of a plane through their area centroid, across one
+    of their principal axes: the longest for a disk (a cut across a curved patch halves the
+    angle its normals span), the first that leaves only disks for a tube or a closed piece (a
+    tube is cut lengthwise). A plane cut leaves contiguous halves, which noisy normals would not."""
     corners = points[triangles[faces]].astype(np.float64)
     area = np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1)
     centroids = corners.mean(axis=1)
     centred = centroids - np.average(centroids, axis=0, weights=area + np.finfo(np.float64).tiny)
-    axis = np.linalg.eigh((centred * area[:, None]).T @ centred)[1][:, -1]
-    side = centred @ axis > 0
-    if not side.any() or side.all():
-        return [faces]
-    return _components(triangles, faces[side]) + _components(triangles, faces[~side])
+    axes = np.linalg.eigh((centred * area[:, None]).T @ centred)[1][:, ::-1].T
+    disk = _is_disk(triangles[faces])
+    best = [faces]
+    for axis in axes:
+        side = centred @ axis > 0
+        if not side.any() or side.all():
+            continue
+        pieces = _components(triangles, faces[side]) + _components(triangles, faces[~side])
+        if disk or all(_is_disk(triangles[piece]) for piece in pieces):
+            return pieces
+        if best[0] is faces:
+            best = pieces
+    return best
 
 
-def _fallback_map(points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
-    """Each triangle on its own in its plane: never wrong, used only for pieces too small to split."""
+def _planar_map(points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """A small piece projected onto its mean plane, or, where that folds a triangle over, each
+    triangle laid flat on its own (never wrong, only for pieces too small to split)."""
     corners = points[triangles].astype(np.float64)
     e1, e2 = corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]
+    normal = np.cross(e1, e2)
+    mean = normal.sum(axis=0)
+    if np.linalg.norm(mean) > 0:
+        axis = mean / np.linalg.norm(mean)
+        x = np.cross(axis, [1.0, 0.0, 0.0] if abs(axis[0]) < 0.9 else [0.0, 1.0, 0.0])
+        x /= np.linalg.norm(x)
+        projected = np.stack([corners @ x, corners @ np.cross(axis, x)], axis=-1)
+        if (_signed_areas(projected) > 0).all():
+            return projected
     length = np.linalg.norm(e1, axis=1, keepdims=True).clip(np.finfo(np.float64).tiny)
     x = e1 / length
-    normal = np.cross(e1, e2)
     y = np.cross(normal / np.linalg.norm(normal, axis=1, keepdims=True).clip(np.finfo(np.float64).tiny), x)
     return np.stack([np.zeros((len(corners), 2)), np.stack([(e1 * x).sum(1), (e1 * y).sum(1)], 1),
                      np.stack([(e2 * x).sum(1), (e2 * y).sum(1)], 1)], 1)

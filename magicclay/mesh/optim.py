@@ -38,9 +38,9 @@ class MeshAdamConfig:
     betas: decay of the first and second moments.
     eps: added to the root of the largest second moment."""
 
-    lr: float = 3e-3
-    smoothing: float = 20.0
-    betas: tuple[float, float] = (0.9, 0.999)
+    lr: float = 1e-2
+    smoothing: float = 5.0
+    betas: tuple[float, float] = (0.9, 0.99)
     eps: float = 1e-12
 
 

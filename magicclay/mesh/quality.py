@@ -9,7 +9,10 @@ degrees):
   FOLD_ANGLE_DEG;
 * slivers: R faces with a corner below SLIVER_ANGLE_DEG;
 * seam_ridge_p95_deg: along the selection border (edges of R at a kept vertex), the 95th
-  percentile of how much sharper each edge is than the input's nearest border edge.
+  percentile of how much sharper each edge is than the input's nearest border edge;
+* input_folded_edges, input_slivers: the same two fractions on the input's region, the
+  baseline of assets that are sharp or thin by design (a cylinder's rim, its long side
+  triangles); the gate judges what an edit adds to them.
 
 Texture figures (charts per 1000 faces, texel-density ratio) come from the bake
 (`magicclay.usd.bake`). Everything is O(F) tensor passes plus a uniform-grid broad phase.
@@ -44,6 +47,8 @@ class MeshQuality:
     folded_edges: float
     slivers: float
     seam_ridge_p95_deg: float
+    input_folded_edges: float
+    input_slivers: float
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -57,17 +62,26 @@ def measure_quality(result: SurfaceMesh, original: SurfaceMesh) -> MeshQuality:
         region = ~result.frozen[result.faces].all(dim=1)
         count = int(region.sum())
         if count == 0:
-            return MeshQuality(0, 0.0, 0.0, 0.0, 0.0)
+            return MeshQuality(0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
         crossing = self_intersecting_faces(vertices, result.faces, region)
         angles, edges, edge_region = dihedral_angles(vertices, result.faces, region)
         ridge = seam_ridge(result, angles, edges, edge_region, original)
+        input_vertices = original.vertices.detach().double()
+        input_region = ~original.frozen[original.faces].all(dim=1)
+        input_angles, _, input_edge_region = dihedral_angles(input_vertices, original.faces, input_region)
         return MeshQuality(
             region_faces=count,
             self_intersecting=float(crossing[region].double().mean()),
-            folded_edges=float((angles[edge_region] > FOLD_ANGLE_DEG).double().mean()) if edge_region.any() else 0.0,
-            slivers=float((min_corner_angles(vertices, result.faces)[region] < SLIVER_ANGLE_DEG).double().mean()),
+            folded_edges=_fraction(angles[edge_region] > FOLD_ANGLE_DEG),
+            slivers=_fraction(min_corner_angles(vertices, result.faces)[region] < SLIVER_ANGLE_DEG),
             seam_ridge_p95_deg=ridge,
+            input_folded_edges=_fraction(input_angles[input_edge_region] > FOLD_ANGLE_DEG),
+            input_slivers=_fraction(min_corner_angles(input_vertices, original.faces)[input_region] < SLIVER_ANGLE_DEG),
         )
+
+
+def _fraction(flags: torch.Tensor) -> float:
+    return float(flags.double().mean()) if flags.numel() else 0.0
 
 
 def min_corner_angles(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 from pxr import Sdf, Usd
 
 from magicclay.errors import OptimizationError, QualityGateError
-from magicclay.mesh.quality import out_of_bounds
 from magicclay.mesh import SurfaceMesh
 from magicclay.usd.history import (
     apply_edit_api,
@@ -57,14 +57,14 @@ def commit_edit(
     output: Path | None = None,
     appearance: Appearance | None = None,
     quality: dict | None = None,
-    gate: dict | None = None,
+    gate: Callable[[dict], list[str]] | None = None,
 ) -> CommittedEdit:
     """Write `mesh` as the next edit of the stage at `stage_path` (or of a new shot layer `output`).
 
     With `appearance`, baked textures are written beside the edit layer before it is saved.
     `quality` (the geometry figures) joins the bake's texture figures in the layer's provenance;
-    with `gate` (figure -> (low, high), see `QualityConfig.bounds`) a figure out of bounds
-    raises QualityGateError before anything is written.
+    `gate` (e.g. `QualityConfig.failures`) maps the figures to one line per figure out of bounds;
+    any line raises QualityGateError before anything is written.
     """
     stage = open_stage(stage_path)
     check_root_can_take_history(stage, edit_input.prim_path, output)
@@ -75,7 +75,7 @@ def commit_edit(
     composed = compose_with(stage, edit_layer)
     summary = author_edit(composed, edit_input, mesh, appearance=appearance, texture_stem=edit_id)
     figures = {**(quality or {}), **(summary.bake.figures if summary.bake is not None else {})}
-    failures = out_of_bounds(figures, gate or {})
+    failures = gate(figures) if gate is not None else []
     if failures:
         raise QualityGateError(f"{edit_input.prim_path}: the edit fails the quality gate: {'; '.join(failures)} "
                                f"(nothing written; bounds in [quality], gate = false turns the gate off)", figures)

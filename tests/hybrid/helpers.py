@@ -77,18 +77,3 @@ def sample_triangles(vertices: torch.Tensor, faces: torch.Tensor, count: int, se
     from magicclay.field.fit import sample_surface
 
     return sample_surface(vertices.float(), faces, count, torch.Generator().manual_seed(seed))
-
-
-def union_surface_samples(parts: list[tuple[torch.Tensor, torch.Tensor]], count: int) -> torch.Tensor:
-    """Samples of the boundary of a union of closed meshes: each part's samples outside the others."""
-    from magicclay.field.winding import winding_number
-
-    kept = []
-    for i, (vertices, faces) in enumerate(parts):
-        points = sample_triangles(vertices, faces, count, seed=i)
-        outside = torch.ones(len(points), dtype=torch.bool)
-        for j, (other_vertices, other_faces) in enumerate(parts):
-            if j != i:
-                outside &= winding_number(points, other_vertices.float(), other_faces) < 0.5
-        kept.append(points[outside])
-    return torch.cat(kept)

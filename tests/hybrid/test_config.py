@@ -14,7 +14,7 @@ def test_defaults_follow_the_design_card():
     assert config.schedule.warmup_iterations == 300 and config.schedule.roar_every == 100
     assert config.sdf_optim.betas == (0.9, 0.99) and config.sdf_optim.eps == 1e-15
     # The mesh step is the measured deviation (docs/architecture.md): preconditioned, in frame units.
-    assert config.mesh_optim.lr == 3e-3 and config.mesh_optim.tail_lr == 1.5e-3 and config.mesh_optim.smoothing == 20.0
+    assert config.mesh_optim.lr == 1e-2 and config.mesh_optim.tail_lr == 5e-3 and config.mesh_optim.smoothing == 5.0
     assert config.render.mesh_resolution == 512 and config.render.sdf_resolution == 128
 
 

@@ -13,36 +13,27 @@ import torch
 from pxr import Usd, UsdGeom
 
 from magicclay.cli import main
-from magicclay.demo import HEAD_CENTRE, HEAD_RADIUS, HORN_AXIS, HORN_BASE, horn_mesh
-from magicclay.mesh.metrics import chamfer_distance
-from magicclay.usd.assets import bundled_spot, load_obj
+from magicclay.demo import HORN_AXIS, HORN_BASE, horn_region_chamfer
 from magicclay.usd.read import triangulate
 from magicclay.usd.validate import check_mesh
-from tests.hybrid.helpers import sample_triangles, settings_toml, union_surface_samples
+from tests.hybrid.helpers import settings_toml
 
 ITERATIONS = 150
 RESOLUTION = 64
-SAMPLES = 20_000
-REGION_MARGIN = 0.1
 HORN_TIP_FRACTION = 0.25  # points this far along the horn axis count as "on the horn"
-
-
-def _region(points: torch.Tensor) -> torch.Tensor:
-    centre = torch.tensor(HEAD_CENTRE, dtype=torch.float32)
-    return points[(points - centre).norm(dim=1) < HEAD_RADIUS + REGION_MARGIN]
 
 
 def _composed_triangles(stage_path, prim):
     stage = Usd.Stage.Open(str(stage_path))
     mesh = UsdGeom.Mesh(stage.GetPrimAtPath(prim))
-    points = torch.tensor(np.asarray(mesh.GetPointsAttr().Get()))
+    points = np.asarray(mesh.GetPointsAttr().Get())
     triangles, _, _ = triangulate(np.asarray(mesh.GetFaceVertexCountsAttr().Get()), np.asarray(mesh.GetFaceVertexIndicesAttr().Get()))
-    return points, torch.from_numpy(triangles)
+    return points, triangles
 
 
-def _faces_on_horn(points: torch.Tensor, triangles: torch.Tensor) -> int:
+def _faces_on_horn(points: np.ndarray, triangles: np.ndarray) -> int:
     axis = torch.tensor(HORN_AXIS / np.linalg.norm(HORN_AXIS), dtype=torch.float32)
-    along = (points[triangles].mean(dim=1) - torch.tensor(HORN_BASE, dtype=torch.float32)) @ axis
+    along = (torch.from_numpy(points[triangles].mean(axis=1)).float() - torch.tensor(HORN_BASE, dtype=torch.float32)) @ axis
     return int((along > HORN_TIP_FRACTION * 0.35).sum())
 
 
@@ -61,16 +52,9 @@ def test_reference_edit_grows_the_horn(tmp_path):
     report = json.loads(report_path.read_text())
     assert report["frozen_max_abs_change"] == 0.0 and report["non_manifold_edges"] == 0
     assert check_mesh(Usd.Stage.Open(str(stage)), prim) == []
-
-    obj, _ = bundled_spot()
-    spot_points, spot_faces, _ = load_obj(obj)
-    horn = horn_mesh()
-    target_samples = _region(union_surface_samples(
-        [(torch.from_numpy(spot_points), torch.from_numpy(spot_faces)),
-         (torch.tensor(horn.vertices, dtype=torch.float32), torch.tensor(horn.faces))], SAMPLES))
     after_points, after_triangles = _composed_triangles(stage, prim)
-    before = chamfer_distance(_region(sample_triangles(before_points, before_triangles, SAMPLES)), target_samples)
-    after = chamfer_distance(_region(sample_triangles(after_points, after_triangles, SAMPLES)), target_samples)
+    before = horn_region_chamfer(before_points, before_triangles)
+    after = horn_region_chamfer(after_points, after_triangles)
     print(f"head-region Chamfer to the target: {before:.5f} -> {after:.5f} ({1 - after / before:.0%} lower)")
     assert after <= 0.5 * before
     assert _faces_on_horn(after_points, after_triangles) > _faces_on_horn(before_points, before_triangles)

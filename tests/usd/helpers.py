@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from pxr import Usd, UsdSkel, Vt
 
 from magicclay.mesh import SurfaceMesh
 from magicclay.mesh.attributes import blend_rows, concat_rows
@@ -72,3 +73,29 @@ def split_selected(mesh: SurfaceMesh, selected_triangles: np.ndarray, offset: fl
 def folder_digest(folder: Path) -> dict[str, str]:
     """Path -> sha256 of every file below `folder` (to prove a failed command changed nothing)."""
     return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+BLEND_GRID = 4
+BLEND_MOVED_POINTS = np.array([5, 6, 9, 10, 15])
+BLEND_SELECTED_FACES = [8, 9, 10, 11, 0]
+
+
+def blend_shape_stage(folder):
+    """A triangulated grid under a SkelRoot with one sparse BlendShape child of the mesh."""
+    xs, ys = np.meshgrid(np.arange(BLEND_GRID, dtype=np.float32), np.arange(BLEND_GRID, dtype=np.float32))
+    points = np.stack([xs.ravel(), ys.ravel(), np.zeros(BLEND_GRID**2, np.float32)], axis=1)
+    corner = (np.arange(BLEND_GRID - 1)[:, None] * BLEND_GRID + np.arange(BLEND_GRID - 1)[None]).ravel()
+    quads = np.stack([corner, corner + 1, corner + BLEND_GRID + 1, corner + BLEND_GRID], axis=1)
+    triangles = np.concatenate([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]])
+    path, prim = build_stage(folder / "blend.usda", points, triangles, name="Face")
+    asset = Usd.Stage.Open(str(path.with_name("blend.asset.usdc")))
+    asset.GetPrimAtPath("/Face").SetTypeName("SkelRoot")
+    shape = UsdSkel.BlendShape.Define(asset, f"{prim}/Smile")
+    offsets = np.random.default_rng(0).normal(size=(len(BLEND_MOVED_POINTS), 3)).astype(np.float32)
+    shape.CreateOffsetsAttr(Vt.Vec3fArray.FromNumpy(offsets))
+    shape.CreatePointIndicesAttr(Vt.IntArray(BLEND_MOVED_POINTS.tolist()))
+    binding = UsdSkel.BindingAPI.Apply(asset.GetPrimAtPath(prim))
+    binding.CreateBlendShapesAttr(["smile"])
+    binding.CreateBlendShapeTargetsRel().AddTarget(shape.GetPath())
+    asset.GetRootLayer().Save()
+    return path, prim, str(shape.GetPath())

@@ -17,7 +17,7 @@ from magicclay.usd.selection import faces_in_sphere
 from magicclay.usd.skin import skinned_points
 from magicclay.usd.validate import check_mesh, validation_errors
 from tests.conftest import shared_data
-from tests.usd.helpers import CESIUM_MAN, quad_stage, spot_stage, split_selected
+from tests.usd.helpers import BLEND_SELECTED_FACES, CESIUM_MAN, blend_shape_stage, quad_stage, spot_stage, split_selected
 
 TILE_RESOLUTION = 256
 SMALL_TILE = 64
@@ -266,32 +266,6 @@ def _diffuse_shader(stage, material_path):
     surface = UsdShade.Material(stage.GetPrimAtPath(material_path)).ComputeSurfaceSource()[0]
     sources, _ = surface.GetInput("diffuseColor").GetConnectedSources()
     return str(sources[0].source.GetPrim().GetPath())
-
-
-BLEND_GRID = 4
-BLEND_MOVED_POINTS = np.array([5, 6, 9, 10, 15])
-BLEND_SELECTED_FACES = [8, 9, 10, 11, 0]
-
-
-def blend_shape_stage(folder):
-    """A triangulated grid under a SkelRoot with one sparse BlendShape child of the mesh."""
-    xs, ys = np.meshgrid(np.arange(BLEND_GRID, dtype=np.float32), np.arange(BLEND_GRID, dtype=np.float32))
-    points = np.stack([xs.ravel(), ys.ravel(), np.zeros(BLEND_GRID**2, np.float32)], axis=1)
-    corner = (np.arange(BLEND_GRID - 1)[:, None] * BLEND_GRID + np.arange(BLEND_GRID - 1)[None]).ravel()
-    quads = np.stack([corner, corner + 1, corner + BLEND_GRID + 1, corner + BLEND_GRID], axis=1)
-    triangles = np.concatenate([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]])
-    path, prim = build_stage(folder / "blend.usda", points, triangles, name="Face")
-    asset = Usd.Stage.Open(str(path.with_name("blend.asset.usdc")))
-    asset.GetPrimAtPath("/Face").SetTypeName("SkelRoot")
-    shape = UsdSkel.BlendShape.Define(asset, f"{prim}/Smile")
-    offsets = np.random.default_rng(0).normal(size=(len(BLEND_MOVED_POINTS), 3)).astype(np.float32)
-    shape.CreateOffsetsAttr(Vt.Vec3fArray.FromNumpy(offsets))
-    shape.CreatePointIndicesAttr(Vt.IntArray(BLEND_MOVED_POINTS.tolist()))
-    binding = UsdSkel.BindingAPI.Apply(asset.GetPrimAtPath(prim))
-    binding.CreateBlendShapesAttr(["smile"])
-    binding.CreateBlendShapeTargetsRel().AddTarget(shape.GetPath())
-    asset.GetRootLayer().Save()
-    return path, prim, str(shape.GetPath())
 
 
 def dense_offsets(stage: Usd.Stage, shape_path: str, num_points: int) -> np.ndarray:

@@ -1,0 +1,122 @@
+"""Run under the Blender venv's Python (bpy): import a USD stage with Blender's own importer and
+report what Blender made of it as JSON; optionally render a Cycles close-up.
+
+    python blender_probe.py STAGE.usda OUT.json [--render OUT.png --centre X,Y,Z --radius R [--grey]]
+
+This file imports nothing from magicclay: Blender is the client, the test compares its view with
+the composed USD.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+
+import bpy
+from mathutils import Vector
+
+# A close-up: the camera sits this many region radii from the centre, looking at it.
+CAMERA_DISTANCE_RADII = 3.2
+CAMERA_LENS_MM = 50.0
+RENDER_SAMPLES = 24
+RENDER_PIXELS = 512
+GREY = (0.6, 0.6, 0.6, 1.0)
+
+
+def import_stage(path: str) -> None:
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    result = bpy.ops.wm.usd_import(filepath=path, import_skeletons=True, import_blendshapes=True, import_materials=True)
+    if "FINISHED" not in result:
+        raise SystemExit(f"{path}: Blender's USD import failed: {result}")
+
+
+def describe() -> dict:
+    meshes, armatures = {}, {}
+    for obj in bpy.data.objects:
+        if obj.type == "MESH":
+            mesh = obj.data
+            meshes[obj.name] = {
+                "vertices": len(mesh.vertices),
+                "faces": len(mesh.polygons),
+                "uv_layers": [layer.name for layer in mesh.uv_layers],
+                "vertex_groups": [group.name for group in obj.vertex_groups],
+                "shape_keys": [key.name for key in mesh.shape_keys.key_blocks] if mesh.shape_keys else [],
+                "armature": next((m.object.name for m in obj.modifiers if m.type == "ARMATURE" and m.object), None),
+                "images": _images(obj),
+            }
+        elif obj.type == "ARMATURE":
+            armatures[obj.name] = {"bones": [bone.name for bone in obj.data.bones]}
+    return {"meshes": meshes, "armatures": armatures}
+
+
+def _images(obj) -> list[dict]:
+    found = []
+    for slot in obj.material_slots:
+        if slot.material is None or slot.material.node_tree is None:
+            continue
+        for node in slot.material.node_tree.nodes:
+            if node.type == "TEX_IMAGE" and node.image is not None:
+                image = node.image
+                found.append({"file": image.filepath, "source": image.source,
+                              "tiles": sorted(tile.number for tile in image.tiles) if image.source == "TILED" else []})
+    return found
+
+
+def render(path: str, centre: Vector, radius: float, grey: bool) -> None:
+    scene = bpy.context.scene
+    scene.render.engine = "CYCLES"
+    scene.cycles.device = "CPU"
+    scene.cycles.samples = RENDER_SAMPLES
+    scene.render.resolution_x = scene.render.resolution_y = RENDER_PIXELS
+    scene.render.film_transparent = False
+    if grey:
+        material = bpy.data.materials.new("probe_grey")
+        material.diffuse_color = GREY
+        material.use_nodes = True
+        material.node_tree.nodes["Principled BSDF"].inputs["Base Color"].default_value = GREY
+        for obj in bpy.data.objects:
+            if obj.type == "MESH":
+                obj.data.materials.clear()
+                obj.data.materials.append(material)
+    world = bpy.data.worlds.new("probe_world")
+    world.color = (0.05, 0.05, 0.05)
+    scene.world = world
+    direction = Vector((0.35, 0.45, 1.0)).normalized()
+    camera = bpy.data.objects.new("probe_camera", bpy.data.cameras.new("probe_camera"))
+    camera.data.lens = CAMERA_LENS_MM
+    camera.location = centre + direction * radius * CAMERA_DISTANCE_RADII
+    camera.rotation_euler = (centre - camera.location).to_track_quat("-Z", "Y").to_euler()
+    scene.collection.objects.link(camera)
+    scene.camera = camera
+    for offset, energy in (((2.0, 1.0, 3.0), 900.0), ((-3.0, -1.0, 1.0), 300.0)):
+        light = bpy.data.objects.new("probe_light", bpy.data.lights.new("probe_light", "AREA"))
+        light.data.energy = energy * radius * radius
+        light.data.size = radius * 2.0
+        light.location = centre + Vector(offset) * radius * 2.0
+        light.rotation_euler = (centre - light.location).to_track_quat("-Z", "Y").to_euler()
+        scene.collection.objects.link(light)
+    scene.render.filepath = path
+    bpy.ops.render.render(write_still=True)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("stage")
+    parser.add_argument("report")
+    parser.add_argument("--render")
+    parser.add_argument("--centre", default="0,0,0", help="world-space centre of the close-up (Blender's Z-up frame)")
+    parser.add_argument("--radius", type=float, default=1.0)
+    parser.add_argument("--grey", action="store_true", help="render with one grey material (shape only)")
+    args = parser.parse_args()
+    import_stage(args.stage)
+    with open(args.report, "w") as stream:
+        json.dump(describe(), stream, indent=2)
+    if args.render:
+        render(args.render, Vector([float(v) for v in args.centre.split(",")]), args.radius, args.grey)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
