@@ -2,11 +2,16 @@
 PYTHON ?= python3
 VENV ?= .venv
 TORCH_SPEC ?= torch==2.13.0
+# Blender (bpy) pins numpy < 2 and OpenImageIO needs numpy >= 2: the interop tests run Blender
+# from a venv of its own (tests/interop, pipelines/blender/probe.py).
+BLENDER_SPEC ?= bpy==5.0.1
+BLENDER_VENV ?= .venv-blender
 # Intra-op threads for the demo: on a shared 2-core machine one thread is several times faster
 # than two (docs/benchmarks.md); raise it on a dedicated many-core box.
 THREADS ?= 1
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
+BLENDER_STAMP := $(BLENDER_VENV)/.installed
 
 .PHONY: demo test venv clean
 
@@ -19,11 +24,17 @@ $(STAMP): pyproject.toml Makefile
 	$(PY) -m pip install --quiet -e ".[test]"
 	touch $(STAMP)
 
+$(BLENDER_STAMP): Makefile
+	$(PYTHON) -m venv $(BLENDER_VENV)
+	$(BLENDER_VENV)/bin/python -m pip install --quiet --upgrade pip
+	$(BLENDER_VENV)/bin/python -m pip install --quiet "$(BLENDER_SPEC)"
+	touch $(BLENDER_STAMP)
+
 demo: $(STAMP)
 	OMP_NUM_THREADS=$(THREADS) $(VENV)/bin/magicclay-usd demo --out magicclay-demo
 
-test: $(STAMP)
-	$(PY) -m pytest -q
+test: $(STAMP) $(BLENDER_STAMP)
+	MAGICCLAY_BLENDER_PYTHON=$(BLENDER_VENV)/bin/python $(PY) -m pytest -q
 
 clean:
-	rm -rf $(VENV) magicclay-demo .pytest_cache
+	rm -rf $(VENV) $(BLENDER_VENV) magicclay-demo .pytest_cache

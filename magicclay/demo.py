@@ -22,12 +22,26 @@ from magicclay.usd.selection import faces_in_sphere
 
 # Spot's head in its own (Y-up) coordinates: a ball around the face and the top of the head.
 HEAD_CENTRE = np.array([0.0, 0.55, -0.45])
+# The horn's base ring reaches 0.28 from the centre: the ball leaves it two rings of faces to
+# blend into the head (at 0.3 the horn met the selection border in a crease).
 HEAD_RADIUS = 0.3
-# The horn of the concept model: base inside the forehead, pointing up and forward.
-HORN_BASE = np.array([0.0, 0.74, -0.42])
+# The horn of the concept model: a cone growing out of the forehead (HORN_BASE lies on the
+# surface), pointing up and forward. It is organic rather than machined: it flares into the head
+# over its first HORN_FLARE_HEIGHT (a fillet: a plain cone meets the head in a crease that folds
+# every edge along it), and its tip is rounded (a sharp apex folds every edge around it). Below
+# the surface the flare continues straight for HORN_SINK, so the horn crosses the curved head at
+# a shallow angle and no part of its base shows. Its footprint stays inside the head selection
+# with a ring of faces to spare, so the horn blends into the head before the selection border.
+HORN_BASE = np.array([0.0, 0.68, -0.50])
 HORN_AXIS = np.array([0.0, 0.8, -0.6])
-HORN_RADIUS = 0.09
-HORN_HEIGHT = 0.35
+HORN_RADIUS = 0.07
+HORN_HEIGHT = 0.3
+HORN_FLARE = 0.025
+HORN_FLARE_HEIGHT = 0.06
+HORN_SINK = 0.08
+HORN_TIP_RADIUS = 0.035
+HORN_PROFILE_SAMPLES = 24
+HORN_TIP_SEGMENTS = 6
 HORN_SECTIONS = 24
 # The horn-region score: samples per surface and the margin around the selection ball.
 HORN_EVAL_SAMPLES = 20_000
@@ -44,9 +58,21 @@ DEMO_SETTINGS = {
 }
 
 
+def horn_profile(radius: float = HORN_RADIUS, height: float = HORN_HEIGHT) -> np.ndarray:
+    """(N, 2) (radius, height) of the horn's outline from the bottom of its sunk part to the tip."""
+    flank = np.linspace(0.0, height - HORN_TIP_RADIUS, HORN_PROFILE_SAMPLES)
+    cone = radius * (1.0 - flank / height) + HORN_FLARE * np.clip(1.0 - flank / HORN_FLARE_HEIGHT, 0.0, None) ** 2
+    # The flank ends where the tip's quarter circle begins.
+    cone[-1] = HORN_TIP_RADIUS
+    arc = np.linspace(0.0, np.pi / 2, HORN_TIP_SEGMENTS + 1)[1:]
+    tip = np.stack([HORN_TIP_RADIUS * np.cos(arc), flank[-1] + HORN_TIP_RADIUS * np.sin(arc)], axis=1)
+    sunk = cone[0] + HORN_SINK * (cone[0] - cone[1]) / (flank[1] - flank[0])
+    return np.concatenate([[[0.0, -HORN_SINK], [sunk, -HORN_SINK]], np.stack([cone, flank], axis=1), tip])
+
+
 def horn_mesh(base=HORN_BASE, axis=HORN_AXIS, radius=HORN_RADIUS, height=HORN_HEIGHT) -> trimesh.Trimesh:
-    """A closed cone with its base centre at `base`, pointing along `axis`."""
-    cone = trimesh.creation.cone(radius=radius, height=height, sections=HORN_SECTIONS)
+    """The closed horn (`horn_profile` revolved), growing from `base` along `axis`."""
+    cone = trimesh.creation.revolve(horn_profile(radius, height), sections=HORN_SECTIONS)
     direction = np.asarray(axis, dtype=float) / np.linalg.norm(axis)
     cone.apply_transform(trimesh.geometry.align_vectors([0, 0, 1], direction))
     cone.apply_translation(base)

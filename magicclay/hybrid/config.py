@@ -79,6 +79,9 @@ class LossConfig:
     eikonal: float = 1000.0
     freeze: float = 1000.0
     freeze_samples: int = 100_000
+    # The freeze loss reaches this many rings of selected faces into the selection, fading out
+    # (hybrid.loop.freeze_pool); 0 is the paper's hard border, which leaves a ridge along it.
+    seam_band_rings: int = 2
     laplacian: float = 1.0
     rgb_sdf_from_mesh: float = 0.1
     rgb_mesh_from_sdf: float = 0.1
@@ -110,6 +113,7 @@ class MeshOptimConfig:
     lr: float = 1e-2
     tail_lr: float = 5e-3
     smoothing: float = 5.0
+    order: int = 1
     betas: tuple[float, float] = (0.9, 0.99)
 
 

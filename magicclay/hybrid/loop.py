@@ -17,7 +17,7 @@ from typing import Callable, Iterable
 import torch
 
 from magicclay.errors import Interrupted, OptimizationError
-from magicclay.field.fit import FitConfig, fit_sdf, sample_barycentrics, sample_surface
+from magicclay.field.fit import FitConfig, fit_sdf, sample_barycentrics
 from magicclay.field.hashgrid import HashGridConfig
 from magicclay.field.sdf import FieldConfig, SDFField, SDFNetwork, SDFOf
 from magicclay.guidance.protocol import Guidance
@@ -37,6 +37,8 @@ from magicclay.render.mesh_renderer import MeshTexture, texture_colors
 # Per-iteration subset of the freeze point pool: the pool is drawn once, each step samples
 # this many (the paper's 100k points per step do not fit a CPU budget).
 FREEZE_POINTS_PER_STEP = 8192
+# Rings around the selection (either side) whose faces get a second, denser share of the freeze pool.
+SEAM_POOL_RINGS = 3
 # Points per step of the colour fit to the input texture.
 COLOR_FIT_BATCH = 4096
 
@@ -119,11 +121,12 @@ def run(
             state = _resume(checkpoint_path, original, frame, config, device)
         else:
             state = _start(original, frame, config, device, sinks, stop, look)
-        freeze_pool = _freeze_pool(state.mesh, config, state.generator)
-        roar = run_roar_config(config, replace(original, vertices=frame.to_frame(original.vertices)))
+        start = replace(original, vertices=frame.to_frame(original.vertices))
+        pool = freeze_pool(start, config)
+        roar = run_roar_config(config, start)
         while state.iteration < config.schedule.iterations:
             state.iteration += 1
-            event = _step(state, guidance, config, up_axis, freeze_pool, camera_fn, look, roar)
+            event = _step(state, guidance, config, up_axis, pool, camera_fn, look, roar)
             state.history(event)
             for sink in sinks:
                 sink(event)
@@ -241,16 +244,48 @@ class KeptTexture:
         return MeshTexture(uv=self.uv[picked], image=self.image, faces=kept)
 
 
-def _freeze_pool(mesh: SurfaceMesh, config: EditConfig, generator: torch.Generator) -> torch.Tensor:
-    """Area-sampled points on fully frozen faces; they never move, so one pool serves the run."""
-    frozen_faces = mesh.faces[mesh.frozen[mesh.faces].all(dim=1)]
-    if len(frozen_faces) == 0:
-        return mesh.vertices.new_zeros((0, 3))
-    pool_generator = torch.Generator(device=mesh.device).manual_seed(config.seed + 1)
-    return sample_surface(mesh.vertices, frozen_faces, config.loss.freeze_samples, pool_generator)
+def ring_distance(mesh: SurfaceMesh, sources: torch.Tensor, rings: int) -> torch.Tensor:
+    """(V,) int64 edge hops from the `sources` (V,) bool vertices, capped at rings + 1."""
+    edges = build_adjacency(mesh.faces, mesh.num_vertices).edges
+    hops = torch.where(sources, 0, rings + 1).to(torch.int64)
+    for _ in range(rings):
+        hops = hops.scatter_reduce(0, edges[:, 0], hops[edges[:, 1]] + 1, "amin")
+        hops = hops.scatter_reduce(0, edges[:, 1], hops[edges[:, 0]] + 1, "amin")
+    return hops
 
 
-def _step(state: _State, guidance, config: EditConfig, up_axis: str, freeze_pool: torch.Tensor, camera_fn,
+def seam_weights(mesh: SurfaceMesh, rings: int) -> torch.Tensor:
+    """(F,) float freeze weight per face: 1 on fully frozen faces, falling by 1 / (rings + 1) per
+    ring of selected faces away from them, 0 beyond `rings` rings."""
+    hops = ring_distance(mesh, mesh.frozen, rings)
+    ring = torch.where(mesh.fully_frozen_faces(), 0, hops[mesh.faces].amin(dim=1) + 1)
+    return (1.0 - ring.to(mesh.vertices.dtype) / (rings + 1)).clamp(min=0.0)
+
+
+def freeze_pool(original: SurfaceMesh, config: EditConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """Area-sampled points (N, 3) on the input's kept faces and on the seam band inside the
+    selection (`loss.seam_band_rings` rings of selected faces), with their weights (N,). The
+    points lie on the input surface, which the SDF must keep passing through: fully on kept
+    faces, fading across the band so that the edit's surface leaves the input's smoothly
+    instead of in a ridge along the selection border. As many points again go to the faces
+    within SEAM_POOL_RINGS of the selection: the SDF must be most exact where the edit meets the
+    kept surface, thin kept features there (ears, horns) included. Drawn once from the input
+    and the seed."""
+    weights = seam_weights(original, config.loss.seam_band_rings)
+    near = ring_distance(original, ~original.frozen, SEAM_POOL_RINGS)[original.faces].amin(dim=1) <= SEAM_POOL_RINGS
+    pool_generator = torch.Generator(device=original.device).manual_seed(config.seed + 1)
+    points, point_weights = [], []
+    for faces in (torch.nonzero(weights > 0).squeeze(1), torch.nonzero((weights > 0) & near).squeeze(1)):
+        if len(faces):
+            pick, _, sampled = sample_barycentrics(original.vertices, original.faces[faces], config.loss.freeze_samples, pool_generator)
+            points.append(sampled)
+            point_weights.append(weights[faces][pick])
+    if not points:
+        return original.vertices.new_zeros((0, 3)), original.vertices.new_zeros(0)
+    return torch.cat(points), torch.cat(point_weights)
+
+
+def _step(state: _State, guidance, config: EditConfig, up_axis: str, pool: tuple[torch.Tensor, torch.Tensor], camera_fn,
           look: "KeptTexture | None", roar: RoarConfig) -> IterationEvent:
     schedule = config.schedule
     guided = guidance is not None and state.iteration > schedule.warmup_iterations
@@ -258,19 +293,24 @@ def _step(state: _State, guidance, config: EditConfig, up_axis: str, freeze_pool
         cameras = camera_fn(state.iteration, state.generator)
     else:
         cameras = sample_cameras(config.render.batch, state.generator, _ranges(config), up_axis=up_axis)
-    vertices = state.mesh.vertices.detach().requires_grad_(True)
+    mesh_step = state.iteration - schedule.warmup_iterations
+    vertices = state.mesh.vertices.detach().requires_grad_(mesh_step > 0)
     texture = look.on(state.mesh) if look is not None else None
     renders = render_all(vertices, state.mesh.faces, state.field, cameras, config.render, texture)
-    terms = _loss_terms(state, renders, vertices, cameras, guidance if guided else None, config, freeze_pool)
+    terms = _loss_terms(state, renders, vertices, cameras, guidance if guided else None, config, pool)
     total = sum(weight * value for weight, value in terms.values())
     if not torch.isfinite(total):
         raise OptimizationError(f"loss became {float(total)} at iteration {state.iteration}")
     state.optimizer.zero_grad(set_to_none=True)
     total.backward()
     state.optimizer.step()
-    step_config = _mesh_adam(config, state.iteration)
-    state.mesh = adam_step(state.mesh, vertices.grad, state.iteration, step_config, state.mesh_system(step_config))
-    state.mesh, _ = cleanup_flipped_faces(state.mesh)
+    # The warm-up teaches the SDF the input mesh, which stays put: following the freshly fitted
+    # SDF's small errors would move the whole region off the input and crease it along the
+    # border before any guidance arrives (measured: an 18° seam ridge after 40 warm-up steps).
+    if mesh_step > 0:
+        step_config = _mesh_adam(config, state.iteration)
+        state.mesh = adam_step(state.mesh, vertices.grad, mesh_step, step_config, state.mesh_system(step_config))
+        state.mesh, _ = cleanup_flipped_faces(state.mesh)
     remeshed = guided and (state.iteration - schedule.warmup_iterations) % schedule.roar_every == 0
     if remeshed:
         state.mesh, _ = roar_round(state.mesh, _sdf_fn(state.field), roar)
@@ -285,7 +325,7 @@ def _step(state: _State, guidance, config: EditConfig, up_axis: str, freeze_pool
     )
 
 
-def _loss_terms(state, renders: RenderSet, vertices, cameras, guidance, config: EditConfig, freeze_pool) -> dict:
+def _loss_terms(state, renders: RenderSet, vertices, cameras, guidance, config: EditConfig, pool) -> dict:
     """name -> (weight, value) for every active term."""
     w = config.loss
     low = config.render.sdf_resolution
@@ -303,9 +343,10 @@ def _loss_terms(state, renders: RenderSet, vertices, cameras, guidance, config: 
         "eikonal": (w.eikonal, losses.eikonal(_eikonal_gradients(renders))),
         "laplacian": (w.laplacian, losses.laplacian(vertices, state.mesh_edges(), ~state.mesh.frozen)),
     }
-    if len(freeze_pool):
-        pick = torch.randint(len(freeze_pool), (min(FREEZE_POINTS_PER_STEP, len(freeze_pool)),), generator=state.generator, device=freeze_pool.device)
-        terms["freeze"] = (w.freeze, losses.freeze(state.field.sdf(freeze_pool[pick])))
+    points, weights = pool
+    if len(points):
+        pick = torch.randint(len(points), (min(FREEZE_POINTS_PER_STEP, len(points)),), generator=state.generator, device=points.device)
+        terms["freeze"] = (w.freeze, losses.freeze(state.field.sdf(points[pick]), weights[pick]))
     if guidance is not None:
         low, high = guidance if isinstance(guidance, tuple) else (guidance, guidance)
         # High resolution first: reference guidance then serves the low-res targets by area-averaging.
@@ -341,7 +382,7 @@ def _ranges(config: EditConfig) -> CameraRanges:
 def _mesh_adam(config: EditConfig, iteration: int) -> MeshAdamConfig:
     tail = iteration > config.schedule.iterations - config.schedule.lr_tail_iterations
     lr = config.mesh_optim.tail_lr if tail else config.mesh_optim.lr
-    return MeshAdamConfig(lr=lr, smoothing=config.mesh_optim.smoothing, betas=config.mesh_optim.betas)
+    return MeshAdamConfig(lr=lr, smoothing=config.mesh_optim.smoothing, order=config.mesh_optim.order, betas=config.mesh_optim.betas)
 
 
 def run_roar_config(config: EditConfig, start: SurfaceMesh) -> RoarConfig:

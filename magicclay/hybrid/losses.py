@@ -30,9 +30,12 @@ def eikonal(gradients: torch.Tensor) -> torch.Tensor:
     return (gradients.norm(dim=-1) - 1.0).square().mean()
 
 
-def freeze(sdf_values: torch.Tensor) -> torch.Tensor:
-    """mean s² at points sampled on frozen faces: the SDF must keep passing through them."""
-    return sdf_values.square().mean()
+def freeze(sdf_values: torch.Tensor, weights: torch.Tensor | None = None) -> torch.Tensor:
+    """Weighted mean s² at points sampled on the input surface (kept faces, seam band): the
+    SDF must keep passing through them."""
+    if weights is None:
+        return sdf_values.square().mean()
+    return (weights * sdf_values.square()).sum() / weights.sum().clamp(min=torch.finfo(weights.dtype).tiny)
 
 
 def laplacian(vertices: torch.Tensor, edges: torch.Tensor, editable: torch.Tensor) -> torch.Tensor:

@@ -20,8 +20,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 
+import numpy as np
 import torch
 from cholespy import CholeskySolverF, MatrixType
+from scipy.sparse import coo_matrix, diags, identity
 
 from magicclay.mesh.adjacency import build_adjacency
 from magicclay.mesh.surface import SurfaceMesh
@@ -34,38 +36,42 @@ STATE_COLUMNS = (FIRST_MOMENT, SECOND_MOMENT)
 @dataclass(frozen=True)
 class MeshAdamConfig:
     """lr: the largest step of a vertex per iteration, in the mesh's units.
-    smoothing: λ of the preconditioner (I + λL); 0 is plain uniform Adam.
+    smoothing: λ of the preconditioner (I + λLᵏ); 0 is plain uniform Adam.
+    order: k, 1 (Nicolet et al.) or 2 (bi-Laplacian: updates leave the frozen border smoothly).
     betas: decay of the first and second moments.
     eps: added to the root of the largest second moment."""
 
     lr: float = 1e-2
     smoothing: float = 5.0
+    order: int = 1
     betas: tuple[float, float] = (0.9, 0.99)
     eps: float = 1e-12
 
 
 class SmoothingSystem:
-    """(I + λL) over the editable vertices of one topology, factorised once.
+    """(I + λLᵏ) over the editable vertices of one topology, factorised once (k = `order`).
 
-    faces (F, 3) int64; frozen (V,) bool. `solve(b)` takes (E, 3) rows in the order of
-    `editable` (the editable vertex ids) and returns (I + λL)_EE⁻¹ b, on b's device.
+    faces (F, 3) int64; frozen (V,) bool. L is the combinatorial Laplacian of the whole mesh, so
+    for k = 2 the frozen ring and the ring beyond it both hold the update at zero: it leaves the
+    border with zero slope (no crease along the selection), where k = 1 only keeps it continuous.
+    `solve(b)` takes (E, 3) rows in the order of `editable` (the editable vertex ids) and returns
+    the system's inverse applied to b, on b's device.
     """
 
-    def __init__(self, faces: torch.Tensor, frozen: torch.Tensor, smoothing: float):
+    def __init__(self, faces: torch.Tensor, frozen: torch.Tensor, smoothing: float, order: int = 1):
         self.faces = faces
         self.editable = torch.nonzero(~frozen).squeeze(1)
-        num = self.editable.numel()
-        edges = build_adjacency(faces, frozen.numel()).edges
-        local = torch.full((frozen.numel(),), -1, dtype=torch.int64, device=faces.device)
-        local[self.editable] = torch.arange(num, device=faces.device)
-        degree = torch.bincount(edges.reshape(-1), minlength=frozen.numel()).to(torch.float64)
-        inner = edges[(local[edges] >= 0).all(dim=1)]
-        rows = torch.cat((torch.arange(num, device=faces.device), local[inner[:, 0]], local[inner[:, 1]]))
-        cols = torch.cat((torch.arange(num, device=faces.device), local[inner[:, 1]], local[inner[:, 0]]))
-        off = torch.full((2 * len(inner),), -smoothing, dtype=torch.float64, device=faces.device)
-        values = torch.cat((1.0 + smoothing * degree[self.editable], off))
-        self._solver = CholeskySolverF(num, rows.to(torch.int32).contiguous(), cols.to(torch.int32).contiguous(),
-                                       values.contiguous(), MatrixType.COO) if num else None
+        num, total = self.editable.numel(), frozen.numel()
+        edges = build_adjacency(faces, total).edges.cpu().numpy()
+        adjacency = coo_matrix((np.ones(2 * len(edges)), (np.r_[edges[:, 0], edges[:, 1]], np.r_[edges[:, 1], edges[:, 0]])),
+                               shape=(total, total)).tocsr()
+        laplacian = diags(np.asarray(adjacency.sum(axis=1)).ravel()) - adjacency
+        columns = laplacian[:, self.editable.cpu().numpy()]
+        power = columns[self.editable.cpu().numpy()] if order == 1 else (columns.T @ columns)
+        system = (identity(num) + smoothing * power).tocoo()
+        as_tensor = lambda values, dtype: torch.as_tensor(values, dtype=dtype, device=faces.device).contiguous()  # noqa: E731
+        self._solver = CholeskySolverF(num, as_tensor(system.row, torch.int32), as_tensor(system.col, torch.int32),
+                                       as_tensor(system.data, torch.float64), MatrixType.COO) if num else None
 
     def solve(self, b: torch.Tensor) -> torch.Tensor:
         rhs = b.to(torch.float32).contiguous()
@@ -94,7 +100,7 @@ def has_state(mesh: SurfaceMesh) -> bool:
 
 
 def smoothing_system(mesh: SurfaceMesh, config: MeshAdamConfig) -> SmoothingSystem:
-    return SmoothingSystem(mesh.faces, mesh.frozen, config.smoothing)
+    return SmoothingSystem(mesh.faces, mesh.frozen, config.smoothing, config.order)
 
 
 def adam_step(mesh: SurfaceMesh, grad: torch.Tensor, step: int, config: MeshAdamConfig = MeshAdamConfig(),

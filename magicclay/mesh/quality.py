@@ -8,8 +8,9 @@ degrees):
 * folded_edges: edges of R whose dihedral angle (between the two face normals) exceeds
   FOLD_ANGLE_DEG;
 * slivers: R faces with a corner below SLIVER_ANGLE_DEG;
-* seam_ridge_p95_deg: along the selection border (edges of R at a kept vertex), the 95th
-  percentile of how much sharper each edge is than the input's nearest border edge;
+* seam_ridge_p95_deg: over the selection's border vertices (kept vertices on an edge of R),
+  the 95th percentile of how much sharper their sharpest edge into R became than in the input
+  (border vertices never move, so each is compared with itself);
 * input_folded_edges, input_slivers: the same two fractions on the input's region, the
   baseline of assets that are sharp or thin by design (a cylinder's rim, its long side
   triangles); the gate judges what an edit adds to them.
@@ -109,21 +110,31 @@ def dihedral_angles(vertices: torch.Tensor, faces: torch.Tensor, region: torch.T
     return angles, adj.edges, interior & region[pair].any(dim=1)
 
 
+def sharpest_region_edge(num_vertices: int, angles: torch.Tensor, edges: torch.Tensor, edge_region: torch.Tensor,
+                         frozen: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(V,) the largest dihedral among each vertex's region edges, and (V,) bool: the vertex is
+    frozen and on a region edge (the selection's border)."""
+    ends, values = edges[edge_region], angles[edge_region]
+    sharpest = angles.new_zeros(num_vertices)
+    for k in range(2):
+        sharpest = sharpest.scatter_reduce(0, ends[:, k], values, "amax")
+    border = torch.zeros(num_vertices, dtype=torch.bool, device=frozen.device)
+    border[ends.reshape(-1)] = True
+    return sharpest, border & frozen
+
+
 def seam_ridge(result: SurfaceMesh, angles: torch.Tensor, edges: torch.Tensor, edge_region: torch.Tensor,
                original: SurfaceMesh) -> float:
-    """p95 of max(0, dihedral − the input's dihedral at the nearest border edge) over the
-    border edges of R (edges of R with a frozen endpoint)."""
-    border = edge_region & result.frozen[edges].any(dim=1)
-    vertices = original.vertices.detach().double()
+    """p95 over border vertices of max(0, sharpest region edge now − in the input)."""
+    sharpest, border = sharpest_region_edge(result.num_vertices, angles, edges, edge_region, result.frozen)
     region_in = ~original.frozen[original.faces].all(dim=1)
-    angles_in, edges_in, edge_region_in = dihedral_angles(vertices, original.faces, region_in)
-    border_in = edge_region_in & original.frozen[edges_in].any(dim=1)
-    if not border.any() or not border_in.any():
+    angles_in, edges_in, edge_region_in = dihedral_angles(original.vertices.detach().double(), original.faces, region_in)
+    sharpest_in, _ = sharpest_region_edge(original.num_vertices, angles_in, edges_in, edge_region_in, original.frozen)
+    if not border.any():
         return 0.0
-    midpoints = result.vertices.detach().double()[edges[border]].mean(dim=1)
-    midpoints_in = vertices[edges_in[border_in]].mean(dim=1)
-    nearest = torch.cdist(midpoints, midpoints_in).argmin(dim=1)
-    increase = (angles[border] - angles_in[border_in][nearest]).clamp(min=0.0)
+    source = result.vertex_attrs.get("source_index", torch.arange(result.num_vertices, device=result.device))
+    ids = torch.nonzero(border).squeeze(1)
+    increase = (sharpest[ids] - sharpest_in[source[ids]]).clamp(min=0.0)
     return float(torch.quantile(increase, RIDGE_PERCENTILE))
 
 

@@ -10,8 +10,8 @@ One round (`roar_round`):
      flip or sliver a face, create a fully frozen face or an edge above the length limit;
      the vertices of faces that want a split stay;
   4. split, longest first, the longest edge of every high-scoring face still above the
-     length floor, and every edge above the length limit (2 faces -> 4, the midpoint moved a
-     bounded distance toward the zero set);
+     length floor, and every edge above the length limit (2 faces -> 4 at the midpoint,
+     optionally moved a bounded distance toward the zero set);
   5. flip edges that bring valences closer to 6 (4 on boundaries) across near-planar pairs;
   6. relax vertices tangentially so triangles even out.
 `cleanup_flipped_faces` collapses away faces folded over by a mesh step; call it every step.
@@ -19,8 +19,8 @@ One round (`roar_round`):
 The authors split faces 1 -> 3 at their centroid projected onto the zero set. Measured on the
 demo edit, that placement folds 12% of the region's edges past 60 degrees in the first round
 (the mesh lags behind the SDF, so projected vertices stand up as tents) and 1 -> 3 children
-are slivers; edge bisection with a bounded offset, the length floor (no refinement below what
-the renders resolve) and the relaxation keep the region clean (docs/architecture.md).
+are slivers; edge bisection at the midpoint, the length floor (no refinement below what the
+renders resolve) and the relaxation keep the region clean (docs/architecture.md).
 
 Frozen rules: frozen vertices never move and keep their attribute rows; a face with three
 frozen vertices is never split, flipped or collapsed, and no operation creates a new one;
@@ -89,7 +89,9 @@ class RoarConfig:
     max_edge_length: edges longer than this split whatever their score, and no collapse
         creates one (the loop sets it to `max_edge_growth` times the region's median edge).
     split_max_offset: a split vertex moves from the edge midpoint toward the zero set by at
-        most this x the edge length ...
+        most this x the edge length (0: it stays on the mesh and the mesh step carries it; an
+        SDF that is off by its fit error near the selection border otherwise leaves bumps
+        there, 20-28 degree ridges on the demo edit) ...
     max_split_tilt_deg: ... and only when no child face tilts more than this from its parent.
     collapse_threshold: edges whose QSlim cost (mean squared sine between the edge and the
         planes around it) is below it may collapse ...
@@ -117,9 +119,9 @@ class RoarConfig:
     split_threshold: float = 0.01
     min_edge_length: float = 0.0
     max_edge_length: float = math.inf
-    min_edge_pixels: float = 2.0
+    min_edge_pixels: float = 1.0
     max_edge_growth: float = 1.5
-    split_max_offset: float = 0.1
+    split_max_offset: float = 0.0
     max_split_tilt_deg: float = 20.0
     collapse_threshold: float = 0.002
     collapse_max_face_score: float = 0.0025

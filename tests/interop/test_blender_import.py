@@ -2,8 +2,8 @@
 
 bpy needs numpy < 2 and OpenImageIO needs numpy >= 2, so Blender runs from its own venv
 (`make test` builds `.venv-blender`; MAGICCLAY_BLENDER_PYTHON names its interpreter) and
-`blender_probe.py` reports what Blender made of each stage; the tests compare that with the
-composed USD.
+`pipelines/blender/probe.py` reports what Blender made of each stage; the tests compare that
+with the composed USD.
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ from tests.conftest import REPO_ROOT, shared_data
 from tests.hybrid.helpers import TINY_SETTINGS, settings_toml
 from tests.usd.helpers import BLEND_SELECTED_FACES, RIGGED_SIMPLE, blend_shape_stage, split_selected
 
-PROBE = Path(__file__).with_name("blender_probe.py")
+PROBE = REPO_ROOT / "pipelines" / "blender" / "probe.py"
 BLENDER_PYTHON = Path(os.environ.get("MAGICCLAY_BLENDER_PYTHON", REPO_ROOT / ".venv-blender" / "bin" / "python"))
 PROBE_TIMEOUT_S = 300
 DEMO_ITERATIONS = 6

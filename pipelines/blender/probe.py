@@ -1,10 +1,12 @@
-"""Run under the Blender venv's Python (bpy): import a USD stage with Blender's own importer and
-report what Blender made of it as JSON; optionally render a Cycles close-up.
+"""Blender as a client: import a USD stage with Blender's own importer (bpy), report what Blender
+made of it as JSON, optionally render a Cycles close-up (textured, or grey for the shape alone).
 
-    python blender_probe.py STAGE.usda OUT.json [--render OUT.png --centre X,Y,Z --radius R [--grey]]
+    .venv-blender/bin/python pipelines/blender/probe.py STAGE.usda OUT.json \
+        [--render OUT.png --centre X,Y,Z --radius R --view X,Y,Z [--grey]]
 
-This file imports nothing from magicclay: Blender is the client, the test compares its view with
-the composed USD.
+Coordinates are Blender's (Z up: a Y-up stage's (x, y, z) lands at (x, -z, y)). It imports
+nothing from magicclay: tests/interop compares Blender's view with the composed USD, and the
+README's close-ups come from here.
 """
 
 from __future__ import annotations
@@ -37,7 +39,9 @@ def describe() -> dict:
     for obj in bpy.data.objects:
         if obj.type == "MESH":
             mesh = obj.data
+            corners = [obj.matrix_world @ Vector(corner) for corner in obj.bound_box]
             meshes[obj.name] = {
+                "bounds": [[min(c[i] for c in corners) for i in range(3)], [max(c[i] for c in corners) for i in range(3)]],
                 "vertices": len(mesh.vertices),
                 "faces": len(mesh.polygons),
                 "uv_layers": [layer.name for layer in mesh.uv_layers],
@@ -64,7 +68,7 @@ def _images(obj) -> list[dict]:
     return found
 
 
-def render(path: str, centre: Vector, radius: float, grey: bool) -> None:
+def render(path: str, centre: Vector, radius: float, view: Vector, grey: bool) -> None:
     scene = bpy.context.scene
     scene.render.engine = "CYCLES"
     scene.cycles.device = "CPU"
@@ -83,7 +87,7 @@ def render(path: str, centre: Vector, radius: float, grey: bool) -> None:
     world = bpy.data.worlds.new("probe_world")
     world.color = (0.05, 0.05, 0.05)
     scene.world = world
-    direction = Vector((0.35, 0.45, 1.0)).normalized()
+    direction = view.normalized()
     camera = bpy.data.objects.new("probe_camera", bpy.data.cameras.new("probe_camera"))
     camera.data.lens = CAMERA_LENS_MM
     camera.location = centre + direction * radius * CAMERA_DISTANCE_RADII
@@ -107,14 +111,16 @@ def main() -> int:
     parser.add_argument("report")
     parser.add_argument("--render")
     parser.add_argument("--centre", default="0,0,0", help="world-space centre of the close-up (Blender's Z-up frame)")
-    parser.add_argument("--radius", type=float, default=1.0)
+    parser.add_argument("--radius", type=float, default=1.0, help="radius of the region to frame")
+    parser.add_argument("--view", default="0.35,-1,0.45", help="direction from the centre to the camera")
     parser.add_argument("--grey", action="store_true", help="render with one grey material (shape only)")
     args = parser.parse_args()
     import_stage(args.stage)
     with open(args.report, "w") as stream:
         json.dump(describe(), stream, indent=2)
     if args.render:
-        render(args.render, Vector([float(v) for v in args.centre.split(",")]), args.radius, args.grey)
+        centre, view = (Vector([float(v) for v in text.split(",")]) for text in (args.centre, args.view))
+        render(args.render, centre, args.radius, view, args.grey)
     return 0
 
 

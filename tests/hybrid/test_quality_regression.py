@@ -1,0 +1,54 @@
+"""Clean results, CI-sized: a short reference edit of the demo stage meets the quality bounds, and
+the same edit run four times longer is no worse on any figure."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from magicclay.cli import main
+from magicclay.hybrid.config import QualityConfig
+from tests.hybrid.helpers import settings_toml
+
+SHORT_ITERATIONS = 40
+LONG_ITERATIONS = 4 * SHORT_ITERATIONS
+RESOLUTION = 64
+# The demo's field at the demo's 64² with a short warm-up and frequent remeshing, so that the
+# short run already has 30 guided iterations and three ROAR rounds. (At 32² and a smaller grid a
+# pixel covers three of Spot's edges and the SDF is too coarse for any clean seam.)
+SCHEDULE = {"warmup_iterations": 10, "roar_every": 10, "checkpoint_every": 0, "lr_tail_iterations": 10}
+JUDGED = ("self_intersecting", "folded_edges", "slivers", "seam_ridge_p95_deg", "charts_per_1000_faces")
+
+
+@pytest.fixture(scope="module")
+def edits(tmp_path_factory):
+    from magicclay.demo import build_demo_stage, write_target
+
+    from magicclay.demo import DEMO_SETTINGS
+
+    folder = tmp_path_factory.mktemp("quality")
+    config = folder / "settings.toml"
+    config.write_text(settings_toml({**DEMO_SETTINGS, "device": "cpu", "schedule": SCHEDULE}))
+    target = write_target(folder / "target.obj")
+    quality = {}
+    for iterations in (SHORT_ITERATIONS, LONG_ITERATIONS):
+        stage, _, _ = build_demo_stage(folder / f"shot-{iterations}")
+        report = folder / f"report-{iterations}.json"
+        assert main(["edit", str(stage), "--reference", str(target), "--config", str(config), "--iterations", str(iterations),
+                     "--resolution", str(RESOLUTION), "--json", str(report)]) == 0
+        quality[iterations] = json.loads(report.read_text())["quality"]
+    return quality
+
+
+def test_short_edit_meets_the_bounds(edits):
+    figures = edits[SHORT_ITERATIONS]
+    assert QualityConfig().failures(figures) == []
+    assert figures["self_intersecting"] == 0.0 and figures["texel_density_ratio"] == pytest.approx(1.0, abs=0.05)
+
+
+def test_four_times_longer_is_no_worse(edits):
+    short, long = edits[SHORT_ITERATIONS], edits[LONG_ITERATIONS]
+    assert QualityConfig().failures(long) == []
+    worse = {name: (short[name], long[name]) for name in JUDGED if long[name] > short[name]}
+    assert not worse, worse
