@@ -46,6 +46,34 @@ def patch_charts(points: np.ndarray, triangles: np.ndarray) -> tuple[np.ndarray,
     return chart, uv
 
 
+def triangle_frames(corners: np.ndarray) -> np.ndarray:
+    """(T, 3, 2) each triangle (T, 3, 3) laid flat in its own plane: corner 0 at the origin,
+    corner 1 on the +x axis, counter-clockwise."""
+    corners = corners.astype(np.float64)
+    e1, e2 = corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]
+    tiny = np.finfo(np.float64).tiny
+    x = e1 / np.linalg.norm(e1, axis=1, keepdims=True).clip(tiny)
+    normal = np.cross(e1, e2)
+    y = np.cross(normal / np.linalg.norm(normal, axis=1, keepdims=True).clip(tiny), x)
+    flat = np.zeros((len(corners), 3, 2))
+    flat[:, 1] = np.stack([(e1 * x).sum(1), (e1 * y).sum(1)], 1)
+    flat[:, 2] = np.stack([(e2 * x).sum(1), (e2 * y).sum(1)], 1)
+    return flat
+
+
+def uv_stretch(corners: np.ndarray, uv: np.ndarray, percentile: float = 95) -> float:
+    """`percentile` over triangles (T, 3, 3) of σmax / σmin of their map to uv (T, 3, 2): 1 is
+    no stretch. Degenerate triangles are left out."""
+    flat = triangle_frames(corners)
+    planar = np.stack([flat[:, 1], flat[:, 2]], axis=2)
+    uv = uv.astype(np.float64)
+    mapped = np.stack([uv[:, 1] - uv[:, 0], uv[:, 2] - uv[:, 0]], axis=2)
+    healthy = np.abs(np.linalg.det(planar)) > 0
+    singular = np.linalg.svd(mapped[healthy] @ np.linalg.inv(planar[healthy]), compute_uv=False)
+    ratio = singular[:, 0] / singular[:, 1].clip(np.finfo(np.float64).tiny)
+    return float(np.percentile(ratio, percentile)) if len(ratio) else 1.0
+
+
 def _edge_ids(triangles: np.ndarray) -> np.ndarray:
     """(T, 3) id of every triangle's edges (corner k to k + 1), shared ids for shared edges."""
     edges = np.sort(np.stack([triangles, np.roll(triangles, -1, axis=1)], axis=2).reshape(-1, 2), axis=1)
@@ -110,19 +138,14 @@ def lscm(points: np.ndarray, triangles: np.ndarray) -> np.ndarray | None:
     vertices pinned; None when the system is singular."""
     used, local = np.unique(triangles, return_inverse=True)
     local = local.reshape(-1, 3)
-    corners = points[triangles].astype(np.float64)
-    e1, e2 = corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]
-    normal = np.cross(e1, e2)
-    double_area = np.linalg.norm(normal, axis=1)
+    double_area = 2.0 * _surface_areas(points[triangles])
     if (double_area <= 0).any():
         return None
-    x = e1 / np.linalg.norm(e1, axis=1, keepdims=True)
-    y = np.cross(normal / double_area[:, None], x)
-    # Complex corner coordinates in each triangle's own plane (corner 0 at the origin).
-    z = np.stack([np.zeros(len(corners)), (e1 * x).sum(1) + 1j * (e1 * y).sum(1), (e2 * x).sum(1) + 1j * (e2 * y).sum(1)], 1)
+    flat = triangle_frames(points[triangles])
+    z = flat[..., 0] + 1j * flat[..., 1]
     weights = np.stack([z[:, 2] - z[:, 1], z[:, 0] - z[:, 2], z[:, 1] - z[:, 0]], 1) / np.sqrt(double_area)[:, None]
-    rows = np.repeat(np.arange(len(corners)), 3)
-    system = coo_matrix((weights.ravel(), (rows, local.ravel())), shape=(len(corners), len(used))).tocsc()
+    rows = np.repeat(np.arange(len(triangles)), 3)
+    system = coo_matrix((weights.ravel(), (rows, local.ravel())), shape=(len(triangles), len(used))).tocsc()
     pinned = _far_pair(points[used])
     free = np.setdiff1d(np.arange(len(used)), pinned)
     real, imag = system.real, system.imag
@@ -157,25 +180,24 @@ def _far_pair(points: np.ndarray) -> np.ndarray:
 
 def _split(points: np.ndarray, triangles: np.ndarray, faces: np.ndarray) -> list[np.ndarray]:
     """The pieces of `faces` on either side of a plane through their area centroid, across one
-    of their principal axes: the longest for a disk (a cut across a curved patch halves the
-    angle its normals span), the first that leaves only disks for a tube or a closed piece (a
-    tube is cut lengthwise). A plane cut leaves contiguous halves, which noisy normals would not."""
+    of their principal axes: the cut that leaves only disks in the fewest pieces, the longest
+    axis first (a cut across a curved patch halves the angle its normals span; a tube is cut
+    lengthwise). A plane cut leaves contiguous halves, which noisy normals would not, unless
+    the triangles are long next to the patch (a single ring of a cylinder), hence the count."""
     corners = points[triangles[faces]].astype(np.float64)
     area = np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1)
     centroids = corners.mean(axis=1)
     centred = centroids - np.average(centroids, axis=0, weights=area + np.finfo(np.float64).tiny)
     axes = np.linalg.eigh((centred * area[:, None]).T @ centred)[1][:, ::-1].T
-    disk = _is_disk(triangles[faces])
-    best = [faces]
-    for axis in axes:
+    best, best_key = [faces], None
+    for rank, axis in enumerate(axes):
         side = centred @ axis > 0
         if not side.any() or side.all():
             continue
         pieces = _components(triangles, faces[side]) + _components(triangles, faces[~side])
-        if disk or all(_is_disk(triangles[piece]) for piece in pieces):
-            return pieces
-        if best[0] is faces:
-            best = pieces
+        key = (not all(_is_disk(triangles[piece]) for piece in pieces), len(pieces), rank)
+        if best_key is None or key < best_key:
+            best, best_key = pieces, key
     return best
 
 
@@ -183,9 +205,7 @@ def _planar_map(points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
     """A small piece projected onto its mean plane, or, where that folds a triangle over, each
     triangle laid flat on its own (never wrong, only for pieces too small to split)."""
     corners = points[triangles].astype(np.float64)
-    e1, e2 = corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]
-    normal = np.cross(e1, e2)
-    mean = normal.sum(axis=0)
+    mean = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]).sum(axis=0)
     if np.linalg.norm(mean) > 0:
         axis = mean / np.linalg.norm(mean)
         x = np.cross(axis, [1.0, 0.0, 0.0] if abs(axis[0]) < 0.9 else [0.0, 1.0, 0.0])
@@ -193,11 +213,7 @@ def _planar_map(points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
         projected = np.stack([corners @ x, corners @ np.cross(axis, x)], axis=-1)
         if (_signed_areas(projected) > 0).all():
             return projected
-    length = np.linalg.norm(e1, axis=1, keepdims=True).clip(np.finfo(np.float64).tiny)
-    x = e1 / length
-    y = np.cross(normal / np.linalg.norm(normal, axis=1, keepdims=True).clip(np.finfo(np.float64).tiny), x)
-    return np.stack([np.zeros((len(corners), 2)), np.stack([(e1 * x).sum(1), (e1 * y).sum(1)], 1),
-                     np.stack([(e2 * x).sum(1), (e2 * y).sum(1)], 1)], 1)
+    return triangle_frames(corners)
 
 
 def _signed_areas(uv: np.ndarray) -> np.ndarray:

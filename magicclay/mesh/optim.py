@@ -69,9 +69,9 @@ class SmoothingSystem:
         columns = laplacian[:, self.editable.cpu().numpy()]
         power = columns[self.editable.cpu().numpy()] if order == 1 else (columns.T @ columns)
         system = (identity(num) + smoothing * power).tocoo()
-        as_tensor = lambda values, dtype: torch.as_tensor(values, dtype=dtype, device=faces.device).contiguous()  # noqa: E731
-        self._solver = CholeskySolverF(num, as_tensor(system.row, torch.int32), as_tensor(system.col, torch.int32),
-                                       as_tensor(system.data, torch.float64), MatrixType.COO) if num else None
+        rows, cols, values = (torch.as_tensor(array, dtype=dtype, device=faces.device).contiguous()
+                              for array, dtype in ((system.row, torch.int32), (system.col, torch.int32), (system.data, torch.float64)))
+        self._solver = CholeskySolverF(num, rows, cols, values, MatrixType.COO) if num else None
 
     def solve(self, b: torch.Tensor) -> torch.Tensor:
         rhs = b.to(torch.float32).contiguous()

@@ -610,14 +610,18 @@ def split_geometry(mesh: SurfaceMesh, adj: MeshAdjacency, edge_ids: torch.Tensor
     pair = adj.edge_faces[edge_ids]
     corner = adj.edge_corner[edge_ids]
     first, second = mesh.faces[pair[:, 0]], mesh.faces[pair[:, 1]]
-    pick = lambda face, k: face.gather(1, (k % 3)[:, None]).squeeze(1)  # noqa: E731
-    a, b, c = pick(first, corner[:, 0]), pick(first, corner[:, 0] + 1), pick(first, corner[:, 0] + 2)
-    d = pick(second, corner[:, 1] + 2)
+    a, b, c = (_corner(first, corner[:, 0] + k) for k in range(3))
+    d = _corner(second, corner[:, 1] + 2)
     m = mesh.num_vertices + torch.arange(edge_ids.numel(), device=mesh.device)
     old = torch.stack((torch.stack((a, b, c), 1), torch.stack((b, a, d), 1)), dim=1)
     new = torch.stack((torch.stack((a, m, c), 1), torch.stack((b, m, d), 1), torch.stack((m, b, c), 1),
                        torch.stack((m, a, d), 1)), dim=1)
     return old, new
+
+
+def _corner(faces: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
+    """(S,) vertex at corner k mod 3 (S,) of each (S, 3) face."""
+    return faces.gather(1, (k % 3)[:, None]).squeeze(1)
 
 
 def split_edges(mesh: SurfaceMesh, adj: MeshAdjacency, edge_ids: torch.Tensor, positions: torch.Tensor) -> SurfaceMesh:

@@ -27,7 +27,7 @@ from scipy.sparse.csgraph import connected_components
 from pxr import Ar, Sdf, Tf, Usd, UsdGeom, UsdShade
 
 from magicclay.errors import InputError
-from magicclay.mesh.charts import patch_charts
+from magicclay.mesh.charts import patch_charts, uv_stretch
 from magicclay.render.raster import interpolate, rasterize
 from magicclay.usd.assets import define_textured_material
 from magicclay.usd.atomic import temporary_path, write_bytes
@@ -127,22 +127,8 @@ class Charts:
         used = len(np.unique(self.indices))
         charts = count - (len(self.values) - used)
         return {"uv_charts": int(charts), "charts_per_1000_faces": 1000.0 * charts / max(len(self.indices), 1),
-                "uv_stretch_p95": uv_stretch(points[self.point][self.indices], self.values[self.indices] * np.array(self.size))}
-
-
-def uv_stretch(corners: np.ndarray, uv: np.ndarray) -> float:
-    """95th percentile of σmax / σmin of the map from triangles (T, 3, 3) to their uv (T, 3, 2)."""
-    corners, uv = corners.astype(np.float64), uv.astype(np.float64)
-    e1, e2 = corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]
-    x = e1 / np.linalg.norm(e1, axis=1, keepdims=True).clip(np.finfo(np.float64).tiny)
-    normal = np.cross(e1, e2)
-    y = np.cross(normal / np.linalg.norm(normal, axis=1, keepdims=True).clip(np.finfo(np.float64).tiny), x)
-    planar = np.stack([np.stack([(e1 * x).sum(1), (e1 * y).sum(1)], 1), np.stack([(e2 * x).sum(1), (e2 * y).sum(1)], 1)], 2)
-    mapped = np.stack([uv[:, 1] - uv[:, 0], uv[:, 2] - uv[:, 0]], 2)
-    healthy = np.abs(np.linalg.det(planar)) > 0
-    singular = np.linalg.svd(mapped[healthy] @ np.linalg.inv(planar[healthy]), compute_uv=False)
-    ratio = singular[:, 0] / singular[:, 1].clip(np.finfo(np.float64).tiny)
-    return float(np.percentile(ratio, STRETCH_PERCENTILE)) if len(ratio) else 1.0
+                "uv_stretch_p95": uv_stretch(points[self.point][self.indices], self.values[self.indices] * np.array(self.size),
+                                             STRETCH_PERCENTILE)}
 
 
 @dataclass

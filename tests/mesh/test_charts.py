@@ -1,0 +1,59 @@
+"""UV charts: LSCM on disks, cuts at creases and across tubes, no flipped or degenerate uv."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+
+from magicclay.mesh.charts import MAX_AREA_DISTORTION, lscm, patch_charts, uv_stretch
+
+
+def signed_areas(uv: np.ndarray) -> np.ndarray:
+    a, b = uv[:, 1] - uv[:, 0], uv[:, 2] - uv[:, 0]
+    return 0.5 * (a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0])
+
+
+def check_charts(points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    chart, uv = patch_charts(points, triangles)
+    assert (chart >= 0).all() and (signed_areas(uv) > 0).all(), "every triangle mapped, none flipped"
+    for label in np.unique(chart):
+        faces = chart == label
+        area_3d = trimesh.triangles.area(points[triangles[faces]])
+        scale = signed_areas(uv[faces]) / area_3d
+        if faces.sum() > 8:
+            low, high = np.percentile(scale, (5, 95))
+            assert high <= MAX_AREA_DISTORTION * low
+    return chart
+
+
+def test_lscm_of_a_flat_patch_is_a_similarity():
+    grid = trimesh.creation.box().subdivide().subdivide()
+    top = grid.triangles_center[:, 2] > 0.49
+    points, triangles = np.asarray(grid.vertices), np.asarray(grid.faces)[top]
+    uv = lscm(points, triangles)
+    assert uv_stretch(points[triangles], uv) == pytest.approx(1.0, abs=1e-6)
+
+
+def test_a_hemisphere_is_one_or_two_charts():
+    sphere = trimesh.creation.icosphere(subdivisions=3)
+    cap = sphere.triangles_center[:, 2] > 0.0
+    chart = check_charts(np.asarray(sphere.vertices), np.asarray(sphere.faces)[cap])
+    assert len(np.unique(chart)) <= 2
+
+
+def test_a_box_is_cut_at_its_creases():
+    box = trimesh.creation.box().subdivide()
+    chart = check_charts(np.asarray(box.vertices), np.asarray(box.faces))
+    assert len(np.unique(chart)) == 6
+    normals = box.face_normals
+    for label in np.unique(chart):
+        assert np.allclose(normals[chart == label], normals[chart == label][0]), "one side per chart"
+
+
+def test_a_tube_is_cut_lengthwise_into_disks():
+    tube = trimesh.creation.cylinder(radius=1.0, height=9.0, sections=16)
+    tube.merge_vertices()
+    side = np.abs(tube.face_normals[:, 2]) < 0.5
+    chart = check_charts(np.asarray(tube.vertices), np.asarray(tube.faces)[side])
+    assert len(np.unique(chart)) == 2
