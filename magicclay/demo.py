@@ -108,7 +108,7 @@ def horn_region_chamfer(points: np.ndarray, triangles: np.ndarray, samples: int 
         sampled = sample_surface(vertices, faces, samples, torch.Generator().manual_seed(seed + 1 + i))
         other_vertices, other_faces = parts[1 - i]
         target.append(sampled[winding_number(sampled, other_vertices, other_faces) < 0.5])
-    result = sample_surface(torch.as_tensor(points, dtype=torch.float32), torch.as_tensor(triangles, dtype=torch.long),
+    result = sample_surface(torch.tensor(points, dtype=torch.float32), torch.tensor(triangles, dtype=torch.long),
                             samples, torch.Generator().manual_seed(seed))
     centre = torch.tensor(HEAD_CENTRE, dtype=torch.float32)
 
