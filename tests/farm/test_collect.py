@@ -150,3 +150,29 @@ def test_bad_input_exits_2_and_writes_nothing(wedge, tmp_path, case):
     assert main(["collect", str(output), "--candidates", str(folder)]) == EXIT_BAD_INPUT
     assert not output.exists() and not contact_sheet_path(output).exists()
     assert not output.parent.exists() or not any(output.parent.iterdir()), "a temporary file was left behind"
+
+
+def test_candidates_are_offered_best_quality_first(tmp_path):
+    _, prim, ranked = fake_candidates(tmp_path, SEEDS)
+    clean = {"self_intersecting": 0.0, "folded_edges": 0.0, "slivers": 0.0, "seam_ridge_p95_deg": 3.0, "charts_per_1000_faces": 4.0}
+    figures = {1: {**clean, "self_intersecting": 0.01}, 2: {**clean, "folded_edges": 0.002}, 3: clean}
+    for seed, quality in figures.items():
+        path = ranked / f"seed-{seed}.json"
+        path.write_text(json.dumps({**json.loads(path.read_text()), "quality": quality}))
+    output = tmp_path / "collected.usda"
+    assert main(["collect", str(output), "--candidates", str(ranked), "--prim", prim]) == EXIT_OK
+    stage = Usd.Stage.Open(str(output))  # prims hold their stage only weakly
+    variant_set = stage.GetPrimAtPath("/Spot").GetVariantSets().GetVariantSet(VARIANT_SET)
+    assert variant_set.GetVariantSelection() == "seed_3", "the best candidate is the one selected"
+    record = json.loads(Sdf.Layer.FindOrOpen(str(output)).customLayerData[HISTORY_KEY])
+    assert [c["variant"] for c in record["candidates"]] == ["seed_3", "seed_2", "seed_1"]
+
+
+def test_candidates_without_figures_come_last():
+    from pathlib import Path
+
+    from magicclay.usd.variants import Candidate, rank_by_quality
+
+    scored = Candidate(seed=5, root_layer=Path("seed-5.usda"), report={"quality": {"self_intersecting": 0.0}})
+    bare = Candidate(seed=1, root_layer=Path("seed-1.usda"), report={})
+    assert [c.seed for c in rank_by_quality([bare, scored])] == [5, 1]
