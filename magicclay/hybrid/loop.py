@@ -28,7 +28,7 @@ from magicclay.hybrid.events import FIT_PHASE, EventSink, IterationEvent, LossHi
 from magicclay.hybrid.normalize import Normalization
 from magicclay.hybrid.renders import RenderSet, render_all
 from magicclay.mesh import SurfaceMesh
-from magicclay.mesh.adjacency import build_adjacency
+from magicclay.mesh.adjacency import build_adjacency, ring_distance
 from magicclay.mesh.optim import MeshAdamConfig, SmoothingSystem, adam_step, init_state, smoothing_system, strip_state
 from magicclay.mesh.roar import RoarConfig, cleanup_flipped_faces, roar_round
 from magicclay.render.camera import CameraRanges, Cameras, sample_cameras
@@ -244,20 +244,10 @@ class KeptTexture:
         return MeshTexture(uv=self.uv[picked], image=self.image, faces=kept)
 
 
-def ring_distance(mesh: SurfaceMesh, sources: torch.Tensor, rings: int) -> torch.Tensor:
-    """(V,) int64 edge hops from the `sources` (V,) bool vertices, capped at rings + 1."""
-    edges = build_adjacency(mesh.faces, mesh.num_vertices).edges
-    hops = torch.where(sources, 0, rings + 1).to(torch.int64)
-    for _ in range(rings):
-        hops = hops.scatter_reduce(0, edges[:, 0], hops[edges[:, 1]] + 1, "amin")
-        hops = hops.scatter_reduce(0, edges[:, 1], hops[edges[:, 0]] + 1, "amin")
-    return hops
-
-
 def seam_weights(mesh: SurfaceMesh, rings: int) -> torch.Tensor:
     """(F,) float freeze weight per face: 1 on fully frozen faces, falling by 1 / (rings + 1) per
     ring of selected faces away from them, 0 beyond `rings` rings."""
-    hops = ring_distance(mesh, mesh.frozen, rings)
+    hops = ring_distance(build_adjacency(mesh.faces, mesh.num_vertices).edges, mesh.frozen, rings)
     ring = torch.where(mesh.fully_frozen_faces(), 0, hops[mesh.faces].amin(dim=1) + 1)
     return (1.0 - ring.to(mesh.vertices.dtype) / (rings + 1)).clamp(min=0.0)
 
@@ -272,7 +262,8 @@ def freeze_pool(original: SurfaceMesh, config: EditConfig) -> tuple[torch.Tensor
     kept surface, thin kept features there (ears, horns) included. Drawn once from the input
     and the seed."""
     weights = seam_weights(original, config.loss.seam_band_rings)
-    near = ring_distance(original, ~original.frozen, SEAM_POOL_RINGS)[original.faces].amin(dim=1) <= SEAM_POOL_RINGS
+    edges = build_adjacency(original.faces, original.num_vertices).edges
+    near = ring_distance(edges, ~original.frozen, SEAM_POOL_RINGS)[original.faces].amin(dim=1) <= SEAM_POOL_RINGS
     pool_generator = torch.Generator(device=original.device).manual_seed(config.seed + 1)
     points, point_weights = [], []
     for faces in (torch.nonzero(weights > 0).squeeze(1), torch.nonzero((weights > 0) & near).squeeze(1)):

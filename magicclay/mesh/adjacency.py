@@ -107,3 +107,13 @@ def uniform_laplacian(vertices: torch.Tensor, edges: torch.Tensor) -> torch.Tens
     mean = neighbour_sum / degree[:, None]
     isolated = torch.bincount(src, minlength=num_vertices) == 0
     return torch.where(isolated[:, None], torch.zeros_like(vertices), mean - vertices)
+
+
+def ring_distance(edges: torch.Tensor, sources: torch.Tensor, rings: int) -> torch.Tensor:
+    """(V,) int64 edge hops from the `sources` (V,) bool vertices along (E, 2) edges, capped at
+    rings + 1 (farther vertices and vertices not connected to a source)."""
+    hops = torch.where(sources, 0, rings + 1).to(torch.int64)
+    for _ in range(rings):
+        hops = hops.scatter_reduce(0, edges[:, 0], hops[edges[:, 1]] + 1, "amin")
+        hops = hops.scatter_reduce(0, edges[:, 1], hops[edges[:, 0]] + 1, "amin")
+    return hops

@@ -42,7 +42,7 @@ from typing import Callable
 
 import torch
 
-from magicclay.mesh.adjacency import MeshAdjacency, build_adjacency, edge_keys
+from magicclay.mesh.adjacency import MeshAdjacency, build_adjacency, edge_keys, ring_distance
 from magicclay.mesh.attributes import blend_rows, concat_rows, select_rows
 from magicclay.mesh.geometry import (NORMAL_EPS, face_area_normals, face_areas, face_normals, normalize, sliver_ratio,
                                      triangle_corners, vertex_normals)
@@ -83,7 +83,10 @@ class RoarConfig:
     max_projection_distance: ... and it moved at most this x the face's mean edge length.
     min_valid_fraction: faces with fewer valid sub-triangles than this fraction score 0
         (too little of the patch was found to judge its curvature).
-    split_threshold: faces scoring above it have their longest edge split ...
+    split_threshold: faces scoring above it have their longest edge split (a face of a
+        smooth surface with edges a sixth of its radius of curvature scores about 0.015: 0.05
+        refines detail, not the curvature of a round head) ...
+    seam_split_rings: ... unless a vertex of the face is this few rings from a frozen vertex ...
     min_edge_length: ... while that edge is longer than this (the optimisation loop sets it
         to `min_edge_pixels` times the mesh render's pixel footprint: finer detail is not seen).
     max_edge_length: edges longer than this split whatever their score, and no collapse
@@ -116,7 +119,8 @@ class RoarConfig:
     projection_tolerance: float = 0.05
     max_projection_distance: float = 1.0
     min_valid_fraction: float = 0.5
-    split_threshold: float = 0.01
+    split_threshold: float = 0.05
+    seam_split_rings: int = 2
     min_edge_length: float = 0.0
     max_edge_length: float = math.inf
     min_edge_pixels: float = 1.0
@@ -569,13 +573,17 @@ def split_candidates(mesh: SurfaceMesh, adj: MeshAdjacency, scores: torch.Tensor
     scores: (F,) float of the current faces, or None (no score-driven splits). The longest
     edge of every face scoring above `split_threshold` qualifies while it is longer than
     `min_edge_length` (finer than that the renders cannot see the detail), and every edge
-    longer than `max_edge_length`. Boundary edges and edges of fully frozen faces never split.
+    longer than `max_edge_length`, except within `seam_split_rings` of the frozen vertices
+    (a finer mesh there follows the SDF's errors next to kept features into creases along the
+    selection border). Boundary edges and edges of fully frozen faces never split.
     """
     lengths = edge_lengths(mesh.vertices, adj.edges)
     wanted = lengths > config.max_edge_length
     if scores is not None:
         longest = adj.face_edges.gather(1, lengths[adj.face_edges].argmax(dim=1, keepdim=True)).squeeze(1)
         scored = (scores > config.split_threshold) & (lengths[longest] > config.min_edge_length)
+        hops = ring_distance(adj.edges, mesh.frozen, config.seam_split_rings)
+        scored &= hops[mesh.faces].amin(dim=1) >= config.seam_split_rings
         wanted[longest[scored]] = True
     kept_face = mesh.fully_frozen_faces()[adj.edge_faces.clamp(min=0)].any(dim=1)
     edge_ids = torch.nonzero(wanted & ~adj.boundary_edge & ~kept_face).squeeze(1)

@@ -11,13 +11,13 @@ from magicclay.cli import main
 from magicclay.hybrid.config import QualityConfig
 from tests.hybrid.helpers import settings_toml
 
-SHORT_ITERATIONS = 40
+SHORT_ITERATIONS = 80
 LONG_ITERATIONS = 4 * SHORT_ITERATIONS
 RESOLUTION = 64
-# The demo's field at the demo's 64² with a short warm-up and frequent remeshing, so that the
-# short run already has 30 guided iterations and three ROAR rounds. (At 32² and a smaller grid a
-# pixel covers three of Spot's edges and the SDF is too coarse for any clean seam.)
-SCHEDULE = {"warmup_iterations": 10, "roar_every": 10, "checkpoint_every": 0, "lr_tail_iterations": 10}
+# The demo's settings at the demo's 64²: the short run has 40 guided iterations and two ROAR
+# rounds after the demo's 40-iteration warm-up. (A 10-iteration warm-up leaves the SDF too far
+# from the input when the mesh starts to follow it: a 15° seam ridge by 160 iterations; at 32²
+# a pixel covers three of Spot's edges.)
 JUDGED = ("self_intersecting", "folded_edges", "slivers", "seam_ridge_p95_deg", "charts_per_1000_faces")
 
 
@@ -29,7 +29,7 @@ def edits(tmp_path_factory):
 
     folder = tmp_path_factory.mktemp("quality")
     config = folder / "settings.toml"
-    config.write_text(settings_toml({**DEMO_SETTINGS, "device": "cpu", "schedule": SCHEDULE}))
+    config.write_text(settings_toml({**DEMO_SETTINGS, "device": "cpu"}))
     target = write_target(folder / "target.obj")
     quality = {}
     for iterations in (SHORT_ITERATIONS, LONG_ITERATIONS):

@@ -31,6 +31,7 @@ SMOOTHNESS = 0.5
 # The horn is one unit tall with a sharp tip on a coarse sphere: long, lightly smoothed steps
 # grow it within the budget.
 STEP = MeshAdamConfig(lr=0.05, smoothing=5.0)
+SPLIT_THRESHOLD = 0.01
 TARGET_POINTS = 1200
 EVAL_POINTS = 6000
 SPHERE_SHARE = 0.7
@@ -73,7 +74,9 @@ def surface_samples(mesh: SurfaceMesh, count: int, generator: torch.Generator) -
 def fit(mesh: SurfaceMesh, target: torch.Tensor) -> SurfaceMesh:
     """Vertex Chamfer to target points plus Laplacian smoothing, Adam steps, ROAR rounds."""
     sdf_fn = with_grad(horn_value)
-    config = RoarConfig.for_input(mesh.num_faces, extra_faces=1500)
+    # The test grows the horn from a 320-face sphere, whose faces need splitting for the cone's
+    # curvature well below the hybrid's default threshold (tuned for meshes as fine as Spot's).
+    config = RoarConfig.for_input(mesh.num_faces, extra_faces=1500, split_threshold=SPLIT_THRESHOLD)
     for iteration in range(1, ITERATIONS + 1):
         vertices = mesh.vertices.detach().requires_grad_(True)
         edges = build_adjacency(mesh.faces, mesh.num_vertices).edges
