@@ -20,10 +20,11 @@ from magicclay.usd.read import read_edit_input
 from magicclay.usd.select_cmd import select_faces
 from magicclay.usd.selection import faces_in_sphere
 
-# Spot's head in its own (Y-up) coordinates: a ball around the face and the top of the head.
-HEAD_CENTRE = np.array([0.0, 0.55, -0.45])
-# The horn's base ring reaches 0.28 from the centre: the ball leaves it two rings of faces to
-# blend into the head (at 0.3 the horn met the selection border in a crease).
+# Spot's head in its own (Y-up) coordinates: a ball around the face and the forehead, clear of
+# Spot's own horns and ears. Next to thin kept features the SDF is least exact and the edited
+# surface drifts with it (a ball 0.05 higher and further back met the horn roots: 11-13° seam
+# ridges there at 64²).
+HEAD_CENTRE = np.array([0.0, 0.52, -0.5])
 HEAD_RADIUS = 0.3
 # The horn of the concept model: a cone growing out of the forehead (HORN_BASE lies on the
 # surface), pointing up and forward. It is organic rather than machined: it flares into the head
@@ -32,7 +33,7 @@ HEAD_RADIUS = 0.3
 # the surface the flare continues straight for HORN_SINK, so the horn crosses the curved head at
 # a shallow angle and no part of its base shows. Its footprint stays inside the head selection
 # with a ring of faces to spare, so the horn blends into the head before the selection border.
-HORN_BASE = np.array([0.0, 0.68, -0.50])
+HORN_BASE = np.array([0.0, 0.66, -0.53])
 HORN_AXIS = np.array([0.0, 0.8, -0.6])
 HORN_RADIUS = 0.07
 HORN_HEIGHT = 0.3

@@ -15,8 +15,10 @@ from scipy.sparse.csgraph import connected_components
 from scipy.sparse.linalg import spsolve
 
 # A chart is accepted when the 95th / 5th percentile of its triangles' area scale (uv area over
-# surface area) stays below this, and no triangle flips.
-MAX_AREA_DISTORTION = 4.0
+# surface area) stays below this, and no triangle flips: texel density varies at most 2.45x in
+# length over a chart. At 4, an edited head with a grown horn broke into 6-8 charts, some of a
+# handful of faces; at 6 it is two.
+MAX_AREA_DISTORTION = 6.0
 AREA_PERCENTILES = (5, 95)
 # Charts this small are accepted as they are: there is nothing left to split.
 MIN_SPLIT_FACES = 8

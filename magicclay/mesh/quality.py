@@ -8,9 +8,10 @@ degrees):
 * folded_edges: edges of R whose dihedral angle (between the two face normals) exceeds
   FOLD_ANGLE_DEG;
 * slivers: R faces with a corner below SLIVER_ANGLE_DEG;
-* seam_ridge_p95_deg: over the selection's border vertices (kept vertices on an edge of R),
-  the 95th percentile of how much sharper their sharpest edge into R became than in the input
-  (border vertices never move, so each is compared with itself);
+* seam_ridge_p95_deg: over the edges along the selection border (edges of R with a kept
+  endpoint: the seam itself and the first ring inside it), the 95th percentile of how much
+  sharper each is than the sharpest edge the input had into R at its kept endpoint (kept
+  vertices never move, so the comparison is with the same place);
 * input_folded_edges, input_slivers: the same two fractions on the input's region, the
   baseline of assets that are sharp or thin by design (a cylinder's rim, its long side
   triangles); the gate judges what an edit adds to them.
@@ -125,16 +126,19 @@ def sharpest_region_edge(num_vertices: int, angles: torch.Tensor, edges: torch.T
 
 def seam_ridge(result: SurfaceMesh, angles: torch.Tensor, edges: torch.Tensor, edge_region: torch.Tensor,
                original: SurfaceMesh) -> float:
-    """p95 over border vertices of max(0, sharpest region edge now − in the input)."""
-    sharpest, border = sharpest_region_edge(result.num_vertices, angles, edges, edge_region, result.frozen)
+    """p95 over border edges of max(0, dihedral − the input's sharpest region edge at the edge's
+    kept endpoint(s))."""
     region_in = ~original.frozen[original.faces].all(dim=1)
     angles_in, edges_in, edge_region_in = dihedral_angles(original.vertices.detach().double(), original.faces, region_in)
     sharpest_in, _ = sharpest_region_edge(original.num_vertices, angles_in, edges_in, edge_region_in, original.frozen)
+    border = edge_region & result.frozen[edges].any(dim=1)
     if not border.any():
         return 0.0
     source = result.vertex_attrs.get("source_index", torch.arange(result.num_vertices, device=result.device))
-    ids = torch.nonzero(border).squeeze(1)
-    increase = (sharpest[ids] - sharpest_in[source[ids]]).clamp(min=0.0)
+    ends = edges[border]
+    kept = result.frozen[ends]
+    reference = torch.where(kept, sharpest_in[source[ends].clamp(min=0)], torch.zeros_like(angles[border])[:, None]).amax(dim=1)
+    increase = (angles[border] - reference).clamp(min=0.0)
     return float(torch.quantile(increase, RIDGE_PERCENTILE))
 
 
