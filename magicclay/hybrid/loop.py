@@ -396,8 +396,13 @@ def _finish(state: _State, original: SurfaceMesh, frame: Normalization, started:
     mesh = strip_state(state.mesh)
     local = frame.to_local(mesh.vertices.detach())
     source = mesh.vertex_attrs["source_index"]
-    frozen = mesh.frozen & (source >= 0)
-    local[frozen] = original.vertices[source[frozen]]
+    # Frozen vertices, and editable ones the edit never moved, get the input's bits back (the
+    # round trip through the frame is not exact): untouched faces then keep their UVs and normals.
+    known = source >= 0
+    unmoved = known.clone()
+    unmoved[known] = (mesh.vertices[known] == frame.to_frame(original.vertices)[source[known]]).all(dim=1)
+    restore = (mesh.frozen & known) | unmoved
+    local[restore] = original.vertices[source[restore]]
     field_ = state.field
 
     def appearance(points: torch.Tensor) -> torch.Tensor:

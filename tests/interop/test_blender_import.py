@@ -27,7 +27,8 @@ from tests.usd.helpers import BLEND_SELECTED_FACES, RIGGED_SIMPLE, blend_shape_s
 PROBE = REPO_ROOT / "pipelines" / "blender" / "probe.py"
 BLENDER_PYTHON = Path(os.environ.get("MAGICCLAY_BLENDER_PYTHON", REPO_ROOT / ".venv-blender" / "bin" / "python"))
 PROBE_TIMEOUT_S = 300
-DEMO_ITERATIONS = 6
+# Past the demo's 40-iteration warm-up, so that the head moves and gets a tile of its own.
+DEMO_ITERATIONS = 44
 DEMO_RESOLUTION = 32
 # RiggedSimple's cylinder runs along its local z from -4.6 to 4.6: the top third is edited.
 RIGGED_TOP = "0,0,4.6,3.2"
