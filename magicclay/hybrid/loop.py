@@ -244,10 +244,10 @@ class KeptTexture:
         return MeshTexture(uv=self.uv[picked], image=self.image, faces=kept)
 
 
-def seam_weights(mesh: SurfaceMesh, rings: int) -> torch.Tensor:
-    """(F,) float freeze weight per face: 1 on fully frozen faces, falling by 1 / (rings + 1) per
-    ring of selected faces away from them, 0 beyond `rings` rings."""
-    hops = ring_distance(build_adjacency(mesh.faces, mesh.num_vertices).edges, mesh.frozen, rings)
+def seam_weights(mesh: SurfaceMesh, edges: torch.Tensor, rings: int) -> torch.Tensor:
+    """(F,) float freeze weight per face of a mesh with (E, 2) `edges`: 1 on fully frozen faces,
+    falling by 1 / (rings + 1) per ring of selected faces away from them, 0 beyond `rings`."""
+    hops = ring_distance(edges, mesh.frozen, rings)
     ring = torch.where(mesh.fully_frozen_faces(), 0, hops[mesh.faces].amin(dim=1) + 1)
     return (1.0 - ring.to(mesh.vertices.dtype) / (rings + 1)).clamp(min=0.0)
 
@@ -261,8 +261,8 @@ def freeze_pool(original: SurfaceMesh, config: EditConfig) -> tuple[torch.Tensor
     within SEAM_POOL_RINGS of the selection: the SDF must be most exact where the edit meets the
     kept surface, thin kept features there (ears, horns) included. Drawn once from the input
     and the seed."""
-    weights = seam_weights(original, config.loss.seam_band_rings)
     edges = build_adjacency(original.faces, original.num_vertices).edges
+    weights = seam_weights(original, edges, config.loss.seam_band_rings)
     near = ring_distance(edges, ~original.frozen, SEAM_POOL_RINGS)[original.faces].amin(dim=1) <= SEAM_POOL_RINGS
     pool_generator = torch.Generator(device=original.device).manual_seed(config.seed + 1)
     points, point_weights = [], []
@@ -302,7 +302,7 @@ def _step(state: _State, guidance, config: EditConfig, up_axis: str, pool: tuple
         step_config = _mesh_adam(config, state.iteration)
         state.mesh = adam_step(state.mesh, vertices.grad, mesh_step, step_config, state.mesh_system(step_config))
         state.mesh, _ = cleanup_flipped_faces(state.mesh)
-    remeshed = guided and (state.iteration - schedule.warmup_iterations) % schedule.roar_every == 0
+    remeshed = guided and mesh_step % schedule.roar_every == 0
     if remeshed:
         state.mesh, _ = roar_round(state.mesh, _sdf_fn(state.field), roar)
     return IterationEvent(
