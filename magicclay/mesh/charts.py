@@ -43,6 +43,10 @@ def patch_charts(points: np.ndarray, triangles: np.ndarray) -> tuple[np.ndarray,
                 continue
         if mapped is None:
             mapped = _planar_map(points, triangles[faces])
+        if mapped is None:  # each triangle a chart of its own, laid flat
+            chart[faces], uv[faces] = count + np.arange(len(faces)), triangle_frames(points[triangles[faces]])
+            count += len(faces)
+            continue
         chart[faces], uv[faces] = count, mapped
         count += 1
     return chart, uv
@@ -203,9 +207,8 @@ def _split(points: np.ndarray, triangles: np.ndarray, faces: np.ndarray) -> list
     return best
 
 
-def _planar_map(points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
-    """A small piece projected onto its mean plane, or, where that folds a triangle over, each
-    triangle laid flat on its own (never wrong, only for pieces too small to split)."""
+def _planar_map(points: np.ndarray, triangles: np.ndarray) -> np.ndarray | None:
+    """A small piece projected onto its mean plane; None where that folds a triangle over."""
     corners = points[triangles].astype(np.float64)
     mean = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]).sum(axis=0)
     if np.linalg.norm(mean) > 0:
@@ -215,7 +218,7 @@ def _planar_map(points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
         projected = np.stack([corners @ x, corners @ np.cross(axis, x)], axis=-1)
         if (_signed_areas(projected) > 0).all():
             return projected
-    return triangle_frames(corners)
+    return None
 
 
 def _signed_areas(uv: np.ndarray) -> np.ndarray:

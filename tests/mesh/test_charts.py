@@ -57,3 +57,16 @@ def test_a_tube_is_cut_lengthwise_into_disks():
     side = np.abs(tube.face_normals[:, 2]) < 0.5
     chart = check_charts(np.asarray(tube.vertices), np.asarray(tube.faces)[side])
     assert len(np.unique(chart)) == 2
+
+
+def test_a_crumpled_scrap_still_maps_without_overlap():
+    """A piece too small to split whose projection folds: each triangle becomes its own chart."""
+    points = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0.2, 0.2, -1.0], [1, 1, 0.1]], dtype=float)
+    triangles = np.array([[0, 1, 2], [1, 0, 3], [1, 4, 2]])
+    chart, uv = patch_charts(points, triangles)
+    assert (signed_areas(uv) > 0).all()
+    shared = {}
+    for face, corners in enumerate(triangles):
+        for k, point in enumerate(corners):
+            key = (chart[face], point)
+            assert np.allclose(shared.setdefault(key, uv[face, k]), uv[face, k]), "one uv per point within a chart"
