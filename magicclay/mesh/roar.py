@@ -87,6 +87,7 @@ class RoarConfig:
         smooth surface with edges a sixth of its radius of curvature scores about 0.015: 0.05
         refines detail, not the curvature of a round head) ...
     seam_split_rings: ... unless a vertex of the face is this few rings from a frozen vertex ...
+    split_dihedral_deg: edges whose faces meet at more than this split while above the floor.
     min_edge_length: ... while that edge is longer than this (the optimisation loop sets it
         to `min_edge_pixels` times the mesh render's pixel footprint: finer detail is not seen).
     max_edge_length: edges longer than this split whatever their score, and no collapse
@@ -121,6 +122,7 @@ class RoarConfig:
     min_valid_fraction: float = 0.5
     split_threshold: float = 0.05
     seam_split_rings: int = 2
+    split_dihedral_deg: float = 40.0
     min_edge_length: float = 0.0
     max_edge_length: float = math.inf
     min_edge_pixels: float = 1.0
@@ -572,13 +574,18 @@ def split_candidates(mesh: SurfaceMesh, adj: MeshAdjacency, scores: torch.Tensor
 
     scores: (F,) float of the current faces, or None (no score-driven splits). The longest
     edge of every face scoring above `split_threshold` qualifies while it is longer than
-    `min_edge_length` (finer than that the renders cannot see the detail), and every edge
-    longer than `max_edge_length`, except within `seam_split_rings` of the frozen vertices
+    `min_edge_length` (finer than that the renders cannot see the detail), every edge longer
+    than `max_edge_length`, and every edge sharper than `split_dihedral_deg` still above the
+    floor (a smooth shape meshed too coarsely folds there: the tip of a grown horn, whose
+    faces the SDF projection misses while the mesh still lags), except within `seam_split_rings` of the frozen vertices
     (a finer mesh there follows the SDF's errors next to kept features into creases along the
     selection border). Boundary edges and edges of fully frozen faces never split.
     """
     lengths = edge_lengths(mesh.vertices, adj.edges)
-    wanted = lengths > config.max_edge_length
+    normals = face_normals(mesh.vertices, mesh.faces)
+    pair = adj.edge_faces.clamp(min=0)
+    sharp = (normals[pair[:, 0]] * normals[pair[:, 1]]).sum(dim=-1) < math.cos(math.radians(config.split_dihedral_deg))
+    wanted = (lengths > config.max_edge_length) | (sharp & (lengths > config.min_edge_length))
     if scores is not None:
         longest = adj.face_edges.gather(1, lengths[adj.face_edges].argmax(dim=1, keepdim=True)).squeeze(1)
         scored = (scores > config.split_threshold) & (lengths[longest] > config.min_edge_length)

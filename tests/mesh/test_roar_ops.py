@@ -115,7 +115,7 @@ def test_tetrahedron_never_collapses():
         faces=torch.tensor([[0, 1, 2], [0, 3, 1], [0, 2, 3], [1, 3, 2]]),
         frozen=torch.zeros(4, dtype=torch.bool),
     )
-    config = RoarConfig(split_threshold=1.0, collapse_threshold=10.0, collapse_max_face_score=10.0)
+    config = RoarConfig(split_threshold=1.0, split_dihedral_deg=180.0, collapse_threshold=10.0, collapse_max_face_score=10.0)
     out, stats = roar_round(tetra, with_grad(sphere_value(radius=1.7)), config)
     assert stats.collapses == 0 and torch.equal(out.faces, tetra.faces)
 

@@ -87,6 +87,7 @@ configs = st.builds(
     max_edge_length=st.sampled_from([float("inf"), 0.3, 0.15]),
     split_max_offset=st.sampled_from([0.0, 0.1, 0.5]),
     max_flip_dihedral_deg=st.sampled_from([20.0, 180.0]),
+    split_dihedral_deg=st.sampled_from([40.0, 180.0]),
     relax_iterations=st.integers(0, 3),
     collapse_passes=st.integers(1, 3),
     split_passes=st.integers(1, 3),
