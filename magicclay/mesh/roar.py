@@ -10,8 +10,8 @@ One round (`roar_round`):
      flip or sliver a face, create a fully frozen face or an edge above the length limit;
      the vertices of faces that want a split stay;
   4. split, longest first, the longest edge of every high-scoring face still above the
-     length floor, and every edge above the length limit (2 faces -> 4 at the midpoint,
-     optionally moved a bounded distance toward the zero set);
+     length floor, every sharp edge above it, and every edge above the length limit (2 faces
+     -> 4 at the midpoint, optionally moved a bounded distance toward the zero set);
   5. flip edges that bring valences closer to 6 (4 on boundaries) across near-planar pairs;
   6. relax vertices tangentially so triangles even out.
 `cleanup_flipped_faces` collapses away faces folded over by a mesh step; call it every step.
