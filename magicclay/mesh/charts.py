@@ -1,6 +1,8 @@
 """A few large UV charts for a surface patch: the patch is cut at its creases, then each piece
-gets a least-squares conformal map (LSCM, Lévy et al. 2002), split by plane cuts until it is a
-disk whose map keeps areas within MAX_AREA_DISTORTION.
+gets a least-squares conformal map (LSCM, Lévy et al. 2002). A piece whose map squeezes areas by
+more than MAX_AREA_DISTORTION first gets seams inside it, cut from its most squeezed vertex (a
+horn's tip) to its boundary, as an artist seams a horn along its back; a piece that still fails is
+split by plane cuts, and each part tried again.
 
 xatlas alone grows charts only while their normals stay within a fixed cone, so a rounded patch
 such as an edited head breaks into many charts however its cost weights are set; here a patch
@@ -11,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 from scipy.sparse import coo_matrix, csr_matrix
-from scipy.sparse.csgraph import connected_components
+from scipy.sparse.csgraph import connected_components, dijkstra
 from scipy.sparse.linalg import spsolve
 
 # A chart is accepted when the 95th / 5th percentile of its triangles' area scale (uv area over
@@ -24,18 +26,21 @@ AREA_PERCENTILES = (5, 95)
 MIN_SPLIT_FACES = 8
 # Edges whose faces meet at more than this angle cut charts (a cylinder's rim, a box's edges).
 CREASE_ANGLE_DEG = 60.0
+# Seams cut into one chart before it is split instead: one per protrusion it holds.
+MAX_SEAMS = 4
 
 
 def patch_charts(points: np.ndarray, triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Charts of triangles (M, 3) int64 over points (N, 3): chart id (M,) int64 per triangle and
-    uv (M, 3, 2) float64 per corner, each chart in its own (unscaled) plane coordinates."""
+    uv (M, 3, 2) float64 per corner, each chart in its own (unscaled) plane coordinates. Corners
+    of one point in one chart share their uv except across a seam inside the chart."""
     chart = np.full(len(triangles), -1, dtype=np.int64)
     uv = np.zeros((len(triangles), 3, 2))
     pending = _components(triangles, np.arange(len(triangles)), _smooth_edges(points, triangles))
     count = 0
     while pending:
         faces = pending.pop()
-        mapped = _accepted_map(points, triangles[faces]) if len(faces) else None
+        mapped = _seamed_map(points, triangles[faces]) if len(faces) else None
         if mapped is None and len(faces) > MIN_SPLIT_FACES:
             halves = _split(points, triangles, faces)
             if len(halves) > 1:
@@ -121,22 +126,91 @@ def _is_disk(triangles: np.ndarray) -> bool:
     return vertices - edges + len(triangles) == 1
 
 
-def _accepted_map(points: np.ndarray, triangles: np.ndarray) -> np.ndarray | None:
-    """LSCM corner uv (T, 3, 2) of a disk patch whose map passes the distortion test, else None."""
-    if not _is_disk(triangles):
+def _seamed_map(points: np.ndarray, triangles: np.ndarray) -> np.ndarray | None:
+    """LSCM corner uv (T, 3, 2) of a disk patch, with up to MAX_SEAMS seams cut into it until its
+    map passes the distortion test; None where it does not."""
+    for _ in range(MAX_SEAMS + 1):
+        corners, distortion = _mapped(points, triangles)
+        if distortion <= MAX_AREA_DISTORTION:
+            return corners
+        if corners is None:
+            return None
+        seamed = _cut_seam(points, triangles, corners)
+        if seamed is None:
+            return None
+        points, triangles = seamed
+    return None
+
+
+def _cut_seam(points: np.ndarray, triangles: np.ndarray, corners: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """The patch with a seam along the shortest edge path from its interior vertex that `corners`
+    squeeze most to its boundary: the points along it are doubled, one copy per side, so the
+    patch stays a disk. None where the patch has no interior vertex."""
+    used, local = np.unique(triangles, return_inverse=True)
+    local = local.reshape(-1, 3)
+    edges = np.sort(np.concatenate([local[:, [0, 1]], local[:, [1, 2]], local[:, [2, 0]]]), axis=1)
+    unique_edges, uses = np.unique(edges, axis=0, return_counts=True)
+    on_boundary = np.zeros(len(used), dtype=bool)
+    on_boundary[unique_edges[uses == 1].ravel()] = True
+    if on_boundary.all():
         return None
+    scale = _signed_areas(corners) / _surface_areas(points[triangles]).clip(np.finfo(np.float64).tiny)
+    squeeze = np.full(len(used), np.inf)
+    np.minimum.at(squeeze, local.ravel(), np.repeat(scale, 3))
+    squeeze[on_boundary] = np.inf
+    source = int(np.argmin(squeeze))
+    length = np.linalg.norm(points[used[unique_edges[:, 0]]] - points[used[unique_edges[:, 1]]], axis=1)
+    graph = coo_matrix((length, (unique_edges[:, 0], unique_edges[:, 1])), shape=(len(used),) * 2).tocsr()
+    distance, previous = dijkstra(graph, directed=False, indices=source, return_predecessors=True)
+    target = int(np.flatnonzero(on_boundary)[np.argmin(distance[on_boundary])])
+    path = [target]
+    while path[-1] != source:
+        path.append(int(previous[path[-1]]))
+    return _double_along(points, used, local, np.array(path))
+
+
+def _double_along(points: np.ndarray, used: np.ndarray, local: np.ndarray, path: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(points, triangles) of the patch `local` ((T, 3) into used) cut open along `path`: around
+    each path vertex, the faces that reach each other without crossing a path edge form one side,
+    and every side after the first gets its own copy of the vertex."""
+    seam = {tuple(sorted(edge)) for edge in zip(path[:-1], path[1:])}
+    points_out, triangles_out = list(points[used]), local.copy()
+    for vertex in path:
+        faces = np.flatnonzero((local == vertex).any(axis=1))
+        side = np.arange(len(faces))
+        neighbours = {}
+        for position, face in enumerate(faces):
+            for other in local[face]:
+                if other != vertex and tuple(sorted((vertex, other))) not in seam:
+                    neighbours.setdefault(int(other), []).append(position)
+        for shared in neighbours.values():
+            if len(shared) == 2:
+                side[side == side[shared[1]]] = side[shared[0]]
+        for label in np.unique(side)[1:]:
+            for face in faces[side == label]:
+                triangles_out[face][triangles_out[face] == vertex] = len(points_out)
+            points_out.append(points[used[vertex]])
+    return np.asarray(points_out), triangles_out
+
+
+def _mapped(points: np.ndarray, triangles: np.ndarray) -> tuple[np.ndarray | None, float]:
+    """LSCM corner uv (T, 3, 2) of a patch and its area distortion (the 95th / 5th percentile of
+    the triangles' area scale): inf where a triangle flips, and no uv either where the patch is
+    no disk or the system is singular."""
+    if not _is_disk(triangles):
+        return None, np.inf
     corners = lscm(points, triangles)
     if corners is None:
-        return None
+        return None, np.inf
     signed = _signed_areas(corners)
     if (signed <= 0).all():
         corners = corners * np.array([-1.0, 1.0])
         signed = -signed
     if (signed <= 0).any():
-        return None
+        return corners, np.inf
     scale = signed / _surface_areas(points[triangles]).clip(np.finfo(np.float64).tiny)
     low, high = np.percentile(scale, AREA_PERCENTILES)
-    return corners if high <= MAX_AREA_DISTORTION * low else None
+    return corners, high / low
 
 
 def lscm(points: np.ndarray, triangles: np.ndarray) -> np.ndarray | None:
@@ -186,22 +260,23 @@ def _far_pair(points: np.ndarray) -> np.ndarray:
 
 def _split(points: np.ndarray, triangles: np.ndarray, faces: np.ndarray) -> list[np.ndarray]:
     """The pieces of `faces` on either side of a plane through their area centroid, across one
-    of their principal axes: the cut that leaves only disks in the fewest pieces, the longest
-    axis first (a cut across a curved patch halves the angle its normals span; a tube is cut
-    lengthwise). A plane cut leaves contiguous halves, which noisy normals would not, unless
-    the triangles are long next to the patch (a single ring of a cylinder), hence the count."""
+    of their principal axes: the cut that leaves the fewest pieces whose map still fails, then
+    the fewest pieces, then the lowest worst distortion. A horn is cut lengthwise into two half
+    tubes that map well, where a cut across it would leave a tube to cut again; a plane cut
+    leaves contiguous halves, which noisy normals would not."""
     corners = points[triangles[faces]].astype(np.float64)
     area = np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1)
     centroids = corners.mean(axis=1)
     centred = centroids - np.average(centroids, axis=0, weights=area + np.finfo(np.float64).tiny)
     axes = np.linalg.eigh((centred * area[:, None]).T @ centred)[1][:, ::-1].T
     best, best_key = [faces], None
-    for rank, axis in enumerate(axes):
+    for axis in axes:
         side = centred @ axis > 0
         if not side.any() or side.all():
             continue
         pieces = _components(triangles, faces[side]) + _components(triangles, faces[~side])
-        key = (not all(_is_disk(triangles[piece]) for piece in pieces), len(pieces), rank)
+        distortion = [_mapped(points, triangles[piece])[1] for piece in pieces]
+        key = (sum(d > MAX_AREA_DISTORTION for d in distortion), len(pieces), max(distortion))
         if best_key is None or key < best_key:
             best, best_key = pieces, key
     return best

@@ -216,11 +216,13 @@ def unwrap(points: np.ndarray, triangles: np.ndarray, resolution: int | None = N
     texels per unit length into a tile sized to fit (at most MAX_TILE_RESOLUTION a side). Face
     order and each face's corner order are kept: corner k of face m sits on point triangles[m, k]."""
     chart, corner_uv = patch_charts(points, triangles)
-    # One packing vertex per (chart, point): charts stay connected inside and apart from each other.
-    keys, vertex = np.unique(np.stack([np.repeat(chart, 3), triangles.ravel()], axis=1), axis=0, return_inverse=True)
+    # One packing vertex per (chart, point, uv): charts stay connected inside and apart from each
+    # other, and the two sides of a seam inside a chart keep their own uv. Ids are exact in float64.
+    keys, vertex = np.unique(np.column_stack([np.repeat(chart, 3), triangles.ravel(), corner_uv.reshape(-1, 2)]),
+                             axis=0, return_inverse=True)
     vertex = vertex.ravel()
-    uv = np.zeros((len(keys), 2), dtype=np.float32)
-    uv[vertex] = corner_uv.reshape(-1, 2)
+    uv = keys[:, 2:].astype(np.float32)
+    keys = keys[:, :2].astype(np.int64)
     atlas = xatlas.Atlas()
     atlas.add_mesh(np.ascontiguousarray(points[keys[:, 1]], dtype=np.float32), vertex.reshape(-1, 3).astype(np.uint32), uvs=uv)
     options = xatlas.ChartOptions()

@@ -18,7 +18,7 @@ from magicclay.usd.read import triangulate
 from magicclay.usd.validate import check_mesh
 from tests.hybrid.helpers import settings_toml
 
-ITERATIONS = 150
+ITERATIONS = 200  # the demo's own length
 RESOLUTION = 64
 HORN_TIP_FRACTION = 0.25  # points this far along the horn axis count as "on the horn"
 

@@ -59,6 +59,21 @@ def test_a_tube_is_cut_lengthwise_into_disks():
     assert len(np.unique(chart)) == 2
 
 
+def open_cone() -> tuple[np.ndarray, np.ndarray]:
+    """A tall cone without its base: a disk whose apex no uncut conformal map flattens."""
+    cone = trimesh.creation.cone(radius=0.2, height=2.0, sections=32)
+    side = cone.face_normals[:, 2] > -0.5
+    return np.asarray(cone.vertices), np.asarray(cone.faces)[side]
+
+
+def test_a_horn_is_one_chart_seamed_along_its_side():
+    points, triangles = open_cone()
+    chart = check_charts(points, triangles)
+    _, uv = patch_charts(points, triangles)
+    assert len(np.unique(chart)) == 1
+    assert uv_stretch(points[triangles], uv, percentile=100) < 1.05, "a seamed cone develops flat"
+
+
 def test_a_crumpled_scrap_still_maps_without_overlap():
     """A piece too small to split whose projection folds: each triangle becomes its own chart."""
     points = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0.2, 0.2, -1.0], [1, 1, 0.1]], dtype=float)

@@ -8,6 +8,7 @@ import pytest
 import torch
 from pxr import Sdf, Usd, UsdGeom, UsdShade, UsdSkel, Vt
 
+from magicclay.mesh.charts import uv_stretch
 from magicclay.render.raster import texture
 from magicclay.usd.assets import build_stage, load_obj
 from magicclay.usd.bake import Appearance, asset_bytes, bake_texels, dilate, frozen_texture, read_texels, texel_density, unwrap
@@ -200,6 +201,16 @@ def test_unwrap_keeps_faces_and_corners():
     charts = unwrap(points, triangles, TILE_RESOLUTION)
     np.testing.assert_array_equal(charts.point[charts.indices], triangles)
     assert charts.values.min() >= 0.0 and charts.values.max() <= 1.0
+
+
+def test_unwrap_keeps_the_sides_of_a_seam_apart():
+    from tests.mesh.test_charts import open_cone
+
+    points, triangles = open_cone()
+    charts = unwrap(points.astype(np.float32), triangles, resolution=256)
+    uv = charts.values[charts.indices] * np.array(charts.size)
+    assert charts.figures(points)["uv_charts"] == 1
+    assert uv_stretch(points[triangles], uv, percentile=100) < 1.05, "each side of the seam kept its own uv"
 
 
 def test_dilate_grows_rings_and_fills_background():
