@@ -115,6 +115,9 @@ class MeshOptimConfig:
     smoothing: float = 5.0
     order: int = 1
     betas: tuple[float, float] = (0.9, 0.99)
+    # Rounds of the final clean-up of folded edges (magicclay.mesh.cleanup); 0 turns it off, and
+    # keeps creases past 60° that the edit moved inside the selection as sharp as it left them.
+    fold_cleanup_rounds: int = 10
 
 
 @dataclass

@@ -29,6 +29,7 @@ from magicclay.hybrid.normalize import Normalization
 from magicclay.hybrid.renders import RenderSet, render_all
 from magicclay.mesh import SurfaceMesh
 from magicclay.mesh.adjacency import build_adjacency, ring_distance
+from magicclay.mesh.cleanup import smooth_folds
 from magicclay.mesh.optim import MeshAdamConfig, SmoothingSystem, adam_step, init_state, smoothing_system, strip_state
 from magicclay.mesh.roar import RoarConfig, cleanup_flipped_faces, roar_round
 from magicclay.render.camera import CameraRanges, Cameras, sample_cameras
@@ -135,7 +136,7 @@ def run(
                 save_checkpoint(checkpoint_path, state, config)
             if stop.requested:
                 raise Interrupted(f"interrupted at iteration {state.iteration}; checkpoint {checkpoint_path} (use --resume)")
-    return _finish(state, original, frame, started, device)
+    return _finish(state, original, frame, config, started, device)
 
 
 def _start(original: SurfaceMesh, frame: Normalization, config: EditConfig, device, sinks, stop: "_StopFlag",
@@ -392,9 +393,8 @@ def run_roar_config(config: EditConfig, start: SurfaceMesh) -> RoarConfig:
                    max_edge_length=roar.max_edge_growth * median)
 
 
-def _finish(state: _State, original: SurfaceMesh, frame: Normalization, started: float, device) -> EditResult:
+def _finish(state: _State, original: SurfaceMesh, frame: Normalization, config: EditConfig, started: float, device) -> EditResult:
     mesh = strip_state(state.mesh)
-    local = frame.to_local(mesh.vertices.detach())
     source = mesh.vertex_attrs["source_index"]
     # Frozen vertices, and editable ones the edit never moved, get the input's bits back (the
     # round trip through the frame is not exact): untouched faces then keep their UVs and normals.
@@ -402,6 +402,8 @@ def _finish(state: _State, original: SurfaceMesh, frame: Normalization, started:
     unmoved = known.clone()
     unmoved[known] = (mesh.vertices[known] == frame.to_frame(original.vertices)[source[known]]).all(dim=1)
     restore = (mesh.frozen & known) | unmoved
+    cleaned = smooth_folds(mesh.vertices, mesh.faces, ~mesh.frozen & ~unmoved, config.mesh_optim.fold_cleanup_rounds)
+    local = frame.to_local(cleaned)
     local[restore] = original.vertices[source[restore]]
     field_ = state.field
 
