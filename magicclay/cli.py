@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
 from pathlib import Path
 
@@ -294,11 +295,28 @@ def _run_demo(args) -> int:
     return run_demo(args.out, iterations=args.iterations, resolution=args.resolution)
 
 
+# A comma-separated list of numbers whose first starts with a minus sign ("-0.1,0.5,0.2,0.3"):
+# argparse takes it for an option unless it is a single plain number.
+NEGATIVE_NUMBER_LIST = re.compile(r"-(\d+\.?\d*|\.\d+)(e[-+]?\d+)?(,[-+]?(\d+\.?\d*|\.\d+)(e[-+]?\d+)?)*", re.IGNORECASE)
+
+
+def join_negative_values(argv: list[str]) -> list[str]:
+    """`--option -0.1,0.5` as `--option=-0.1,0.5`, so numeric list options take negative values."""
+    joined = []
+    for token in argv:
+        previous = joined[-1] if joined else ""
+        if previous.startswith("--") and "=" not in previous and NEGATIVE_NUMBER_LIST.fullmatch(token):
+            joined[-1] = f"{previous}={token}"
+        else:
+            joined.append(token)
+    return joined
+
+
 def main(argv: list[str] | None = None) -> int:
     import magicclay.usd  # noqa: F401  (registers the schema before pxr's registry loads)
 
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args = parser.parse_args(join_negative_values(sys.argv[1:] if argv is None else argv))
     try:
         return args.run(args)
     except MagicClayError as exc:

@@ -6,7 +6,7 @@ import json
 
 from pxr import Usd, UsdGeom
 
-from magicclay.cli import main
+from magicclay.cli import join_negative_values, main
 from magicclay.usd.read import read_edit_input
 from magicclay.usd.selection import SELECTION_FAMILY
 from tests.conftest import shared_data
@@ -32,6 +32,18 @@ def test_select_points_sphere_and_from_subset(tmp_path, capsys):
     assert read_edit_input(stage_path, prim).selected_faces.sum() == head
     assert main(["select", str(stage_path), "--points", "0-2929"]) == 0
     assert read_edit_input(stage_path, prim).selected_faces.all()
+
+
+def test_a_sphere_with_negative_coordinates(tmp_path):
+    stage_path, prim = spot_stage(tmp_path)
+    assert main(["select", str(stage_path), "--sphere", "-0.1,0.55,-0.45,0.3"]) == 0
+    assert read_edit_input(stage_path, prim).selected_faces.sum() > 50
+
+
+def test_only_negative_number_lists_are_joined_to_their_option():
+    assert join_negative_values(["select", "s.usda", "--sphere", "-0.1,0.5,-2e-1,.3"]) == ["select", "s.usda", "--sphere=-0.1,0.5,-2e-1,.3"]
+    assert join_negative_values(["--faces", "1,2", "--noise", "-0.5"]) == ["--faces", "1,2", "--noise=-0.5"]
+    assert join_negative_values(["--sphere=-1,0,0,1", "-h", "--x", "-y"]) == ["--sphere=-1,0,0,1", "-h", "--x", "-y"]
 
 
 def test_inspect_json_on_cesium_man(capsys):
