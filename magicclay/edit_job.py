@@ -65,6 +65,10 @@ class EditRequest:
             raise InputError(f"--model {self.model}: not a folder")
         if self.noise_sigma < 0:
             raise InputError(f"--noise {self.noise_sigma}: must be >= 0")
+        schedule = self.config.schedule
+        if schedule.iterations <= schedule.warmup_iterations:
+            raise InputError(f"{schedule.iterations} iterations (--iterations) end within the {schedule.warmup_iterations}-iteration "
+                             "warm-up, which has no guidance: pass more, or a --config with a shorter [schedule] warmup_iterations")
 
 
 def build_config(config_file: Path | None, seed, device, iterations, resolution, quality_gate: bool = True) -> EditConfig:

@@ -69,6 +69,17 @@ def test_bad_guidance_options_fail_before_any_write(tmp_path, demo_stage, capsys
     assert sorted(p.name for p in stage.parent.rglob("*")) == before
 
 
+def test_a_run_that_ends_within_the_warm_up_is_refused(tmp_path, tiny_toml, demo_stage, capsys):
+    """The paper's schedule warms up for 300 iterations: --iterations 60 would run without guidance."""
+    stage, _, target = demo_stage
+    before = sorted(p.name for p in stage.parent.rglob("*"))
+    assert main(["edit", str(stage), "--reference", str(target), "--iterations", "60"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "60 iterations (--iterations) end within the 300-iteration warm-up" in err, err
+    assert main(["edit", str(stage), "--reference", str(target), "--config", str(tiny_toml), "--iterations", "2"]) == 2
+    assert sorted(p.name for p in stage.parent.rglob("*")) == before
+
+
 def test_output_leaves_the_input_untouched(tmp_path, tiny_toml, demo_stage):
     from tests.usd.helpers import folder_digest
 

@@ -59,15 +59,18 @@ def test_inspect_json_on_cesium_man(capsys):
 
 
 def test_demo_smoke_run(tmp_path, capsys):
-    """`demo` end to end with a handful of iterations (the real run is `make demo`)."""
-    assert main(["demo", "--out", str(tmp_path / "demo"), "--iterations", "3", "--resolution", "32"]) == 0
+    """`demo` end to end, one guided iteration past the demo's warm-up (the real run is `make demo`)."""
+    from magicclay.demo import DEMO_SETTINGS
+
+    iterations = DEMO_SETTINGS["schedule"]["warmup_iterations"] + 1
+    assert main(["demo", "--out", str(tmp_path / "demo"), "--iterations", str(iterations), "--resolution", "32"]) == 0
     assert "frozen max change 0.0" in capsys.readouterr().out
     stage = Usd.Stage.Open(str(tmp_path / "demo" / "spot.usda"))
     mesh = UsdGeom.Mesh(stage.GetPrimAtPath("/Spot/Mesh"))
     subsets = [s for s in UsdGeom.Subset.GetAllGeomSubsets(mesh) if s.GetFamilyNameAttr().Get() == SELECTION_FAMILY]
     assert len(subsets) == 1 and len(subsets[0].GetIndicesAttr().Get()) > 50
     report = json.loads((tmp_path / "demo" / "report.json").read_text())
-    assert report["frozen_max_abs_change"] == 0.0 and report["iterations"] == 3
+    assert report["frozen_max_abs_change"] == 0.0 and report["iterations"] == iterations
     assert (tmp_path / "demo" / "previews" / "after.png").exists()
     # The colour preview shows Spot's texture: its dark spots and light body both appear.
     from magicclay.usd.bake import read_texels
