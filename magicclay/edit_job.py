@@ -23,7 +23,7 @@ from magicclay.mesh.quality import measure_quality
 from magicclay.mesh.weld import edge_statistics
 from magicclay.usd.atomic import stage_lock, write_bytes
 from magicclay.usd.history import history_folder, slugify
-from magicclay.usd.read import EditInput, mesh_to_device, read_edit_input
+from magicclay.usd.read import EditInput, check_not_animated, mesh_to_device, read_edit_input
 from magicclay.usd.stage import open_stage
 
 REFERENCE_WEIGHTS = {"normal": 1.0, "opacity": 1.0}
@@ -121,7 +121,9 @@ def _edit(request: EditRequest) -> dict:
     request.check_guidance_options()
     stage = open_stage(request.stage)
     root_path = request.output if request.output is not None else Path(stage.GetRootLayer().realPath or request.stage)
-    check_root_can_take_history(stage, read_edit_input(stage, request.prim, request.selection).prim_path, request.output)
+    prim_path = read_edit_input(stage, request.prim, request.selection).prim_path
+    check_not_animated(stage, prim_path)
+    check_root_can_take_history(stage, prim_path, request.output)
     device = resolve_device(request.config.device)
     with stage_lock(root_path):
         # Read (again) under the lock: an edit that held it may have stacked a layer meanwhile.

@@ -80,6 +80,21 @@ def test_a_run_that_ends_within_the_warm_up_is_refused(tmp_path, tiny_toml, demo
     assert sorted(p.name for p in stage.parent.rglob("*")) == before
 
 
+def test_time_sampled_points_are_refused_not_lost(tmp_path, tiny_toml, demo_stage, capsys):
+    """A point cache on the mesh: one edited pose authored over it would hide the animation."""
+    stage_path, prim, target = demo_stage
+    stage = Usd.Stage.Open(str(stage_path))
+    points = UsdGeom.Mesh(stage.GetPrimAtPath(prim)).GetPointsAttr()
+    for frame in (1.0, 2.0):
+        points.Set(points.Get(), frame)
+    stage.GetRootLayer().Save()
+    before = sorted((p.name, p.stat().st_mtime_ns) for p in stage_path.parent.rglob("*"))
+    assert main(["edit", str(stage_path), "--reference", str(target), "--config", str(tiny_toml)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and f"{prim}.points has 2 time samples" in err, err
+    assert sorted((p.name, p.stat().st_mtime_ns) for p in stage_path.parent.rglob("*")) == before
+
+
 def test_output_leaves_the_input_untouched(tmp_path, tiny_toml, demo_stage):
     from tests.usd.helpers import folder_digest
 
