@@ -17,7 +17,9 @@ JOINT_WEIGHTS = "skel:jointWeights"
 class SkinBinding:
     """Linear-blend skinning data of one mesh, per original point.
 
-    joint_indices / joint_weights: (N, k) as authored; dense: (N, J) float32 with rows summing to 1.
+    joint_indices / joint_weights: (N, k) as authored (a constant binding's one row repeated);
+    dense: (N, J) float32 with rows summing to 1; constant: the influences have constant
+    interpolation (a rigid binding: every point on the same joints).
     """
 
     skeleton_path: str | None
@@ -27,6 +29,7 @@ class SkinBinding:
     joint_indices: np.ndarray
     joint_weights: np.ndarray
     dense: np.ndarray
+    constant: bool = False
 
 
 def read_skin(mesh: UsdGeom.Mesh, num_points: int) -> SkinBinding | None:
@@ -40,7 +43,8 @@ def read_skin(mesh: UsdGeom.Mesh, num_points: int) -> SkinBinding | None:
     indices = np.asarray(indices_pv.ComputeFlattened(), dtype=np.int64)
     weights = np.asarray(weights_pv.ComputeFlattened(), dtype=np.float32)
     where = f"{prim.GetPath()}"
-    if indices_pv.GetInterpolation() == UsdGeom.Tokens.constant:
+    constant = indices_pv.GetInterpolation() == UsdGeom.Tokens.constant
+    if constant:
         indices, weights = np.tile(indices, num_points), np.tile(weights, num_points)
     if indices.size != num_points * k or weights.size != num_points * k:
         raise InputError(f"{where}: skel:jointIndices/jointWeights hold {indices.size}/{weights.size} entries, need {num_points}x{k}")
@@ -62,6 +66,7 @@ def read_skin(mesh: UsdGeom.Mesh, num_points: int) -> SkinBinding | None:
         joint_indices=indices,
         joint_weights=weights,
         dense=dense,
+        constant=constant,
     )
 
 

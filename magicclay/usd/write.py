@@ -27,6 +27,9 @@ from magicclay.usd.transfer import OutputLayout, layout_output, parent_barycentr
 
 NORMALS = "normals"
 POINT_INTERPOLATIONS = (UsdGeom.Tokens.vertex, UsdGeom.Tokens.varying)
+# A new point of a rigidly bound mesh blends rows that are all the same: its weights match the
+# constant row up to float32 rounding of the blend.
+RIGID_WEIGHT_TOLERANCE = 1e-6
 
 
 @dataclass
@@ -231,8 +234,15 @@ def _author_skin(prim: Usd.Prim, context: _TransferContext) -> None:
         indices[~kept] = new_idx.numpy()
         weights[~kept] = new_w.numpy()
     binding = UsdSkel.BindingAPI(prim)
-    binding.GetJointIndicesPrimvar().Set(Vt.IntArray.FromNumpy(indices.ravel()))
-    binding.GetJointWeightsPrimvar().Set(Vt.FloatArray.FromNumpy(weights.ravel()))
+    if skin.constant:
+        rigid = (indices == skin.joint_indices[0]).all() and np.allclose(weights, skin.joint_weights[0], atol=RIGID_WEIGHT_TOLERANCE)
+        if rigid:  # the input's one constant row still holds for every point
+            return
+    for primvar, values in ((binding.GetJointIndicesPrimvar(), Vt.IntArray.FromNumpy(indices.ravel())),
+                            (binding.GetJointWeightsPrimvar(), Vt.FloatArray.FromNumpy(weights.ravel()))):
+        primvar.Set(values)
+        if skin.constant:
+            primvar.SetInterpolation(UsdGeom.Tokens.vertex)
 
 
 def _author_blend_shapes(stage: Usd.Stage, context: _TransferContext, summary: WriteSummary) -> None:

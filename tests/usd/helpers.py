@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from pxr import Usd, UsdSkel, Vt
+from pxr import Gf, Usd, UsdSkel, Vt
 
 from magicclay.mesh import SurfaceMesh
 from magicclay.mesh.attributes import blend_rows, concat_rows
@@ -80,16 +80,38 @@ BLEND_MOVED_POINTS = np.array([5, 6, 9, 10, 15])
 BLEND_SELECTED_FACES = [8, 9, 10, 11, 0]
 
 
-def blend_shape_stage(folder):
-    """A triangulated grid under a SkelRoot with one sparse BlendShape child of the mesh."""
+def _grid_under_skel_root(folder: Path, name: str) -> tuple[Path, str, Usd.Stage]:
+    """A triangulated BLEND_GRID² grid whose root prim is a SkelRoot: (shot path, mesh path, asset stage)."""
     xs, ys = np.meshgrid(np.arange(BLEND_GRID, dtype=np.float32), np.arange(BLEND_GRID, dtype=np.float32))
     points = np.stack([xs.ravel(), ys.ravel(), np.zeros(BLEND_GRID**2, np.float32)], axis=1)
     corner = (np.arange(BLEND_GRID - 1)[:, None] * BLEND_GRID + np.arange(BLEND_GRID - 1)[None]).ravel()
     quads = np.stack([corner, corner + 1, corner + BLEND_GRID + 1, corner + BLEND_GRID], axis=1)
     triangles = np.concatenate([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]])
-    path, prim = build_stage(folder / "blend.usda", points, triangles, name="Face")
-    asset = Usd.Stage.Open(str(path.with_name("blend.asset.usdc")))
-    asset.GetPrimAtPath("/Face").SetTypeName("SkelRoot")
+    path, prim = build_stage(folder / f"{name.lower()}.usda", points, triangles, name=name)
+    asset = Usd.Stage.Open(str(path.with_name(f"{name.lower()}.asset.usdc")))
+    asset.GetPrimAtPath(f"/{name}").SetTypeName("SkelRoot")
+    return path, prim, asset
+
+
+def rigid_stage(folder):
+    """A grid rigidly bound to a one-joint skeleton: constant skel:jointIndices / jointWeights
+    (element size 1), the usual binding of props."""
+    path, prim, asset = _grid_under_skel_root(folder, "Prop")
+    skeleton = UsdSkel.Skeleton.Define(asset, "/Prop/Skel")
+    skeleton.CreateJointsAttr(["root"])
+    skeleton.CreateBindTransformsAttr(Vt.Matrix4dArray([Gf.Matrix4d(1.0)]))
+    skeleton.CreateRestTransformsAttr(Vt.Matrix4dArray([Gf.Matrix4d(1.0)]))
+    binding = UsdSkel.BindingAPI.Apply(asset.GetPrimAtPath(prim))
+    binding.CreateSkeletonRel().AddTarget(skeleton.GetPath())
+    binding.CreateJointIndicesPrimvar(constant=True, elementSize=1).Set(Vt.IntArray([0]))
+    binding.CreateJointWeightsPrimvar(constant=True, elementSize=1).Set(Vt.FloatArray([1.0]))
+    asset.GetRootLayer().Save()
+    return path, prim
+
+
+def blend_shape_stage(folder):
+    """A triangulated grid under a SkelRoot with one sparse BlendShape child of the mesh."""
+    path, prim, asset = _grid_under_skel_root(folder, "Face")
     shape = UsdSkel.BlendShape.Define(asset, f"{prim}/Smile")
     offsets = np.random.default_rng(0).normal(size=(len(BLEND_MOVED_POINTS), 3)).astype(np.float32)
     shape.CreateOffsetsAttr(Vt.Vec3fArray.FromNumpy(offsets))

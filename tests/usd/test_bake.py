@@ -18,7 +18,7 @@ from magicclay.usd.selection import faces_in_sphere
 from magicclay.usd.skin import skinned_points
 from magicclay.usd.validate import check_mesh, validation_errors
 from tests.conftest import shared_data
-from tests.usd.helpers import BLEND_SELECTED_FACES, CESIUM_MAN, blend_shape_stage, quad_stage, spot_stage, split_selected
+from tests.usd.helpers import BLEND_SELECTED_FACES, CESIUM_MAN, blend_shape_stage, quad_stage, rigid_stage, spot_stage, split_selected
 
 TILE_RESOLUTION = 256
 SMALL_TILE = 64
@@ -311,6 +311,24 @@ def test_blend_shape_follows_the_split(tmp_path):
     new = np.arange(len(before), num_points)
     assert len(new) == len(BLEND_SELECTED_FACES) and np.abs(parents_sum[new]).max() > 0
     np.testing.assert_allclose(after[new], parents_sum[new] / 6.0, atol=1e-6)
+    assert check_mesh(stage, prim) == []
+
+
+def test_rigid_binding_stays_constant_through_a_split(tmp_path):
+    """Constant joint influences (every point on one joint) cover the new points too."""
+    stage_path, prim = rigid_stage(tmp_path)
+    edit_input = read_edit_input(stage_path, prim, require_selection=False)
+    edit_input.selected_faces[:] = False
+    edit_input.selected_faces[BLEND_SELECTED_FACES] = True
+    committed = commit_edit(stage_path, edit_input, split_selected(edit_input.surface_mesh(), edit_input.selected_triangles), {}, "split")
+    stage = Usd.Stage.Open(str(committed.root_path))
+    binding = UsdSkel.BindingAPI(stage.GetPrimAtPath(prim))
+    for primvar in (binding.GetJointIndicesPrimvar(), binding.GetJointWeightsPrimvar()):
+        assert primvar.GetInterpolation() == UsdGeom.Tokens.constant and primvar.GetElementSize() == 1
+    assert list(binding.GetJointIndicesPrimvar().Get()) == [0] and list(binding.GetJointWeightsPrimvar().Get()) == [1.0]
+    points = np.asarray(UsdGeom.Mesh(stage.GetPrimAtPath(prim)).GetPointsAttr().Get())
+    assert len(points) == len(edit_input.points) + len(BLEND_SELECTED_FACES)
+    np.testing.assert_allclose(skinned_points(stage, prim, [0.0])[0], points, atol=1e-6)
     assert check_mesh(stage, prim) == []
 
 
