@@ -7,8 +7,9 @@ from __future__ import annotations
 
 import hashlib
 import json
+import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -107,6 +108,21 @@ def run_edit(request: EditRequest) -> dict:
         raise
 
 
+def _to_default_shot(request: EditRequest, stage, prim_path: str):
+    """(request, stage) aimed at the stage's default shot root when its own root layer cannot
+    take the history and no --output is given: the new shot, or the one an earlier edit left."""
+    from magicclay.usd.history import default_shot
+
+    found = default_shot(stage, prim_path) if request.output is None else None
+    if found is None:
+        return request, stage
+    shot, reason = found
+    print(f"magicclay-usd: {request.stage}: {reason}; the edit goes to {shot}, the stage stays untouched", file=sys.stderr)
+    if shot.exists():
+        return replace(request, stage=shot), open_stage(shot)
+    return replace(request, output=shot), stage
+
+
 def _write_report(path: Path | None, report: dict) -> None:
     if path is not None:
         write_bytes(path, (json.dumps(report, indent=2, sort_keys=True) + "\n").encode())
@@ -120,9 +136,10 @@ def _edit(request: EditRequest) -> dict:
 
     request.check_guidance_options()
     stage = open_stage(request.stage)
-    root_path = request.output if request.output is not None else Path(stage.GetRootLayer().realPath or request.stage)
     prim_path = read_edit_input(stage, request.prim, request.selection).prim_path
     check_not_animated(stage, prim_path)
+    request, stage = _to_default_shot(request, stage, prim_path)
+    root_path = request.output if request.output is not None else Path(stage.GetRootLayer().realPath or request.stage)
     check_root_can_take_history(stage, prim_path, request.output)
     device = resolve_device(request.config.device)
     with stage_lock(root_path):

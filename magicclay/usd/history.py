@@ -28,6 +28,8 @@ EDIT_LAYER_PATTERN = re.compile(r"edit-(\d{4})-[a-z0-9-]*\.usd[ac]?$")
 EDIT_API = "MagicClayEditAPI"
 SLUG_LENGTH = 32
 WRITABLE_ROOT_SUFFIXES = (".usda", ".usdc", ".usd")
+# The shot root an edit writes beside a stage whose own root layer cannot take the history.
+SHOT_SUFFIX = ".shot.usda"
 STAGE_METADATA = ("upAxis", "metersPerUnit", "defaultPrim", "startTimeCode", "endTimeCode", "timeCodesPerSecond", "framesPerSecond")
 
 
@@ -126,18 +128,43 @@ def utc_now() -> str:
 
 def check_root_can_take_history(stage: Usd.Stage, prim_path: str, output: Path | None) -> None:
     """Edit layers go below the root layer, so the root must not hold opinions on the edited prim."""
-    root = stage.GetRootLayer()
     if output is not None:
         return
-    root_path = Path(root.realPath or root.identifier)
-    if root_path.suffix not in WRITABLE_ROOT_SUFFIXES:
-        raise InputError(f"{root_path}: a {root_path.suffix} root layer cannot take edit sublayers; pass --output SHOT.usda")
+    root_path = Path(stage.GetRootLayer().realPath or stage.GetRootLayer().identifier)
+    reason = _root_refusal(stage, prim_path)
+    if reason is not None:
+        raise InputError(f"{root_path}: {reason}; pass --output SHOT.usda")
+    check_writable_folder(root_path.parent, "stage")
+
+
+def _root_refusal(stage: Usd.Stage, prim_path: str) -> str | None:
+    """Why the stage's root layer cannot take edit sublayers, or None."""
+    root = stage.GetRootLayer()
+    suffix = Path(root.realPath or root.identifier).suffix
+    if suffix not in WRITABLE_ROOT_SUFFIXES:
+        return f"a {suffix} root layer cannot take edit sublayers"
     spec = root.GetPrimAtPath(prim_path)
     if spec and has_opinions_on(spec):
-        raise InputError(
-            f"{root_path}: the root layer itself defines {prim_path}; edits are sublayers and would lose to it — pass --output SHOT.usda"
-        )
-    check_writable_folder(root_path.parent, "stage")
+        return f"the root layer itself defines {prim_path}; edits are sublayers and would lose to it"
+    return None
+
+
+def default_shot(stage: Usd.Stage, prim_path: str) -> tuple[Path, str] | None:
+    """(`<stem>.shot.usda` beside the stage, why) when the stage's root layer cannot take edit
+    sublayers (a flat DCC export defines the mesh in it; a package is read-only): the edit goes
+    to that shot root, which sublayers the edits and then the stage, and later edits of the
+    stage find it there. None when the root can take the history itself."""
+    reason = _root_refusal(stage, prim_path)
+    if reason is None:
+        return None
+    root = Path(stage.GetRootLayer().realPath)
+    shot = root.with_name(f"{root.name.split('.')[0]}{SHOT_SUFFIX}")
+    if shot.exists():
+        layer = Sdf.Layer.FindOrOpen(str(shot))
+        listed = [Path(os.path.normpath(shot.parent / path)) for path in (layer.subLayerPaths if layer else [])]
+        if root not in listed:
+            raise InputError(f"{root}: {reason}, and {shot} exists but does not sublayer it; pass --output SHOT.usda")
+    return shot, reason
 
 
 def has_opinions_on(spec: Sdf.PrimSpec) -> bool:

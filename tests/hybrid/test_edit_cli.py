@@ -95,6 +95,24 @@ def test_time_sampled_points_are_refused_not_lost(tmp_path, tiny_toml, demo_stag
     assert sorted((p.name, p.stat().st_mtime_ns) for p in stage_path.parent.rglob("*")) == before
 
 
+def test_a_flat_stage_is_edited_into_a_shot_beside_it(tmp_path, tiny_toml, demo_stage, capsys):
+    """A DCC export defines the mesh in its root layer, where sublayered edits would lose to it:
+    the edit goes to `<stem>.shot.usda` beside it, and the next edit of the same stage stacks there."""
+    from magicclay.usd.history import list_edits
+
+    stage_path, prim, target = demo_stage
+    flat = stage_path.with_name("flat.usda")
+    Usd.Stage.Open(str(stage_path)).Flatten().Export(str(flat))
+    flat_bytes = flat.read_bytes()
+    for _ in range(2):
+        assert main(["edit", str(flat), "--reference", str(target), "--config", str(tiny_toml)]) == 0
+        assert f"the edit goes to {flat.with_name('flat.shot.usda')}" in capsys.readouterr().err
+    assert flat.read_bytes() == flat_bytes
+    shot = Usd.Stage.Open(str(flat.with_name("flat.shot.usda")))
+    assert [r.number for r in list_edits(shot.GetRootLayer())] == [2, 1]
+    assert check_mesh(shot, prim) == []
+
+
 def test_output_leaves_the_input_untouched(tmp_path, tiny_toml, demo_stage):
     from tests.usd.helpers import folder_digest
 
