@@ -305,7 +305,7 @@ def join_negative_values(argv: list[str]) -> list[str]:
     joined = []
     for token in argv:
         previous = joined[-1] if joined else ""
-        if previous.startswith("--") and "=" not in previous and NEGATIVE_NUMBER_LIST.fullmatch(token):
+        if previous.startswith("--") and previous != "--" and "=" not in previous and NEGATIVE_NUMBER_LIST.fullmatch(token):
             joined[-1] = f"{previous}={token}"
         else:
             joined.append(token)

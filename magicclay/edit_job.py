@@ -23,7 +23,7 @@ from magicclay.hybrid.normalize import Normalization
 from magicclay.mesh.quality import measure_quality
 from magicclay.mesh.weld import edge_statistics
 from magicclay.usd.atomic import stage_lock, write_bytes
-from magicclay.usd.history import history_folder, slugify
+from magicclay.usd.history import history_folder
 from magicclay.usd.read import EditInput, check_not_animated, mesh_to_device, read_edit_input
 from magicclay.usd.stage import open_stage
 
@@ -108,7 +108,7 @@ def run_edit(request: EditRequest) -> dict:
         raise
 
 
-def _to_default_shot(request: EditRequest, stage, prim_path: str):
+def _to_default_shot(request: EditRequest, stage, prim_path: str, announce: bool = True):
     """(request, stage) aimed at the stage's default shot root when its own root layer cannot
     take the history and no --output is given: the new shot, or the one an earlier edit left."""
     from magicclay.usd.history import default_shot
@@ -117,7 +117,8 @@ def _to_default_shot(request: EditRequest, stage, prim_path: str):
     if found is None:
         return request, stage
     shot, reason = found
-    print(f"magicclay-usd: {request.stage}: {reason}; the edit goes to {shot}, the stage stays untouched", file=sys.stderr)
+    if announce:
+        print(f"magicclay-usd: {request.stage}: {reason}; the edit goes to {shot}, the stage stays untouched", file=sys.stderr)
     if shot.exists():
         return replace(request, stage=shot), open_stage(shot)
     return replace(request, output=shot), stage
@@ -138,11 +139,14 @@ def _edit(request: EditRequest) -> dict:
     stage = open_stage(request.stage)
     prim_path = read_edit_input(stage, request.prim, request.selection).prim_path
     check_not_animated(stage, prim_path)
-    request, stage = _to_default_shot(request, stage, prim_path)
+    requested = request
+    request, stage = _to_default_shot(requested, stage, prim_path)
     root_path = request.output if request.output is not None else Path(stage.GetRootLayer().realPath or request.stage)
     check_root_can_take_history(stage, prim_path, request.output)
     device = resolve_device(request.config.device)
     with stage_lock(root_path):
+        if request is not requested:  # an edit that held the lock may have created the default shot meanwhile
+            request, stage = _to_default_shot(requested, open_stage(requested.stage), prim_path, announce=False)
         # Read (again) under the lock: an edit that held it may have stacked a layer meanwhile.
         stage.Reload()
         edit_input = read_edit_input(stage, request.prim, request.selection)

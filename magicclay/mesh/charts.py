@@ -129,30 +129,30 @@ def _is_disk(triangles: np.ndarray) -> bool:
 def _seamed_map(points: np.ndarray, triangles: np.ndarray) -> np.ndarray | None:
     """LSCM corner uv (T, 3, 2) of a disk patch, with up to MAX_SEAMS seams cut into it until its
     map passes the distortion test; None where it does not."""
-    for _ in range(MAX_SEAMS + 1):
+    for seams in range(MAX_SEAMS + 1):
         corners, distortion = _mapped(points, triangles)
         if distortion <= MAX_AREA_DISTORTION:
             return corners
-        if corners is None:
+        if corners is None or seams == MAX_SEAMS:
             return None
         seamed = _cut_seam(points, triangles, corners)
         if seamed is None:
             return None
         points, triangles = seamed
-    return None
 
 
 def _cut_seam(points: np.ndarray, triangles: np.ndarray, corners: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
     """The patch with a seam along the shortest edge path from its interior vertex that `corners`
     squeeze most to its boundary: the points along it are doubled, one copy per side, so the
-    patch stays a disk. None where the patch has no interior vertex."""
+    patch stays a disk. None where the patch has no interior vertex or no boundary (a closed
+    surface pinched at one vertex passes the Euler test of a disk)."""
     used, local = np.unique(triangles, return_inverse=True)
     local = local.reshape(-1, 3)
     edges = np.sort(np.concatenate([local[:, [0, 1]], local[:, [1, 2]], local[:, [2, 0]]]), axis=1)
     unique_edges, uses = np.unique(edges, axis=0, return_counts=True)
     on_boundary = np.zeros(len(used), dtype=bool)
     on_boundary[unique_edges[uses == 1].ravel()] = True
-    if on_boundary.all():
+    if on_boundary.all() or not on_boundary.any():  # nothing inside to start from, or nowhere to end
         return None
     scale = _signed_areas(corners) / _surface_areas(points[triangles]).clip(np.finfo(np.float64).tiny)
     squeeze = np.full(len(used), np.inf)

@@ -158,7 +158,7 @@ def default_shot(stage: Usd.Stage, prim_path: str) -> tuple[Path, str] | None:
     if reason is None:
         return None
     root = Path(stage.GetRootLayer().realPath)
-    shot = root.with_name(f"{root.name.split('.')[0]}{SHOT_SUFFIX}")
+    shot = root.with_name(f"{root.stem}{SHOT_SUFFIX}")
     if shot.exists():
         layer = Sdf.Layer.FindOrOpen(str(shot))
         listed = [Path(os.path.normpath(shot.parent / path)) for path in (layer.subLayerPaths if layer else [])]

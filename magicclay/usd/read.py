@@ -187,15 +187,16 @@ def read_edit_input(stage_or_path, prim_path: str | None = None, selection: str 
 
 
 def check_not_animated(stage: Usd.Stage, prim_path: str) -> None:
-    """Fail when an attribute the edit rewrites (points, topology, normals, primvars) holds time
-    samples: the edit authors one value in a stronger layer, which would hide the animation."""
+    """Fail when an attribute the edit rewrites (points, topology, normals, primvars) holds more
+    than one time sample: the edit authors one value in a stronger layer, which would hide the
+    animation."""
     mesh = UsdGeom.Mesh(stage.GetPrimAtPath(prim_path))
     attributes = [mesh.GetPointsAttr(), mesh.GetFaceVertexCountsAttr(), mesh.GetFaceVertexIndicesAttr(), mesh.GetNormalsAttr()]
     for primvar in UsdGeom.PrimvarsAPI(mesh).GetAuthoredPrimvars():
         attributes += [primvar.GetAttr(), primvar.GetIndicesAttr()]
     for attribute in attributes:
         samples = attribute.GetNumTimeSamples() if attribute else 0
-        if samples:
+        if samples > 1:  # exporters write a static mesh as a single sample
             raise InputError(f"{attribute.GetPath()} has {samples} time samples (an animation or point cache): the edit writes one "
                              "value, which would hide them; edit the rest pose without the cache, and drive the result by "
                              "skinning or re-apply the cache after")

@@ -21,14 +21,14 @@ from magicclay.mesh import SurfaceMesh
 from magicclay.mesh.attributes import resparsify_weights
 from magicclay.usd.bake import Appearance, BakeResult, plan_bake
 from magicclay.usd.primvars import PrimvarData, vt_array, vt_int_array
-from magicclay.usd.read import BLENDSHAPE_PREFIX, PRIMVAR_PREFIX, SKIN_WEIGHTS, SOURCE_INDEX, EditInput, flattened
+from magicclay.usd.read import BLENDSHAPE_PREFIX, PRIMVAR_PREFIX, SKIN_WEIGHTS, EditInput, flattened
 from magicclay.usd.skin import JOINT_INDICES, JOINT_WEIGHTS
 from magicclay.usd.transfer import OutputLayout, layout_output, parent_barycentrics, vertex_normals
 
 NORMALS = "normals"
 POINT_INTERPOLATIONS = (UsdGeom.Tokens.vertex, UsdGeom.Tokens.varying)
-# A new point of a rigidly bound mesh blends rows that are all the same: its weights match the
-# constant row up to float32 rounding of the blend.
+# A new point of a rigidly bound mesh blends dense weight rows that are all the same: its row
+# matches theirs up to float32 rounding of the blend.
 RIGID_WEIGHT_TOLERANCE = 1e-6
 
 
@@ -230,14 +230,15 @@ def _author_skin(prim: Usd.Prim, context: _TransferContext) -> None:
     indices[kept] = skin.joint_indices[layout.point_source[kept]]
     weights[kept] = skin.joint_weights[layout.point_source[kept]]
     if len(context.new_points):
-        new_idx, new_w = resparsify_weights(torch.from_numpy(context.column(SKIN_WEIGHTS)), k)
+        dense = context.column(SKIN_WEIGHTS)
+        if skin.constant and np.allclose(dense, skin.dense[0], atol=RIGID_WEIGHT_TOLERANCE):
+            return  # a rigid binding: the input's one constant row still holds for every point
+        new_idx, new_w = resparsify_weights(torch.from_numpy(dense), k)
         indices[~kept] = new_idx.numpy()
         weights[~kept] = new_w.numpy()
+    elif skin.constant:
+        return
     binding = UsdSkel.BindingAPI(prim)
-    if skin.constant:
-        rigid = (indices == skin.joint_indices[0]).all() and np.allclose(weights, skin.joint_weights[0], atol=RIGID_WEIGHT_TOLERANCE)
-        if rigid:  # the input's one constant row still holds for every point
-            return
     for primvar, values in ((binding.GetJointIndicesPrimvar(), Vt.IntArray.FromNumpy(indices.ravel())),
                             (binding.GetJointWeightsPrimvar(), Vt.FloatArray.FromNumpy(weights.ravel()))):
         primvar.Set(values)

@@ -1,7 +1,7 @@
 """Clean results and accuracy, CI-sized: the demo edit (Spot's head toward the concept model with
 a horn, the demo's settings at its 64²) at the demo's own 200 iterations meets the quality bounds
-and grows the horn, and the same edit run four times longer is no worse on any figure. These are
-the suite's longest runs (minutes)."""
+and grows the horn, and the same edit run four times longer is no worse on any of the judged mesh
+and chart figures, within what they resolve. These are the suite's longest runs (minutes)."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ import torch
 from pxr import Usd, UsdGeom
 
 from magicclay.cli import main
-from magicclay.demo import DEMO_ITERATIONS, HORN_AXIS, HORN_BASE, horn_region_chamfer
+from magicclay.demo import DEMO_ITERATIONS, HORN_AXIS, HORN_BASE, HORN_HEIGHT, horn_region_chamfer
 from magicclay.hybrid.config import QualityConfig
 from magicclay.usd.read import triangulate
 from magicclay.usd.validate import check_mesh
@@ -26,7 +26,7 @@ LONG_ITERATIONS = 4 * SHORT_ITERATIONS
 RESOLUTION = 64
 # Two of Spot's edges (its median edge is 0.048).
 NEIGHBOURHOOD_MARGIN = 0.1
-HORN_TIP_FRACTION = 0.25  # points this far along the horn axis count as "on the horn"
+HORN_TIP_FRACTION = 0.25  # faces whose centroid is this far up the horn's height count as "on the horn"
 # "No worse" within what the figures resolve on a region of 300-450 faces: one folded edge or
 # sliver in 400 (the region grows with the horn, so a count that stays put can read as a
 # larger fraction), one chart more while within the bound, one degree of seam ridge.
@@ -65,7 +65,7 @@ def _composed_triangles(stage_path, prim):
 def _faces_on_horn(points: np.ndarray, triangles: np.ndarray) -> int:
     axis = torch.tensor(HORN_AXIS / np.linalg.norm(HORN_AXIS), dtype=torch.float32)
     along = (torch.from_numpy(points[triangles].mean(axis=1)).float() - torch.tensor(HORN_BASE, dtype=torch.float32)) @ axis
-    return int((along > HORN_TIP_FRACTION * 0.35).sum())
+    return int((along > HORN_TIP_FRACTION * HORN_HEIGHT).sum())
 
 
 def test_short_edit_meets_the_bounds(edits):

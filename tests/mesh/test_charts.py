@@ -74,6 +74,23 @@ def test_a_horn_is_one_chart_seamed_along_its_side():
     assert uv_stretch(points[triangles], uv, percentile=100) < 1.05, "a seamed cone develops flat"
 
 
+def test_a_closed_surface_pinched_to_pass_the_disk_test_still_maps():
+    """A horn torus (tube radius = ring radius) meets itself at its centre: one vertex there
+    gives a closed surface with the Euler characteristic of a disk and no boundary to seam to."""
+    steps = 24
+    angle = 2 * np.pi * np.arange(steps) / steps
+    u, v = np.meshgrid(angle, angle, indexing="ij")
+    points = np.stack([(1 + np.cos(v)) * np.cos(u), (1 + np.cos(v)) * np.sin(u), np.sin(v)], axis=-1).reshape(-1, 3)
+    ids = np.arange(steps * steps).reshape(steps, steps)
+    ids[:, steps // 2] = ids[0, steps // 2]  # v = pi: every ring meets at the origin
+    a, b = ids, np.roll(ids, -1, axis=0)
+    c, d = np.roll(b, -1, axis=1), np.roll(a, -1, axis=1)
+    triangles = np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3), np.stack([a, c, d], -1).reshape(-1, 3)])
+    triangles = triangles[(triangles[:, 0] != triangles[:, 1]) & (triangles[:, 1] != triangles[:, 2]) & (triangles[:, 0] != triangles[:, 2])]
+    chart, uv = patch_charts(points, triangles)
+    assert (chart >= 0).all() and (signed_areas(uv) > 0).all()
+
+
 def test_a_crumpled_scrap_still_maps_without_overlap():
     """A piece too small to split whose projection folds: each triangle becomes its own chart."""
     points = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0.2, 0.2, -1.0], [1, 1, 0.1]], dtype=float)

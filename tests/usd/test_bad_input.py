@@ -9,10 +9,10 @@ import subprocess
 
 import numpy as np
 import pytest
-from pxr import Sdf, Usd, UsdGeom, Vt
+from pxr import Usd, UsdGeom, Vt
 
 from magicclay.cli import main
-from magicclay.errors import EXIT_BAD_INPUT
+from magicclay.errors import EXIT_BAD_INPUT, InputError
 from tests.usd.helpers import folder_digest, spot_stage
 
 
@@ -118,3 +118,17 @@ def test_read_only_output_folder(tmp_path, capsys):
     locked.mkdir()
     with read_only(locked):
         _run_bad(capsys, tmp_path, ["select", str(stage_path), "--faces", "1-3", "--layer", str(locked / "sel.usda")], "not writable")
+
+
+def test_a_single_time_sample_is_a_static_mesh(tmp_path):
+    """Exporters write a static mesh as one sample; only an animation (several) is refused."""
+    from magicclay.usd.read import check_not_animated
+
+    stage_path, prim = spot_stage(tmp_path)
+    stage = Usd.Stage.Open(str(stage_path))
+    points = UsdGeom.Mesh(stage.GetPrimAtPath(prim)).GetPointsAttr()
+    points.Set(points.Get(), 1.0)
+    check_not_animated(stage, prim)
+    points.Set(points.Get(), 2.0)
+    with pytest.raises(InputError, match="points has 2 time samples"):
+        check_not_animated(stage, prim)
