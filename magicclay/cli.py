@@ -193,6 +193,7 @@ def _add_edit_options(p) -> None:
     p.add_argument("--config", type=Path, help="TOML file overriding EditConfig fields")
     p.add_argument("--json", type=Path, metavar="REPORT", help="write the JSON report here (also on failure)")
     p.add_argument("--preview", type=Path, metavar="DIR", help="write before/after turntables and a loss plot here")
+    p.add_argument("--log", type=Path, metavar="FILE", help="append every iteration's loss terms here, one JSON line each")
     p.add_argument("--resume", action="store_true", help="continue from the checkpoint of an interrupted identical run")
     p.add_argument("--texture-format", choices=("png", "exr"), default="png", help="baked texture: 8-bit sRGB PNG or half linear EXR")
     p.add_argument("--texture-resolution", type=int, help="texels per side of the baked tile (default: the original's density)")
@@ -224,6 +225,7 @@ def _request(args, stage: Path, **extra):
         noise_sigma=args.noise,
         report=args.json,
         preview=args.preview,
+        log=args.log,
         resume=args.resume,
         config=build_config(args.config, args.seed, args.device, args.iterations, args.resolution, args.quality_gate),
         texture_format=args.texture_format,

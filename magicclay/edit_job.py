@@ -18,7 +18,7 @@ import torch
 from magicclay import __version__
 from magicclay.errors import InputError, MagicClayError, QualityGateError
 from magicclay.hybrid.config import EditConfig, load_config
-from magicclay.hybrid.events import ProgressPrinter
+from magicclay.hybrid.events import LossLog, ProgressPrinter
 from magicclay.hybrid.normalize import Normalization
 from magicclay.mesh.quality import measure_quality
 from magicclay.mesh.weld import edge_statistics
@@ -45,6 +45,7 @@ class EditRequest:
     output: Path | None = None
     report: Path | None = None
     preview: Path | None = None
+    log: Path | None = None
     resume: bool = False
     config: EditConfig = field(default_factory=EditConfig)
     label: str | None = None
@@ -153,7 +154,8 @@ def _edit(request: EditRequest) -> dict:
         guidance, provenance = build_guidance(request, edit_input, device)
         checkpoint = history_folder(root_path) / "checkpoints" / f"{_run_key(request, edit_input)}.pt"
         texture = frozen_texture(stage, edit_input)
-        result = run(edit_input, guidance, request.config, [ProgressPrinter()], checkpoint_path=checkpoint,
+        sinks = [ProgressPrinter()] + ([LossLog(request.log)] if request.log is not None else [])
+        result = run(edit_input, guidance, request.config, sinks, checkpoint_path=checkpoint,
                      resume=request.resume, texture=texture)
         label = request.label or request.prompt or (request.reference.stem if request.reference else "edit")
         appearance = Appearance(

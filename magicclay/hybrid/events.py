@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import json
 import sys
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Callable, TextIO
 
 PRINT_EVERY_SECONDS = 2.0
@@ -54,8 +56,10 @@ class LossHistory:
 
 
 class ProgressPrinter:
-    """One line every couple of seconds: iteration (or fit step), losses, faces, speed, ETA.
-    Speed and ETA restart when the run moves from the SDF fit to the iterations."""
+    """Progress on stderr: on a terminal one updating line per phase (tqdm: phase, iteration,
+    ETA, speed, total loss, faces); elsewhere (a farm log, a pipe) a plain line of the same every
+    couple of seconds. Every loss term goes to `LossLog` and the report, not here. Speed and ETA
+    restart when the run moves from the SDF fit to the iterations."""
 
     def __init__(self, stream: TextIO | None = None, every_seconds: float = PRINT_EVERY_SECONDS):
         # None: sys.stderr as it is when a line is written (a host or pytest may swap it).
@@ -64,12 +68,17 @@ class ProgressPrinter:
         self.first_iteration: int | None = None
         self.fitting: bool | None = None
         self.last_print = 0.0
+        self.bar = None
 
     def __call__(self, event: IterationEvent) -> None:
         now = time.monotonic()
         fitting = event.phase == FIT_PHASE
+        stream = self.stream or sys.stderr
         if self.first_iteration is None or fitting != self.fitting:
             self.first_iteration, self.started, self.fitting = event.iteration, now, fitting
+        if stream.isatty():
+            self._update_bar(event, stream)
+            return
         done = event.iteration == event.iterations
         if not done and now - self.last_print < self.every and not event.remeshed:
             return
@@ -78,13 +87,42 @@ class ProgressPrinter:
         steps = event.iteration - self.first_iteration
         rate = steps / elapsed if steps and elapsed > 0 else 0.0
         eta = (event.iterations - event.iteration) / rate if rate > 0 else float("inf")
-        losses = "  ".join(f"{k} {v:.4g}" for k, v in event.losses.items())
-        stream = self.stream or sys.stderr
-        stream.write(
-            f"[{event.phase}] iter {event.iteration}/{event.iterations}  {losses}  faces {event.faces}  "
-            f"{rate:.2f} it/s  ETA {_clock(eta)}\n"
-        )
+        stream.write(f"[{event.phase}] iter {event.iteration}/{event.iterations}  {_headline(event)}  faces {event.faces}  "
+                     f"{rate:.2f} it/s  ETA {_clock(eta)}\n")
         stream.flush()
+
+    def _update_bar(self, event: IterationEvent, stream: TextIO) -> None:
+        from tqdm import tqdm
+
+        if self.bar is None or self.bar.desc != event.phase:
+            if self.bar is not None:
+                self.bar.close()
+            self.bar = tqdm(total=event.iterations, initial=event.iteration - 1, desc=event.phase, file=stream,
+                            dynamic_ncols=True, unit="it", mininterval=0.5)
+        self.bar.set_postfix_str(f"{_headline(event)}  faces {event.faces}", refresh=False)
+        self.bar.update(event.iteration - self.bar.n)
+        if event.iteration == event.iterations:
+            self.bar.close()
+            self.bar = None
+
+
+class LossLog:
+    """Every event as one JSON line (phase, iteration, iterations, faces, vertices, every loss
+    term) appended to a file: `edit --log FILE`, for a farm's log collector or a later plot."""
+
+    def __init__(self, path: Path):
+        self.path = path
+
+    def __call__(self, event: IterationEvent) -> None:
+        with self.path.open("a") as log:
+            log.write(json.dumps({"phase": event.phase, "iteration": event.iteration, "iterations": event.iterations,
+                                  "faces": event.faces, "vertices": event.vertices, "losses": event.losses}) + "\n")
+
+
+def _headline(event: IterationEvent) -> str:
+    """The one loss a progress line shows: the total, or the fit's own term."""
+    name = "total" if "total" in event.losses else next(iter(event.losses), None)
+    return f"{name} {event.losses[name]:.4g}" if name is not None else ""
 
 
 def _clock(seconds: float) -> str:

@@ -31,8 +31,9 @@ def test_reference_edit_writes_valid_layer_and_report(tmp_path, tiny_toml, demo_
     stage, prim, target = demo_stage
     report_path = tmp_path / "report.json"
     argv = ["edit", str(stage), "--reference", str(target), "--config", str(tiny_toml), "--json", str(report_path),
-            "--preview", str(tmp_path / "previews")]
+            "--preview", str(tmp_path / "previews"), "--log", str(tmp_path / "losses.jsonl")]
     assert main(argv) == 0
+    assert len((tmp_path / "losses.jsonl").read_text().splitlines()) > TINY_SETTINGS["schedule"]["iterations"]
     report = json.loads(report_path.read_text())
     assert report["frozen_max_abs_change"] == 0.0 and report["non_manifold_edges"] == 0
     assert report["guidance"] == "reference" and report["iterations"] == 6

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from magicclay.errors import Interrupted, OptimizationError
-from magicclay.hybrid.events import FIT_PHASE, LossHistory, ProgressPrinter
+from magicclay.hybrid.events import FIT_PHASE, LossHistory, LossLog, ProgressPrinter
 from magicclay.hybrid.loop import run
 from magicclay.mesh.weld import edge_statistics
 from tests.hybrid.helpers import cap_input, tiny_config
@@ -51,6 +51,25 @@ def test_fit_steps_are_reported_then_iterations(tmp_path):
     lines = printed.read_text().splitlines()
     assert lines[0].startswith("[fit] iter 1/")
     assert any(line.startswith(("[warmup] iter 1/", "[guided] iter 1/")) for line in lines)
+
+
+def test_a_terminal_gets_one_updating_line_per_phase_and_the_log_every_term(tmp_path):
+    import io
+    import json
+
+    class Terminal(io.StringIO):
+        def isatty(self):
+            return True
+
+    terminal, log = Terminal(), tmp_path / "losses.jsonl"
+    run(cap_input(), _reference_guidance(), tiny_config(), [ProgressPrinter(terminal, every_seconds=0.0), LossLog(log)])
+    shown = terminal.getvalue()
+    assert "\r" in shown and shown.count("\n") <= 3, "fit, warm-up and guided: one line each, redrawn in place"
+    assert "guided" in shown and "total" in shown and "faces" in shown and "guidance_low" not in shown
+    events = [json.loads(line) for line in log.read_text().splitlines()]
+    config = tiny_config()
+    assert len(events) == config.sdf.fit_steps + config.schedule.iterations
+    assert "guidance_low" in events[-1]["losses"] and events[-1]["iteration"] == config.schedule.iterations
 
 
 def test_sigterm_during_the_fit_stops_cleanly():
