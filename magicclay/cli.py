@@ -190,6 +190,11 @@ def _add_edit_options(p) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--resolution", type=int, help="mesh render size (the SDF volume render is capped at 128)")
     p.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
+    p.add_argument("--preset", choices=("draft", "final"),
+                   help="a named schedule under --config and the flags. draft: 200 iterations at 64² with a CPU-sized "
+                        "field, about 1.5 minutes end to end for Spot's head on one core of a 2-core CPU. final (the "
+                        "default): the paper's 10,000 iterations at 512², about 9 s an iteration on that core, so a day; "
+                        "GPU costs not measured yet (docs/benchmarks.md)")
     p.add_argument("--config", type=Path, help="TOML file overriding EditConfig fields")
     p.add_argument("--json", type=Path, metavar="REPORT", help="write the JSON report here (also on failure)")
     p.add_argument("--preview", type=Path, metavar="DIR", help="write before/after turntables and a loss plot here")
@@ -227,7 +232,8 @@ def _request(args, stage: Path, **extra):
         preview=args.preview,
         log=args.log,
         resume=args.resume,
-        config=build_config(args.config, args.seed, args.device, args.iterations, args.resolution, args.quality_gate),
+        config=build_config(args.config, args.seed, args.device, args.iterations, args.resolution, args.quality_gate,
+                            preset=args.preset),
         texture_format=args.texture_format,
         texture_resolution=args.texture_resolution,
         colors=args.colors,

@@ -14,6 +14,7 @@ import numpy as np
 import trimesh
 
 from magicclay.errors import EXIT_OK
+from magicclay.hybrid.config import DRAFT_ITERATIONS, DRAFT_RESOLUTION, DRAFT_SETTINGS
 from magicclay.usd.assets import build_spot_stage, bundled_spot, load_obj
 from magicclay.usd.atomic import temporary_path, write_bytes
 from magicclay.usd.read import read_edit_input
@@ -47,16 +48,11 @@ HORN_SECTIONS = 24
 # The horn-region score: samples per surface and the margin around the selection ball.
 HORN_EVAL_SAMPLES = 20_000
 HORN_EVAL_MARGIN = 0.1
-DEMO_ITERATIONS = 200
-DEMO_RESOLUTION = 64
-# A CPU-sized run of the paper's schedule: a smaller field and fit, a shorter warm-up and
-# more frequent remeshing, so two cores finish in minutes.
-DEMO_SETTINGS = {
-    "schedule": {"warmup_iterations": 40, "roar_every": 20, "checkpoint_every": 100, "lr_tail_iterations": 50},
-    "sdf": {"levels": 12, "log2_table_size": 16, "fit_steps": 200, "fit_batch": 4096, "fit_pool": 1 << 15},
-    "render": {"volume_samples": 32, "sdf_resolution": 64},
-    "loss": {"freeze_samples": 20_000},
-}
+DEMO_ITERATIONS = DRAFT_ITERATIONS
+DEMO_RESOLUTION = DRAFT_RESOLUTION
+# The demo runs the draft preset (magicclay.hybrid.config.PRESETS); its settings without the
+# length and the render size, for tests and experiments that pass those as flags.
+DEMO_SETTINGS = DRAFT_SETTINGS
 
 
 def horn_profile(radius: float = HORN_RADIUS, height: float = HORN_HEIGHT) -> np.ndarray:
@@ -138,12 +134,11 @@ def build_demo_stage(out: Path) -> tuple[Path, str, int]:
 
 def run_demo(out: Path, iterations: int = DEMO_ITERATIONS, resolution: int = DEMO_RESOLUTION) -> int:
     from magicclay.edit_job import EditRequest, build_config, run_edit
-    from magicclay.hybrid.config import apply_overrides
 
     out.mkdir(parents=True, exist_ok=True)
     stage_path, prim, selected = build_demo_stage(out)
     target = write_target(out / "spot_with_horn.obj")
-    config = apply_overrides(build_config(None, seed=0, device="auto", iterations=iterations, resolution=resolution), DEMO_SETTINGS)
+    config = build_config(None, seed=0, device="auto", iterations=iterations, resolution=resolution, preset="draft")
     request = EditRequest(
         stage=stage_path,
         prim=prim,

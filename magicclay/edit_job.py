@@ -73,12 +73,13 @@ class EditRequest:
                              "warm-up, which has no guidance: pass more, or a --config with a shorter [schedule] warmup_iterations")
 
 
-def build_config(config_file: Path | None, seed, device, iterations, resolution, quality_gate: bool = True) -> EditConfig:
-    """The `--config` file with CLI flags on top; `--resolution R` sets the mesh render size and
-    caps the low-resolution SDF render at R; `quality_gate=False` (`--no-quality-gate`) turns the
-    gate off."""
+def build_config(config_file: Path | None, seed, device, iterations, resolution, quality_gate: bool = True,
+                 preset: str | None = None) -> EditConfig:
+    """The `--preset` (magicclay.hybrid.config.PRESETS), then the `--config` file, with CLI flags
+    on top; `--resolution R` sets the mesh render size and caps the low-resolution SDF render at
+    R; `quality_gate=False` (`--no-quality-gate`) turns the gate off."""
     overrides: dict = {"seed": seed, "device": device}
-    config = load_config(config_file, **overrides)
+    config = load_config(config_file, preset=preset, **overrides)
     nested: dict = {}
     if iterations is not None:
         nested["schedule"] = {"iterations": iterations}

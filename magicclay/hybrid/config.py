@@ -222,9 +222,32 @@ def _coerce(current, new, where: str):
     return type(current)(new)
 
 
-def load_config(path: Path | None, **overrides: Any) -> EditConfig:
-    """Defaults, then the TOML file, then keyword overrides (CLI flags) on top."""
+# A CPU-sized run of the paper's schedule: a smaller field and fit, a shorter warm-up and more
+# frequent remeshing, so two cores finish in minutes (the demo's settings).
+DRAFT_SETTINGS = {
+    "schedule": {"warmup_iterations": 40, "roar_every": 20, "checkpoint_every": 100, "lr_tail_iterations": 50},
+    "sdf": {"levels": 12, "log2_table_size": 16, "fit_steps": 200, "fit_batch": 4096, "fit_pool": 1 << 15},
+    "render": {"volume_samples": 32, "sdf_resolution": 64},
+    "loss": {"freeze_samples": 20_000},
+}
+DRAFT_ITERATIONS = 200
+DRAFT_RESOLUTION = 64
+# Named starting points (`--preset`), under the --config file and the flags. final is the
+# paper's schedule (EditConfig's defaults); draft its CPU-sized version at 200 iterations, 64².
+PRESETS = {
+    "final": {},
+    "draft": {**DRAFT_SETTINGS, "schedule": {**DRAFT_SETTINGS["schedule"], "iterations": DRAFT_ITERATIONS},
+              "render": {**DRAFT_SETTINGS["render"], "mesh_resolution": DRAFT_RESOLUTION}},
+}
+
+
+def load_config(path: Path | None, preset: str | None = None, **overrides: Any) -> EditConfig:
+    """Defaults, then the named preset, then the TOML file, then keyword overrides (CLI flags) on top."""
     config = EditConfig()
+    if preset is not None:
+        if preset not in PRESETS:
+            raise InputError(f"--preset {preset}: not one of {', '.join(PRESETS)}")
+        config = apply_overrides(config, PRESETS[preset], where=f"--preset {preset}")
     if path is not None:
         try:
             data = tomllib.loads(Path(path).read_text())

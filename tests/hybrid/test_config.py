@@ -25,6 +25,19 @@ def test_toml_then_flags(tmp_path):
     assert config.seed == 7 and config.schedule.iterations == 50 and config.cameras.fov_deg == (30.0, 60.0)
 
 
+def test_presets_sit_under_the_file_and_the_flags(tmp_path):
+    final, draft = load_config(None, preset="final"), load_config(None, preset="draft")
+    assert final == EditConfig()
+    assert draft.schedule.iterations == 200 and draft.schedule.warmup_iterations == 40
+    assert draft.render.mesh_resolution == 64 and draft.sdf.levels == 12
+    path = tmp_path / "edit.toml"
+    path.write_text("[schedule]\nwarmup_iterations = 10\n")
+    config = load_config(path, preset="draft", seed=5)
+    assert config.schedule.warmup_iterations == 10 and config.schedule.roar_every == 20 and config.seed == 5
+    with pytest.raises(InputError, match="--preset huge: not one of final, draft"):
+        load_config(None, preset="huge")
+
+
 @pytest.mark.parametrize(
     "text, message",
     [
