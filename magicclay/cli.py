@@ -13,6 +13,7 @@ from pathlib import Path
 
 from magicclay import __version__
 from magicclay.errors import EXIT_INTERRUPTED, EXIT_OK, InputError, MagicClayError
+from magicclay.threads import set_openmp_waiting, set_threads
 
 
 def _add_inspect(sub) -> None:
@@ -136,12 +137,18 @@ def _run_revert(args) -> int:
     return EXIT_OK
 
 
+def _add_threads(p) -> None:
+    p.add_argument("--threads", type=int, metavar="N",
+                   help="torch threads (default: OMP_NUM_THREADS when set, else the cores this process may use)")
+
+
 def _add_bench(sub) -> None:
     p = sub.add_parser("bench", help="time the renderer, fields, remesher and optimizer on this machine")
     p.add_argument("--json", type=Path, metavar="FILE", help="also write the results here")
     p.add_argument("--quick", action="store_true", help="small sizes, for a smoke run")
     p.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
     p.add_argument("--only", action="append", default=[], help="suite to run (mesh, render, field, hybrid); repeatable")
+    _add_threads(p)
     p.set_defaults(run=_run_bench)
 
 
@@ -190,6 +197,7 @@ def _add_edit_options(p) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--resolution", type=int, help="mesh render size (the SDF volume render is capped at 128)")
     p.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
+    _add_threads(p)
     p.add_argument("--preset", choices=("draft", "final"),
                    help="a named schedule under --config and the flags. draft: 200 iterations at 64² with a CPU-sized "
                         "field, about 1.5 minutes end to end for Spot's head on one core of a 2-core CPU. final (the "
@@ -294,6 +302,7 @@ def _add_demo(sub) -> None:
     p.add_argument("--out", type=Path, default=Path("magicclay-demo"))
     p.add_argument("--iterations", type=int, default=DEMO_ITERATIONS)
     p.add_argument("--resolution", type=int, default=DEMO_RESOLUTION)
+    _add_threads(p)
     p.set_defaults(run=_run_demo)
 
 
@@ -321,10 +330,15 @@ def join_negative_values(argv: list[str]) -> list[str]:
 
 
 def main(argv: list[str] | None = None) -> int:
+    set_openmp_waiting()
     import magicclay.usd  # noqa: F401  (registers the schema before pxr's registry loads)
 
     parser = build_parser()
     args = parser.parse_args(join_negative_values(sys.argv[1:] if argv is None else argv))
+    if hasattr(args, "threads"):
+        if args.threads is not None and args.threads < 1:
+            parser.error(f"--threads {args.threads}: must be at least 1")
+        set_threads(args.threads)
     try:
         return args.run(args)
     except MagicClayError as exc:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
@@ -19,7 +20,9 @@ def shared_data(*parts: str) -> Path:
 
 
 # One intra-op thread: the suite's tensors are small, where torch's thread pool costs more than
-# it gains, and a 2-core CI machine shared with anything else slows 10x with two threads.
+# it gains, and a 2-core CI machine shared with anything else slows 10x with two threads. The
+# environment says so too, so that the CLI's thread default (magicclay.threads) keeps it.
+os.environ["OMP_NUM_THREADS"] = "1"
 torch.set_num_threads(1)
 
 
