@@ -119,11 +119,15 @@ def _components(triangles: np.ndarray, faces: np.ndarray, joins: np.ndarray | No
     return [faces[labels == label] for label in range(count)]
 
 
+def _unique_edges(triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(E, 2) the sorted edges of triangles (T, 3) and (E,) how many triangles hold each."""
+    edges = np.sort(np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]]), axis=1)
+    return np.unique(edges, axis=0, return_counts=True)
+
+
 def _is_disk(triangles: np.ndarray) -> bool:
     """Connected pieces with Euler characteristic 1 are disks (one boundary, no handle)."""
-    vertices = len(np.unique(triangles))
-    edges = len(np.unique(np.sort(np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]]), axis=1), axis=0))
-    return vertices - edges + len(triangles) == 1
+    return len(np.unique(triangles)) - len(_unique_edges(triangles)[0]) + len(triangles) == 1
 
 
 def _seamed_map(points: np.ndarray, triangles: np.ndarray) -> np.ndarray | None:
@@ -148,8 +152,7 @@ def _cut_seam(points: np.ndarray, triangles: np.ndarray, corners: np.ndarray) ->
     surface pinched at one vertex passes the Euler test of a disk)."""
     used, local = np.unique(triangles, return_inverse=True)
     local = local.reshape(-1, 3)
-    edges = np.sort(np.concatenate([local[:, [0, 1]], local[:, [1, 2]], local[:, [2, 0]]]), axis=1)
-    unique_edges, uses = np.unique(edges, axis=0, return_counts=True)
+    unique_edges, uses = _unique_edges(local)
     on_boundary = np.zeros(len(used), dtype=bool)
     on_boundary[unique_edges[uses == 1].ravel()] = True
     if on_boundary.all() or not on_boundary.any():  # nothing inside to start from, or nowhere to end
