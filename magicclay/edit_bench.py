@@ -26,7 +26,7 @@ WARMUP_ITERATIONS = 2
 def run_benchmarks(quick: bool, device: str) -> dict:
     import magicclay.usd  # noqa: F401  (schema registration before pxr use)
     from magicclay.demo import DEMO_SETTINGS, build_demo_stage, write_target
-    from magicclay.edit_job import EditRequest, build_config, build_guidance
+    from magicclay.edit_job import EditRequest, build_config, plan_and_guidance
     from magicclay.hybrid.loop import run
     from magicclay.usd.bake import frozen_texture
     from magicclay.usd.read import read_edit_input
@@ -45,7 +45,7 @@ def run_benchmarks(quick: bool, device: str) -> dict:
         opened = open_stage(stage)
         edit_input = read_edit_input(opened, prim)
         texture = frozen_texture(opened, edit_input)
-        guidance, _ = build_guidance(request, edit_input, torch.device(device))
+        plan, guidance, _ = plan_and_guidance(request, edit_input, torch.device(device))
         stamps: list[float] = []
 
         def clock(event: IterationEvent) -> None:
@@ -55,7 +55,7 @@ def run_benchmarks(quick: bool, device: str) -> dict:
                 torch.cuda.synchronize()
             stamps.append(time.perf_counter())
 
-        run(edit_input, guidance, config, [clock], texture=texture)
+        run(edit_input, guidance, config, [clock], texture=texture, plan=plan)
     timed = stamps[WARMUP_ITERATIONS:]
     seconds = (timed[-1] - stamps[WARMUP_ITERATIONS - 1]) / len(timed)
     return {f"hybrid_iter_{resolution}_s": seconds, "hybrid_faces": len(edit_input.counts)}

@@ -19,7 +19,7 @@ from magicclay import __version__
 from magicclay.errors import InputError, MagicClayError, QualityGateError
 from magicclay.hybrid.config import EditConfig, load_config
 from magicclay.hybrid.events import LossLog, ProgressPrinter
-from magicclay.hybrid.normalize import Normalization
+from magicclay.hybrid.region import EditPlan, plan_edit
 from magicclay.mesh.quality import measure_quality
 from magicclay.mesh.weld import edge_statistics
 from magicclay.usd.atomic import stage_lock, write_bytes
@@ -152,12 +152,12 @@ def _edit(request: EditRequest) -> dict:
         # Read (again) under the lock: an edit that held it may have stacked a layer meanwhile.
         stage.Reload()
         edit_input = read_edit_input(stage, request.prim, request.selection)
-        guidance, provenance = build_guidance(request, edit_input, device)
+        plan, guidance, provenance = plan_and_guidance(request, edit_input, device)
         checkpoint = history_folder(root_path) / "checkpoints" / f"{_run_key(request, edit_input)}.pt"
         texture = frozen_texture(stage, edit_input)
         sinks = [ProgressPrinter()] + ([LossLog(request.log)] if request.log is not None else [])
         result = run(edit_input, guidance, request.config, sinks, checkpoint_path=checkpoint,
-                     resume=request.resume, texture=texture)
+                     resume=request.resume, texture=texture, plan=plan)
         label = request.label or request.prompt or (request.reference.stem if request.reference else "edit")
         appearance = Appearance(
             color_fn=result.appearance,
@@ -233,9 +233,21 @@ def _run_key(request: EditRequest, edit_input: EditInput) -> str:
     return hashlib.sha256(key.encode()).hexdigest()[:16]
 
 
-def build_guidance(request: EditRequest, edit_input: EditInput, device):
+def plan_and_guidance(request: EditRequest, edit_input: EditInput, device) -> tuple[EditPlan, object, dict]:
+    """The edit's plan (magicclay.hybrid.region: frame, crop, context), its guidance, and the
+    guidance's provenance. A reference takes part in the framing."""
+    target = load_reference_mesh(request.reference, edit_input) if request.reference is not None else None
+    plan = plan_edit(edit_input.surface_mesh(device), request.config,
+                     None if target is None else torch.from_numpy(target[0]).to(device))
+    guidance, provenance = build_guidance(request, plan, device, target)
+    return plan, guidance, provenance
+
+
+def build_guidance(request: EditRequest, plan: EditPlan, device, target: tuple[np.ndarray, np.ndarray] | None = None):
+    """The request's guidance and its provenance; `target` is the reference mesh
+    (`load_reference_mesh`) when the request has one."""
     if request.reference is not None:
-        return _reference_guidance(request, edit_input, device)
+        return _reference_guidance(request, plan, device, target)
     from magicclay.guidance.sds import HIGH_RES, LOW_RES_SDF, SDSGuidance, load_diffusion_model
 
     model = load_diffusion_model(request.model, device, LOW_RES_SDF)
@@ -245,13 +257,16 @@ def build_guidance(request: EditRequest, edit_input: EditInput, device):
     return (low, high), provenance
 
 
-def _reference_guidance(request: EditRequest, edit_input: EditInput, device):
+def _reference_guidance(request: EditRequest, plan: EditPlan, device, target: tuple[np.ndarray, np.ndarray]):
     from magicclay.guidance.reference import IMAGE_SUM, ReferenceGuidance
+    from magicclay.hybrid.region import crop_target
     from magicclay.hybrid.renders import mesh_target_fn
 
-    vertices, faces = load_reference_mesh(request.reference, edit_input)
-    frame = Normalization.fit(torch.from_numpy(edit_input.welded_points))
-    target_fn = mesh_target_fn(frame.to_frame(torch.from_numpy(vertices)).to(device), torch.from_numpy(faces).to(device))
+    vertices = plan.frame.normalization.to_frame(torch.from_numpy(target[0]).to(device))
+    faces = torch.from_numpy(target[1]).to(device)
+    if plan.crop is not None:
+        vertices, faces = crop_target(vertices, faces, request.config.render.volume_bound_radius)
+    target_fn = mesh_target_fn(vertices, faces, plan.context)
     guidance = ReferenceGuidance(
         target_fn, weights=REFERENCE_WEIGHTS, noise_sigma=request.noise_sigma, seed=request.config.seed, reduction=IMAGE_SUM
     )

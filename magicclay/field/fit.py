@@ -114,9 +114,13 @@ def _pool_points(vertices: Tensor, faces: Tensor, config: FitConfig, generator: 
 
 
 def mesh_sdf_samples(vertices: Tensor, faces: Tensor, config: FitConfig = FitConfig(),
-                     generator: torch.Generator | None = None) -> tuple[Tensor, Tensor]:
-    """Pool of training points (P,3) and their signed distances (P,) (negative inside)."""
+                     generator: torch.Generator | None = None, sign_faces: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    """Pool of training points (P,3) and their signed distances (P,) (negative inside).
+    `sign_faces` (G,3) of the same vertices take part in the distances and the inside test but
+    are not sampled (the coarse rest of an asset around a cropped region)."""
     points = _pool_points(vertices, faces, config, generator)
+    if sign_faces is not None:
+        faces = torch.cat([faces, sign_faces.to(faces)])
     clusters = cluster_faces(vertices, faces)
     inside = winding_number(points, vertices, faces, config.winding_beta, clusters) > 0.5
     distance = unsigned_distance(points, vertices, faces, clusters)
@@ -140,14 +144,16 @@ def _eikonal_error(network: SDFNetwork, points: Tensor) -> Tensor:
 
 def fit_sdf_network(vertices: Tensor, faces: Tensor, config: FitConfig = FitConfig(),
                     generator: torch.Generator | None = None,
-                    progress: Callable[[int, int, float], None] | None = None) -> tuple[SDFNetwork, Tensor]:
+                    progress: Callable[[int, int, float], None] | None = None,
+                    sign_faces: Tensor | None = None) -> tuple[SDFNetwork, Tensor]:
     """Fit an `SDFNetwork` to the mesh (vertices (V,3) float32, faces (F,3) int) on their device.
 
     Returns the network (on that device) and the per-step L2 losses (steps,).
-    `progress(step, steps, loss)` is called after every step (1-based).
+    `progress(step, steps, loss)` is called after every step (1-based). `sign_faces`: see
+    `mesh_sdf_samples`.
     """
     vertices = vertices.float()
-    points, targets = mesh_sdf_samples(vertices, faces, config, generator)
+    points, targets = mesh_sdf_samples(vertices, faces, config, generator, sign_faces)
     network = SDFNetwork(config.field).to(vertices.device)
     optimizer = torch.optim.Adam(
         [{"params": network.grid_parameters(), "lr": config.grid_lr},
@@ -176,7 +182,8 @@ def fit_sdf_network(vertices: Tensor, faces: Tensor, config: FitConfig = FitConf
 
 def fit_sdf(vertices: Tensor, faces: Tensor, config: FitConfig = FitConfig(),
             generator: torch.Generator | None = None,
-            progress: Callable[[int, int, float], None] | None = None) -> SDFField:
+            progress: Callable[[int, int, float], None] | None = None,
+            sign_faces: Tensor | None = None) -> SDFField:
     """SDF field of the mesh: the fitted network as frozen bias + a zero-initialised residual."""
-    network, _ = fit_sdf_network(vertices, faces, config, generator, progress)
+    network, _ = fit_sdf_network(vertices, faces, config, generator, progress, sign_faces)
     return SDFField(config.field, bias=SDFOf(network).eval()).to(vertices.device)

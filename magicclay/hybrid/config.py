@@ -64,9 +64,45 @@ class RenderConfig:
 
 @dataclass
 class CameraConfig:
+    """The camera rig. The whole-object orbit (the paper's) uses distance, fov and elevation;
+    region framing (`[region]`) keeps distance and fov but puts the eyes inside a cone of
+    `cone_deg` about the selection's mean normal, with `wide_fraction` of the views
+    `wide_zoom` times further away so the edit is also seen in its context."""
+
     distance: tuple[float, float] = (2.0, 2.5)
     fov_deg: tuple[float, float] = (40.0, 70.0)
     elevation_deg: tuple[float, float] = (-10.0, 90.0)
+    cone_deg: float = 70.0
+    wide_fraction: float = 0.25
+    wide_zoom: float = 2.5
+
+
+FRAMINGS = ("auto", "region", "object")
+
+
+@dataclass
+class RegionConfig:
+    """How an edit is framed (magicclay.hybrid.region). framing: "region" fits the frame, the
+    field and the cameras to the selection (and a reference's part of it) grown by
+    `context_margin` of its radius, and optimises a crop of the selection plus `crop_rings`
+    rings of kept faces, the rest of the asset rendered as an occluding context of at most
+    `context_faces` decimated faces beyond the render bound; "object" frames the whole asset
+    (the paper's setting, and `generate`'s); "auto" picks region when the grown selection's
+    bounding sphere is under `auto_fraction` of the asset's."""
+
+    framing: str = "auto"
+    context_margin: float = 0.5
+    crop_rings: int = 4
+    context_faces: int = 20_000
+    auto_fraction: float = 0.5
+
+    def check(self, where: str) -> None:
+        if self.framing not in FRAMINGS:
+            raise InputError(f"{where}: region.framing {self.framing!r} is not one of {', '.join(FRAMINGS)}")
+        if self.crop_rings < 1:
+            raise InputError(f"{where}: region.crop_rings must be at least 1 (the seam needs a ring of kept faces)")
+        if self.context_margin < 0:
+            raise InputError(f"{where}: region.context_margin must be >= 0")
 
 
 @dataclass
@@ -173,6 +209,7 @@ class EditConfig:
     sdf: FieldSettings = field(default_factory=FieldSettings)
     render: RenderConfig = field(default_factory=RenderConfig)
     cameras: CameraConfig = field(default_factory=CameraConfig)
+    region: RegionConfig = field(default_factory=RegionConfig)
     loss: LossConfig = field(default_factory=LossConfig)
     sdf_optim: SDFOptimConfig = field(default_factory=SDFOptimConfig)
     mesh_optim: MeshOptimConfig = field(default_factory=MeshOptimConfig)
@@ -256,4 +293,6 @@ def load_config(path: Path | None, preset: str | None = None, **overrides: Any) 
         except tomllib.TOMLDecodeError as exc:
             raise InputError(f"--config {path}: not valid TOML ({exc})") from None
         config = apply_overrides(config, data, where=str(path))
-    return apply_overrides(config, {k: v for k, v in overrides.items() if v is not None}, where="options")
+    config = apply_overrides(config, {k: v for k, v in overrides.items() if v is not None}, where="options")
+    config.region.check(str(path) if path is not None else "options")
+    return config

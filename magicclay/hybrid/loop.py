@@ -25,14 +25,14 @@ from magicclay.hybrid import losses
 from magicclay.hybrid.checkpoint import load_checkpoint, save_checkpoint
 from magicclay.hybrid.config import EditConfig
 from magicclay.hybrid.events import FIT_PHASE, EventSink, IterationEvent, LossHistory
-from magicclay.hybrid.normalize import Normalization
+from magicclay.hybrid.region import ContextMesh, EditFrame, EditPlan, plan_edit
 from magicclay.hybrid.renders import RenderSet, render_all
 from magicclay.mesh import SurfaceMesh
 from magicclay.mesh.adjacency import build_adjacency, ring_distance
 from magicclay.mesh.cleanup import smooth_folds
 from magicclay.mesh.optim import MeshAdamConfig, SmoothingSystem, adam_step, init_state, smoothing_system, strip_state
 from magicclay.mesh.roar import RoarConfig, cleanup_flipped_faces, roar_round
-from magicclay.render.camera import CameraRanges, Cameras, sample_cameras
+from magicclay.render.camera import CameraRanges, Cameras, sample_cameras, sample_cone_cameras
 from magicclay.render.mesh_renderer import MeshTexture, texture_colors
 
 # Per-iteration subset of the freeze point pool: the pool is drawn once, each step samples
@@ -99,6 +99,7 @@ def run(
     resume: bool = False,
     camera_fn: Callable[[int, torch.Generator], Cameras] | None = None,
     texture=None,
+    plan: EditPlan | None = None,
 ) -> EditResult:
     """Optimise the selected region of `edit_input` (anything with `surface_mesh(device)` and
     `up_axis`) toward `guidance`: one backend for both SDF renders, or a (low-res, high-res)
@@ -106,28 +107,30 @@ def run(
     of views for reconstruction). `texture` (e.g. `magicclay.usd.bake.FrozenTexture`: uv
     (T,3,2), linear image (H,W,3) row 0 on top, usable (T,) over the input's triangles) draws
     the kept faces in the mesh render, so the appearance field learns the colours around the
-    selection. Deterministic for a given `config.seed` on CPU."""
+    selection. `plan` (magicclay.hybrid.region.plan_edit of the input on the run's device)
+    frames and crops the edit; by default it is made from `config.region`. Deterministic for a
+    given `config.seed` on CPU."""
     started = time.monotonic()
     device = resolve_device(config.device)
     sinks = list(events)
-    original = edit_input.surface_mesh(device)
-    if not (~original.frozen).any():
-        raise OptimizationError("the selection leaves no editable vertex (select a larger region)")
-    frame = Normalization.fit(original.vertices)
+    if plan is None:
+        plan = plan_edit(edit_input.surface_mesh(device), config)
     up_axis = getattr(edit_input, "up_axis", "Y")
+    if camera_fn is None:
+        camera_fn = _camera_rig(config, plan.frame, up_axis)
+    context = plan.context
     stop = _StopFlag()
     with stop.installed():
         look = KeptTexture.of(texture, device)
         if resume and checkpoint_path is not None and checkpoint_path.exists():
-            state = _resume(checkpoint_path, original, frame, config, device)
+            state = _resume(checkpoint_path, plan, config, device)
         else:
-            state = _start(original, frame, config, device, sinks, stop, look)
-        start = replace(original, vertices=frame.to_frame(original.vertices))
-        pool = freeze_pool(start, config)
-        roar = run_roar_config(config, start)
+            state = _start(plan, config, device, sinks, stop, look)
+        pool = freeze_pool(plan.working, config)
+        roar = run_roar_config(config, plan.working)
         while state.iteration < config.schedule.iterations:
             state.iteration += 1
-            event = _step(state, guidance, config, up_axis, pool, camera_fn, look, roar)
+            event = _step(state, guidance, config, pool, camera_fn, look, roar, context)
             state.history(event)
             for sink in sinks:
                 sink(event)
@@ -136,15 +139,30 @@ def run(
                 save_checkpoint(checkpoint_path, state, config)
             if stop.requested:
                 raise Interrupted(f"interrupted at iteration {state.iteration}; checkpoint {checkpoint_path} (use --resume)")
-    return _finish(state, original, frame, config, started, device)
+    return _finish(state, plan, config, started, device)
 
 
-def _start(original: SurfaceMesh, frame: Normalization, config: EditConfig, device, sinks, stop: "_StopFlag",
-           look: "KeptTexture | None") -> _State:
+def _camera_rig(config: EditConfig, frame: EditFrame, up_axis: str) -> Callable[[int, torch.Generator], Cameras]:
+    """The random rig of `config.cameras`: the whole-object orbit, or the cone about the
+    selection's mean normal of a region frame."""
+    ranges, c = _ranges(config), config.cameras
+    if frame.axis is None:
+        return lambda iteration, generator: sample_cameras(config.render.batch, generator, ranges, up_axis=up_axis)
+    axis = frame.axis
+
+    def cameras(iteration: int, generator: torch.Generator) -> Cameras:
+        return sample_cone_cameras(config.render.batch, generator, axis, c.cone_deg, ranges, c.wide_fraction,
+                                   c.wide_zoom, up_axis=up_axis)
+
+    return cameras
+
+
+def _start(plan: EditPlan, config: EditConfig, device, sinks, stop: "_StopFlag", look: "KeptTexture | None") -> _State:
     torch.manual_seed(config.seed)
     generator = torch.Generator(device=device).manual_seed(config.seed)
-    mesh = replace(original, vertices=frame.to_frame(original.vertices))
-    field_ = fit_sdf(mesh.vertices, mesh.faces, fit_config(config), generator, _fit_progress(mesh, sinks, stop))
+    mesh = plan.working
+    vertices, faces, sign_faces = plan.fit_mesh()
+    field_ = fit_sdf(vertices, faces, fit_config(config), generator, _fit_progress(mesh, sinks, stop), sign_faces)
     if look is not None and config.sdf.color_fit_steps > 0:
         points, colors = look.samples(mesh, config.sdf.color_fit_samples, generator)
         fit_colors(field_, points, colors, config, generator, _fit_progress(mesh, sinks, stop, "color_fit"))
@@ -198,21 +216,20 @@ def fit_config(config: EditConfig) -> FitConfig:
     return FitConfig(field=field_config(config), steps=f.fit_steps, surface_batch=f.fit_batch, pool_batch=f.fit_batch, pool_size=f.fit_pool)
 
 
-def _resume(path: Path, original: SurfaceMesh, frame: Normalization, config: EditConfig, device) -> _State:
-    state = _start_shell(original, frame, config, device)
+def _resume(path: Path, plan: EditPlan, config: EditConfig, device) -> _State:
+    state = _start_shell(plan, config, device)
     load_checkpoint(path, state, config)
     return state
 
 
-def _start_shell(original: SurfaceMesh, frame: Normalization, config: EditConfig, device) -> _State:
+def _start_shell(plan: EditPlan, config: EditConfig, device) -> _State:
     """A state with the right structure for a checkpoint to fill (no SDF fit)."""
     generator = torch.Generator(device=device).manual_seed(config.seed)
     bias = SDFOf(SDFNetwork(field_config(config))).eval()
     field_ = SDFField(field_config(config), bias=bias).to(device)
     groups = field_.param_groups(config.sdf_optim.grid_lr, config.sdf_optim.mlp_lr)
     optimizer = torch.optim.Adam(groups, betas=config.sdf_optim.betas, eps=config.sdf_optim.eps)
-    mesh = init_state(replace(original, vertices=frame.to_frame(original.vertices)))
-    return _State(mesh, field_, optimizer, generator, 0, LossHistory())
+    return _State(init_state(plan.working), field_, optimizer, generator, 0, LossHistory())
 
 
 @dataclass
@@ -277,18 +294,15 @@ def freeze_pool(original: SurfaceMesh, config: EditConfig) -> tuple[torch.Tensor
     return torch.cat(points), torch.cat(point_weights)
 
 
-def _step(state: _State, guidance, config: EditConfig, up_axis: str, pool: tuple[torch.Tensor, torch.Tensor], camera_fn,
-          look: "KeptTexture | None", roar: RoarConfig) -> IterationEvent:
+def _step(state: _State, guidance, config: EditConfig, pool: tuple[torch.Tensor, torch.Tensor], camera_fn,
+          look: "KeptTexture | None", roar: RoarConfig, context: ContextMesh | None) -> IterationEvent:
     schedule = config.schedule
     guided = guidance is not None and state.iteration > schedule.warmup_iterations
-    if camera_fn is not None:
-        cameras = camera_fn(state.iteration, state.generator)
-    else:
-        cameras = sample_cameras(config.render.batch, state.generator, _ranges(config), up_axis=up_axis)
+    cameras = camera_fn(state.iteration, state.generator)
     mesh_step = state.iteration - schedule.warmup_iterations
     vertices = state.mesh.vertices.detach().requires_grad_(mesh_step > 0)
     texture = look.on(state.mesh) if look is not None else None
-    renders = render_all(vertices, state.mesh.faces, state.field, cameras, config.render, texture)
+    renders = render_all(vertices, state.mesh.faces, state.field, cameras, config.render, texture, context)
     terms = _loss_terms(state, renders, vertices, cameras, guidance if guided else None, config, pool)
     total = sum(weight * value for weight, value in terms.values())
     if not torch.isfinite(total):
@@ -393,14 +407,15 @@ def run_roar_config(config: EditConfig, start: SurfaceMesh) -> RoarConfig:
                    max_edge_length=roar.max_edge_growth * median)
 
 
-def _finish(state: _State, original: SurfaceMesh, frame: Normalization, config: EditConfig, started: float, device) -> EditResult:
+def _finish(state: _State, plan: EditPlan, config: EditConfig, started: float, device) -> EditResult:
     mesh = strip_state(state.mesh)
+    original, frame = plan.original, plan.frame.normalization
     source = mesh.vertex_attrs["source_index"]
     # Frozen vertices, and editable ones the edit never moved, get the input's bits back (the
     # round trip through the frame is not exact): untouched faces then keep their UVs and normals.
     known = source >= 0
     unmoved = known.clone()
-    unmoved[known] = (mesh.vertices[known] == frame.to_frame(original.vertices)[source[known]]).all(dim=1)
+    unmoved[known] = (mesh.vertices[known] == frame.to_frame(original.vertices[source[known]])).all(dim=1)
     restore = (mesh.frozen & known) | unmoved
     cleaned = smooth_folds(mesh.vertices, mesh.faces, ~mesh.frozen & ~unmoved, config.mesh_optim.fold_cleanup_rounds)
     local = frame.to_local(cleaned)
@@ -412,10 +427,11 @@ def _finish(state: _State, original: SurfaceMesh, frame: Normalization, config: 
             return field_.rgb(frame.to_frame(points.to(device).float())).clamp(0.0, 1.0)
 
     return EditResult(
-        mesh=replace(mesh, vertices=local),
+        mesh=plan.merged(replace(mesh, vertices=local)),
         appearance=appearance,
         history=state.history,
-        stats={"seconds": time.monotonic() - started, "device": str(device), "iterations": state.iteration},
+        stats={"seconds": time.monotonic() - started, "device": str(device), "iterations": state.iteration,
+               "framing": "region" if plan.frame.cropped else "object", "working_faces": plan.working.num_faces},
     )
 
 

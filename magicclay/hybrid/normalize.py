@@ -19,11 +19,13 @@ class Normalization:
     scale: float
 
     @classmethod
-    def fit(cls, points: torch.Tensor) -> "Normalization":
+    def fit(cls, points: torch.Tensor, margin: float = 0.0) -> "Normalization":
+        """The frame whose normalised radius holds the points' bounding sphere (about their
+        box's centre) grown by `margin` of its radius."""
         low, high = points.min(dim=0).values, points.max(dim=0).values
         centre = 0.5 * (low + high)
         radius = (points - centre).norm(dim=1).max().clamp(min=torch.finfo(points.dtype).tiny)
-        return cls(centre=centre, scale=float(NORMALIZED_RADIUS / radius))
+        return cls(centre=centre, scale=float(NORMALIZED_RADIUS / (radius * (1.0 + margin))))
 
     def to_frame(self, points: torch.Tensor) -> torch.Tensor:
         return (points - self.centre.to(points)) * self.scale

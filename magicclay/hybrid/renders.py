@@ -13,6 +13,11 @@ from magicclay.render.camera import Cameras
 from magicclay.render.mesh_renderer import MeshTexture, render_mesh
 from magicclay.render.volume import DEFAULT_PRUNE_WEIGHT, MeshGuidedConfig, render_mesh_guided, render_volume
 
+# The context (magicclay.hybrid.region) is drawn in this flat grey: it has no appearance of its own.
+CONTEXT_GREY = 0.5
+# Images that take the context behind or in front of them.
+COMPOSITED = ("rgb", "normal", "opacity")
+
 
 @dataclass
 class RenderSet:
@@ -24,16 +29,27 @@ class RenderSet:
 
 
 def render_all(vertices: torch.Tensor, faces: torch.Tensor, field: SDFField, cameras: Cameras, config: RenderConfig,
-               texture: MeshTexture | None = None) -> RenderSet:
-    """`texture` colours its faces in the mesh render (the field colours the rest)."""
+               texture: MeshTexture | None = None, context=None) -> RenderSet:
+    """`texture` colours its faces in the mesh render (the field colours the rest). `context`
+    (magicclay.hybrid.region.ContextMesh) is the uneditable rest of a cropped edit: every
+    render shows it, without gradients, in front of or behind what it renders, so pixels where
+    it occludes the edit are the same in all of them."""
     mesh = render_mesh(vertices, faces, cameras, config.mesh_resolution, color_fn=field.rgb, texture=texture)
+    high = low = None
+    if context is not None:
+        high = render_context(context, cameras, config.mesh_resolution)
+        low = render_context(context, cameras, config.sdf_resolution)
+        mesh = depth_composite(mesh, high)
     covered = mesh["face_id"] >= 0
     sdf_low = render_volume(
         field, cameras, config.sdf_resolution, samples_per_ray=config.volume_samples,
         bound_radius=config.volume_bound_radius, prune_weight=DEFAULT_PRUNE_WEIGHT if config.volume_prune else None,
+        max_depth=None if low is None else _stop_before(low, config.guided_spread),
     )
     guided = MeshGuidedConfig(intervals=config.guided_intervals, spread=config.guided_spread)
     sdf_high = render_mesh_guided(field, cameras, mesh["depth"].detach(), covered, guided)
+    if context is not None:
+        sdf_low, sdf_high = over(sdf_low, low), over(sdf_high, high)
     _, directions = cameras.rays(config.sdf_resolution, config.sdf_resolution)
     return RenderSet(
         mesh=mesh,
@@ -44,10 +60,53 @@ def render_all(vertices: torch.Tensor, faces: torch.Tensor, field: SDFField, cam
     )
 
 
-def mesh_target_fn(vertices: torch.Tensor, faces: torch.Tensor):
-    """A reference guidance `target_fn` rendering a target mesh (optimisation frame) like the SDF renders."""
+def render_context(context, cameras: Cameras, resolution: int) -> dict[str, torch.Tensor]:
+    """The context's render (no gradients), flat grey."""
+    with torch.no_grad():
+        images = render_mesh(context.vertices, context.faces, cameras, resolution)
+    images["rgb"] = CONTEXT_GREY * images["opacity"].expand(*images["opacity"].shape[:-1], 3)
+    return images
+
+
+def _stop_before(context: dict[str, torch.Tensor], margin: float) -> torch.Tensor:
+    """(B, H, W) ray distances at which volume rays stop: `margin` before the context's surface,
+    so the SDF's own copy of that surface does not show through it; unbounded where it is absent."""
+    return torch.where(context["face_id"] >= 0, context["depth"] - margin, torch.inf)
+
+
+def over(front: dict[str, torch.Tensor], back: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """`front` composited over `back` (both premultiplied): image + (1 − front opacity) · back."""
+    out = dict(front)
+    remaining = 1.0 - front["opacity"]
+    for key in COMPOSITED:
+        out[key] = front[key] + remaining * back[key].to(front[key])
+    return out
+
+
+def depth_composite(mesh: dict[str, torch.Tensor], context: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """A mesh render combined with the context's render by depth: the context wherever its
+    surface is nearer, the mesh over it elsewhere. Occluded mesh pixels lose their face id (no
+    SDF samples behind the occluder)."""
+    mine = mesh["face_id"] >= 0
+    theirs = context["face_id"] >= 0
+    hidden = theirs & (~mine | (context["depth"] < mesh["depth"]))
+    composited = over(mesh, context)
+    out = dict(mesh)
+    for key in COMPOSITED:
+        out[key] = torch.where(hidden[..., None], context[key].to(mesh[key]), composited[key])
+    out["face_id"] = torch.where(hidden, -1, mesh["face_id"])
+    return out
+
+
+def mesh_target_fn(vertices: torch.Tensor, faces: torch.Tensor, context=None):
+    """A reference guidance `target_fn` rendering a target mesh (optimisation frame) like the SDF
+    renders: over and under the `context` of a cropped edit when there is one."""
 
     def target_fn(cameras: Cameras, resolution: int) -> dict[str, torch.Tensor]:
-        return render_mesh(vertices.to(cameras.eye.device), faces.to(cameras.eye.device), cameras, resolution)
+        device = cameras.eye.device
+        images = render_mesh(vertices.to(device), faces.to(device), cameras, resolution)
+        if context is None:
+            return images
+        return depth_composite(images, render_context(context.to(device), cameras, resolution))
 
     return target_fn

@@ -199,6 +199,57 @@ def sample_cameras(
     )
 
 
+def _cone_directions(axis: Tensor, half_angle: float, batch: int, generator: torch.Generator) -> Tensor:
+    """(B, 3) unit vectors uniform in area on the spherical cap of `half_angle` radians about
+    the unit `axis` (3,); their angles about the axis spread evenly, as `sample_cameras` does."""
+    axis = axis.to(device=generator.device, dtype=torch.float32)
+    helper = torch.zeros_like(axis)
+    helper[int(torch.argmin(axis.abs()))] = 1.0
+    first = torch.linalg.cross(axis, helper, dim=-1)
+    first = first / first.norm()
+    second = torch.linalg.cross(axis, first, dim=-1)
+    cos_theta = 1.0 - (1.0 - math.cos(half_angle)) * torch.rand(batch, generator=generator, device=generator.device)
+    sin_theta = (1.0 - cos_theta.square()).clamp(min=0.0).sqrt()
+    offset = _uniform(0.0, 2.0 * math.pi, 1, generator)
+    phi = offset + torch.arange(batch, device=generator.device, dtype=torch.float32) * (2.0 * math.pi / batch)
+    return (cos_theta[:, None] * axis + sin_theta[:, None] * (torch.cos(phi)[:, None] * first
+                                                               + torch.sin(phi)[:, None] * second))
+
+
+def _orbit_angles(directions: Tensor, up_axis: str) -> tuple[Tensor, Tensor]:
+    """(elevation, azimuth) (B,) radians of `orbit_cameras` whose eyes lie along `directions` (B, 3)."""
+    if up_axis == "Z":
+        to_z = torch.tensor(_Y_TO_Z_UP, device=directions.device, dtype=directions.dtype)
+        directions = directions @ to_z  # the inverse rotation: back to the Y-up rig
+    elevation = torch.asin(directions[:, 1].clamp(-1.0, 1.0))
+    azimuth = torch.remainder(torch.atan2(directions[:, 0], directions[:, 2]), 2.0 * math.pi)
+    return elevation, azimuth
+
+
+def sample_cone_cameras(
+    batch: int,
+    generator: torch.Generator,
+    axis: Tensor,
+    cone_deg: float,
+    ranges: CameraRanges = CameraRanges(),
+    wide_fraction: float = 0.0,
+    wide_zoom: float = 1.0,
+    up_axis: str = "Y",
+) -> Cameras:
+    """`batch` random cameras looking at the origin from inside the cone of `cone_deg` about
+    `axis` (3,): distance and fov uniform in `ranges`, each view `wide_zoom` times further away
+    with probability `wide_fraction` (the region seen in its context)."""
+    directions = _cone_directions(axis, math.radians(cone_deg), batch, generator)
+    elevation, azimuth = _orbit_angles(directions, up_axis)
+    distance = _uniform(*ranges.distance, batch, generator)
+    wide = torch.rand(batch, generator=generator, device=generator.device) < wide_fraction
+    distance = torch.where(wide, distance * wide_zoom, distance)
+    fov_y = torch.deg2rad(_uniform(*ranges.fov_y_deg, batch, generator))
+    return orbit_cameras(
+        elevation, azimuth, distance, fov_y, ranges.near, ranges.far, up_axis, device=generator.device
+    )
+
+
 def to_clip(vertices: Tensor, cameras: Cameras) -> Tensor:
     """(V, 3) world-space points -> (B, V, 4) clip-space homogeneous coordinates."""
     homogeneous = torch.cat([vertices, torch.ones_like(vertices[:, :1])], dim=-1)

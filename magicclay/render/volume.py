@@ -120,7 +120,8 @@ def _ray_interval(origins: Tensor, directions: Tensor, bound_radius: float | Non
 def render_volume(field: SDFField, cameras: Cameras, resolution: int | tuple[int, int],
                   samples_per_ray: int = DEFAULT_SAMPLES_PER_RAY, method: str = NEUS,
                   bound_radius: float | None = None, prune_weight: float | None = None,
-                  generator: torch.Generator | None = None, normal_method: str = "analytic") -> dict[str, Tensor]:
+                  generator: torch.Generator | None = None, normal_method: str = "analytic",
+                  max_depth: Tensor | None = None) -> dict[str, Tensor]:
     """Full-ray volume render of the SDF field at `resolution` (int or (H, W)).
 
     samples_per_ray S points per ray between the entry and exit of the sphere of radius
@@ -128,6 +129,8 @@ def render_volume(field: SDFField, cameras: Cameras, resolution: int | tuple[int
     stratified (one uniform jitter per interval) when a generator is given.
     prune_weight: when set, only intervals whose no-grad weight exceeds it are evaluated with
     gradients (others get α = 0), trading a cheap extra pass for a much smaller graph.
+    max_depth: optional (B, H, W) ray distance at which each ray stops (an occluder in front of
+    the field's surface: the pixel then shows only what lies before it).
     Returns the images described in the module docstring.
     """
     height, width = (resolution, resolution) if isinstance(resolution, int) else resolution
@@ -135,6 +138,9 @@ def render_volume(field: SDFField, cameras: Cameras, resolution: int | tuple[int
     origins, directions = origins.reshape(-1, 3), directions.reshape(-1, 3)
     box = (field.residual.config.grid.box_min, field.residual.config.grid.box_max)
     near, far, hit = _ray_interval(origins, directions, bound_radius, box)
+    if max_depth is not None:
+        far = torch.minimum(far, max_depth.reshape(-1).to(far))
+        hit = hit & (far > near)
     rows = hit.nonzero().squeeze(1)
     origins, directions, near, far = origins[rows], directions[rows], near[rows], far[rows]
     steps = torch.linspace(0.0, 1.0, samples_per_ray, device=origins.device, dtype=origins.dtype)
