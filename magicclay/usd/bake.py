@@ -43,6 +43,10 @@ UDIM_NEW = 1002
 UDIM_DIGITS = 4
 # Tile 1002 is tile 1001 shifted one unit along u.
 DEFAULT_RESOLUTION = 1024
+# Untextured inputs: the kept faces address a block this many texels wide of this linear grey
+# (UsdPreviewSurface's default diffuseColor), beside the atlas of the edited faces.
+NEUTRAL_TEXELS = 8
+UNTEXTURED_GREY = 0.18
 # Tile 1002 takes the original's texel density: xatlas packs the charts at that many texels per
 # unit length and sizes the tile to fit, up to this many texels a side (beyond, the charts are
 # scaled into it and the density ratio in the quality figures shows the loss).
@@ -629,25 +633,26 @@ def _bake_charts(appearance: Appearance, points: np.ndarray, charts: Charts) -> 
 
 
 def bake_untextured(edit_input: EditInput, layout: OutputLayout, appearance: Appearance, stem: str) -> BakeResult:
-    """A new material and texture over a whole-mesh unwrap, or a vertex displayColor."""
+    """A new material and texture, or a vertex displayColor. The texture holds an atlas of the
+    new triangles (the faces the edit made or moved) and, in NEUTRAL_TEXELS columns on its
+    right, a block of UNTEXTURED_GREY that every corner of the kept faces addresses: they keep
+    the plain look of an untextured input, whatever the field holds far from the edit, and a
+    large asset is never unwrapped as a whole."""
     if appearance.colors == "displaycolor":
         return bake_display_color(edit_input, layout, appearance)
-    if (layout.counts != 3).any():
-        result = bake_display_color(edit_input, layout, appearance)
-        result.warnings.append("polygons with more than 3 corners cannot take a triangle atlas; baked displayColor instead")
-        return result
     fmt = appearance.texture_format
     resolution = appearance.texture_resolution or DEFAULT_RESOLUTION
-    triangles, _, _ = triangulate(layout.counts, layout.indices)
-    charts = unwrap(layout.points, triangles, resolution)
+    values, corner_ids, texels = _new_atlas_with_neutral(appearance, layout, resolution)
+    kept = layout.corner_source >= 0
+    indices = np.full(len(layout.corner_source), len(values) - 1, dtype=np.int64)
+    indices[~kept] = corner_ids.ravel()
     name = SPARE_TEXCOORD if BAKED_TEXCOORD in edit_input.primvars else BAKED_TEXCOORD
-    texcoord = PrimvarData(name, Sdf.ValueTypeNames.TexCoord2fArray, UsdGeom.Tokens.faceVarying, 1, charts.values, charts.indices.ravel())
+    texcoord = PrimvarData(name, Sdf.ValueTypeNames.TexCoord2fArray, UsdGeom.Tokens.faceVarying, 1, values, indices)
     file_name = f"{stem}.{fmt}"
-    texels = _bake_charts(appearance, layout.points, charts)
     result = BakeResult(
-        figures=charts.figures(layout.points),
+        figures=texels.figures,
         primvars={name: texcoord},
-        textures=[TextureFile(name=file_name, format=fmt, texels=texels)],
+        textures=[TextureFile(name=file_name, format=fmt, texels=texels.image)],
         texture_file=f"./{file_name}",
         source_color_space=SOURCE_COLOR_SPACE[FORMAT_ENCODING[fmt]],
         new_material=_material_path(edit_input.prim_path, stem),
@@ -655,6 +660,29 @@ def bake_untextured(edit_input: EditInput, layout: OutputLayout, appearance: App
     if edit_input.material_binding is not None:
         result.warnings.append(f"{edit_input.material_binding} has no diffuse texture; bound a new baked material instead")
     return result
+
+
+@dataclass
+class _Baked:
+    image: np.ndarray
+    figures: dict
+
+
+def _new_atlas_with_neutral(appearance: Appearance, layout: OutputLayout, resolution: int) -> tuple[np.ndarray, np.ndarray, _Baked]:
+    """(uv values (U+1, 2) whose last entry is the neutral block's centre, the new triangles'
+    corner indices (M, 3), the baked tile and the atlas figures)."""
+    if not len(layout.new_triangles):
+        image = np.full((resolution, NEUTRAL_TEXELS, 3), UNTEXTURED_GREY, dtype=np.float32)
+        return np.array([[0.5, 0.5]], dtype=np.float32), np.zeros((0, 3), dtype=np.int64), _Baked(image, {})
+    charts = unwrap(layout.points, layout.new_triangles, resolution)
+    width, height = charts.size
+    squeezed = replace(charts, values=charts.values * np.array([width / (width + NEUTRAL_TEXELS), 1.0], dtype=np.float32),
+                       size=(width + NEUTRAL_TEXELS, height))
+    image = _bake_charts(appearance, layout.points, squeezed)
+    image[:, width:] = UNTEXTURED_GREY
+    neutral_centre = (width + NEUTRAL_TEXELS / 2) / (width + NEUTRAL_TEXELS)
+    values = np.concatenate([squeezed.values, np.array([[neutral_centre, 0.5]], dtype=np.float32)])
+    return values, charts.indices, _Baked(image, charts.figures(layout.points))
 
 
 def _material_path(mesh_path: str, stem: str) -> str:

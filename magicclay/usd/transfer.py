@@ -24,8 +24,9 @@ class OutputLayout:
 
     points (N', 3) float32; point_source (N',) original point index or -1 for new points;
     vertex_point (V,) output point of each mesh vertex; counts/indices the output topology;
-    kept_faces (K,) original polygons kept verbatim, which are output faces [0, K);
-    new_triangles (M, 3) mesh faces output as faces [K, K+M); face_source (K+M,) the original
+    kept_faces (K,) original polygons kept verbatim; new_triangles (M, 3) mesh faces (output
+    points); the output lists both in the order of their original polygons, each new triangle
+    where the polygon it came from was (new triangles in their own order); face_source (K+M,) the original
     polygon each output face keeps or inherits from; new_parent_triangle (M,) input triangle ids;
     corner_source (C',) the input face-vertex each output corner copies, -1 on new triangles.
     """

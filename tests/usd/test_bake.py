@@ -11,7 +11,7 @@ from pxr import Sdf, Usd, UsdGeom, UsdShade, UsdSkel, Vt
 from magicclay.mesh.charts import uv_stretch
 from magicclay.render.raster import texture
 from magicclay.usd.assets import build_stage, load_obj
-from magicclay.usd.bake import Appearance, asset_bytes, bake_texels, dilate, frozen_texture, read_texels, texel_density, unwrap
+from magicclay.usd.bake import NEUTRAL_TEXELS, UNTEXTURED_GREY, Appearance, asset_bytes, bake_texels, dilate, frozen_texture, read_texels, texel_density, unwrap
 from magicclay.usd.commit import commit_edit
 from magicclay.usd.read import read_edit_input
 from magicclay.usd.selection import faces_in_sphere
@@ -173,8 +173,14 @@ def test_untextured_mesh_gets_a_baked_exr_material(tmp_path):
     (path,) = tile_paths(stage, texture_path).values()
     texels, spec = linear_texels(path)
     assert str(spec.format) == "half" and spec.get_string_attribute("oiio:ColorSpace") == "lin_rec709_scene"
-    every_face = np.ones(len(UsdGeom.Mesh(stage.GetPrimAtPath(prim)).GetFaceVertexCountsAttr().Get()), dtype=bool)
-    assert field_psnr_on_faces(stage, prim, every_face, texels, (0.0, 0.0)) >= MIN_FIELD_PSNR_DB
+    mesh = UsdGeom.Mesh(stage.GetPrimAtPath(prim))
+    st = UsdGeom.PrimvarsAPI(mesh).GetPrimvar("st")
+    values, corner_ids = np.asarray(st.Get()), np.asarray(st.GetIndices()).reshape(-1, 3)
+    kept = (corner_ids == len(values) - 1).all(axis=1)
+    assert kept.any() and not kept.all()
+    assert field_psnr_on_faces(stage, prim, ~kept, texels, (0.0, 0.0)) >= MIN_FIELD_PSNR_DB
+    assert values[-1][0] > 1.0 - NEUTRAL_TEXELS / texels.shape[1]
+    np.testing.assert_allclose(texels[:, -NEUTRAL_TEXELS:], UNTEXTURED_GREY, atol=1e-3)
     assert check_mesh(stage, prim) == []
 
 
