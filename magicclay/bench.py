@@ -16,6 +16,7 @@ SUITES = {
     "render": "magicclay.render.bench",
     "field": "magicclay.field.bench",
     "hybrid": "magicclay.edit_bench",  # the whole optimisation on Spot, so it lives beside edit_job
+    "region": "magicclay.region_bench",  # a small selection on a large asset against the same on a small one
 }
 
 

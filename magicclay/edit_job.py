@@ -20,7 +20,7 @@ from magicclay.errors import InputError, MagicClayError, QualityGateError
 from magicclay.hybrid.config import EditConfig, load_config
 from magicclay.hybrid.events import LossLog, ProgressPrinter
 from magicclay.hybrid.region import EditPlan, plan_edit
-from magicclay.mesh.quality import measure_quality
+from magicclay.mesh.quality import measure_quality, near_region
 from magicclay.mesh.weld import edge_statistics
 from magicclay.usd.atomic import stage_lock, write_bytes
 from magicclay.usd.history import history_folder
@@ -182,7 +182,7 @@ def _edit(request: EditRequest) -> dict:
         **_counts(edit_input, result.mesh),
         "faces_after": committed.summary.faces,
         "frozen_max_abs_change": _frozen_change(edit_input, committed.root_path),
-        "non_manifold_edges": edge_statistics(result.mesh.faces.cpu())["non_manifold_edges"],
+        "non_manifold_edges": edge_statistics(near_region(result.mesh)[0].faces.cpu())["non_manifold_edges"],
         "device": result.stats["device"],
         "optimize_seconds": round(result.stats["seconds"], 3),
         "written": {"new_points": committed.summary.new_points, "new_faces": committed.summary.new_faces,

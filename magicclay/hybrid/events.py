@@ -108,7 +108,7 @@ class ProgressPrinter:
 
 class LossLog:
     """Every event as one JSON line (phase, iteration, iterations, faces, vertices, every loss
-    term) appended to a file: `edit --log FILE`, for a farm's log collector or a later plot."""
+    term, the Unix time it was logged) appended to a file: `edit --log FILE`, for a farm's log collector or a later plot."""
 
     def __init__(self, path: Path):
         self.path = path
@@ -116,7 +116,8 @@ class LossLog:
     def __call__(self, event: IterationEvent) -> None:
         with self.path.open("a") as log:
             log.write(json.dumps({"phase": event.phase, "iteration": event.iteration, "iterations": event.iterations,
-                                  "faces": event.faces, "vertices": event.vertices, "losses": event.losses}) + "\n")
+                                  "faces": event.faces, "vertices": event.vertices, "losses": event.losses,
+                                  "time": round(time.time(), 4)}) + "\n")
 
 
 def _headline(event: IterationEvent) -> str:

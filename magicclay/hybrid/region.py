@@ -20,7 +20,7 @@ import torch
 from magicclay.errors import OptimizationError
 from magicclay.hybrid.config import FRAMINGS, EditConfig
 from magicclay.hybrid.normalize import Normalization
-from magicclay.mesh.surface import SurfaceMesh
+from magicclay.mesh.surface import SurfaceMesh, sub_mesh
 
 AUTO, REGION, OBJECT = FRAMINGS
 # Below this length the selection's area-weighted mean normal has no direction (a closed or
@@ -110,19 +110,6 @@ def crop_mesh(mesh: SurfaceMesh, config: EditConfig) -> Crop:
     working = sub_mesh(mesh, in_crop)
     context = context_mesh(mesh.vertices, mesh.faces[~in_crop], config)
     return Crop(working, context, in_crop)
-
-
-def sub_mesh(mesh: SurfaceMesh, keep: torch.Tensor) -> SurfaceMesh:
-    """The faces `keep` (F,) of `mesh` with their vertices, compacted, attribute rows kept."""
-    faces = mesh.faces[keep]
-    used, compact = torch.unique(faces, return_inverse=True)
-    return SurfaceMesh(
-        vertices=mesh.vertices[used],
-        faces=compact.reshape(faces.shape),
-        frozen=mesh.frozen[used],
-        vertex_attrs={k: v[used] for k, v in mesh.vertex_attrs.items()},
-        face_attrs={k: v[keep] for k, v in mesh.face_attrs.items()},
-    )
 
 
 def context_mesh(vertices: torch.Tensor, faces: torch.Tensor, config: EditConfig) -> ContextMesh:

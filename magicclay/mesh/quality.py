@@ -29,8 +29,9 @@ import torch
 
 from magicclay.mesh.adjacency import build_adjacency
 from magicclay.mesh.geometry import face_normals, triangle_corners
-from magicclay.mesh.surface import SurfaceMesh
+from magicclay.mesh.surface import SurfaceMesh, sub_mesh
 
+SOURCE = "source_index"
 FOLD_ANGLE_DEG = 60.0
 SLIVER_ANGLE_DEG = 10.0
 RIDGE_PERCENTILE = 0.95
@@ -60,11 +61,12 @@ def measure_quality(result: SurfaceMesh, original: SurfaceMesh) -> MeshQuality:
     """Figures of the edited `result` against the `original` it came from (same frozen set:
     the frozen vertices of both are the selection's border and everything outside)."""
     with torch.no_grad():
+        if not (~result.frozen).any():
+            return MeshQuality(0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+        result, original = _near_regions(result, original)
         vertices = result.vertices.detach().double()
         region = ~result.frozen[result.faces].all(dim=1)
         count = int(region.sum())
-        if count == 0:
-            return MeshQuality(0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
         crossing = self_intersecting_faces(vertices, result.faces, region)
         angles, edges, edge_region = dihedral_angles(vertices, result.faces, region)
         ridge = seam_ridge(result, angles, edges, edge_region, original)
@@ -80,6 +82,31 @@ def measure_quality(result: SurfaceMesh, original: SurfaceMesh) -> MeshQuality:
             input_folded_edges=_fraction(input_angles[input_edge_region] > FOLD_ANGLE_DEG),
             input_slivers=_fraction(min_corner_angles(input_vertices, original.faces)[input_region] < SLIVER_ANGLE_DEG),
         )
+
+
+def near_region(mesh: SurfaceMesh) -> tuple[SurfaceMesh, torch.Tensor]:
+    """The faces of `mesh` whose bounding boxes overlap the box of its region (the faces with
+    an editable vertex), and the vertex ids (U,) they keep: every face a region face can cross
+    or share an edge with, found in one O(F) pass, so a small edit of a large asset is judged
+    on its neighbourhood."""
+    corners = mesh.vertices[mesh.faces]
+    low, high = corners.amin(dim=1), corners.amax(dim=1)
+    region = ~mesh.frozen[mesh.faces].all(dim=1)
+    region_low, region_high = low[region].amin(dim=0), high[region].amax(dim=0)
+    near = ((high >= region_low) & (low <= region_high)).all(dim=1)
+    used = torch.unique(mesh.faces[near])
+    return sub_mesh(mesh, near), used
+
+
+def _near_regions(result: SurfaceMesh, original: SurfaceMesh) -> tuple[SurfaceMesh, SurfaceMesh]:
+    """`near_region` of both meshes, the result's source indices renumbered into the original's part."""
+    result_part, result_used = near_region(result)
+    original_part, used = near_region(original)
+    renumber = torch.full((original.num_vertices,), -1, dtype=torch.long, device=original.device)
+    renumber[used] = torch.arange(len(used), device=original.device)
+    source = result_part.vertex_attrs.get(SOURCE, result_used)
+    result_part.vertex_attrs[SOURCE] = torch.where(source >= 0, renumber[source.clamp(min=0)], -1)
+    return result_part, original_part
 
 
 def _fraction(flags: torch.Tensor) -> float:
@@ -134,7 +161,7 @@ def seam_ridge(result: SurfaceMesh, angles: torch.Tensor, edges: torch.Tensor, e
     border = edge_region & result.frozen[edges].any(dim=1)
     if not border.any():
         return 0.0
-    source = result.vertex_attrs.get("source_index", torch.arange(result.num_vertices, device=result.device))
+    source = result.vertex_attrs.get(SOURCE, torch.arange(result.num_vertices, device=result.device))
     ends = edges[border]
     kept = result.frozen[ends]
     reference = torch.where(kept, sharpest_in[source[ends].clamp(min=0)], torch.zeros_like(angles[border])[:, None]).amax(dim=1)

@@ -65,3 +65,16 @@ def frozen_from_selection(faces: torch.Tensor, selected: torch.Tensor, num_verti
     frozen = torch.zeros(num_vertices, dtype=torch.bool, device=faces.device)
     frozen[faces[~selected].reshape(-1)] = True
     return frozen
+
+
+def sub_mesh(mesh: SurfaceMesh, keep: torch.Tensor) -> SurfaceMesh:
+    """The faces `keep` (F,) of `mesh` with their vertices, compacted, attribute rows kept."""
+    faces = mesh.faces[keep]
+    used, compact = torch.unique(faces, return_inverse=True)
+    return SurfaceMesh(
+        vertices=mesh.vertices[used],
+        faces=compact.reshape(faces.shape),
+        frozen=mesh.frozen[used],
+        vertex_attrs={k: v[used] for k, v in mesh.vertex_attrs.items()},
+        face_attrs={k: v[keep] for k, v in mesh.face_attrs.items()},
+    )
