@@ -184,6 +184,8 @@ def _edit(request: EditRequest) -> dict:
         "frozen_max_abs_change": _frozen_change(edit_input, committed.root_path),
         "non_manifold_edges": edge_statistics(near_region(result.mesh)[0].faces.cpu())["non_manifold_edges"],
         "device": result.stats["device"],
+        "framing": result.stats["framing"],
+        "working_faces": result.stats["working_faces"],
         "optimize_seconds": round(result.stats["seconds"], 3),
         "written": {"new_points": committed.summary.new_points, "new_faces": committed.summary.new_faces,
                     "transferred": committed.summary.transferred, "blocked": committed.summary.blocked},
@@ -197,8 +199,9 @@ def _edit(request: EditRequest) -> dict:
 
         before = edit_input.surface_mesh()
         after = mesh_to_device(result.mesh, "cpu")
+        region = (plan.frame.normalization, plan.frame.axis.cpu()) if plan.frame.axis is not None else None
         previews = write_previews(request.preview, before, after, result.history, edit_input.up_axis,
-                                  appearance=result.appearance, texture=texture)
+                                  appearance=result.appearance, texture=texture, region=region)
         report["previews"] = [str(p) for p in previews]
     return report
 

@@ -14,7 +14,7 @@ from magicclay.hybrid.loop import KeptTexture
 from magicclay.hybrid.normalize import Normalization
 from magicclay.mesh import SurfaceMesh
 from magicclay.mesh.geometry import face_areas
-from magicclay.render.camera import orbit_cameras
+from magicclay.render.camera import cameras_along, cone_directions, orbit_cameras
 from magicclay.render.mesh_renderer import render_mesh
 
 TURNTABLE_VIEWS = 6
@@ -22,6 +22,7 @@ TURNTABLE_RESOLUTION = 256
 TURNTABLE_ELEVATION_DEG = 20.0
 TURNTABLE_DISTANCE = 1.8
 TURNTABLE_FOV_DEG = 45.0
+REGION_VIEW_TILT_DEG = 35.0
 BACKGROUND = 1.0
 LIGHT = (0.3, 0.8, 0.5)
 AMBIENT = 0.25
@@ -32,21 +33,27 @@ EDIT_TINT = np.array([1.0, 0.55, 0.25])
 def turntable(mesh: SurfaceMesh, frame: Normalization, up_axis: str, views: int = TURNTABLE_VIEWS,
               resolution: int = TURNTABLE_RESOLUTION, face_colors: torch.Tensor | None = None,
               color_fn: Callable[[torch.Tensor], torch.Tensor] | None = None,
-              texture: KeptTexture | None = None) -> np.ndarray:
-    """(resolution, views·resolution, 3) float image in [0, 1]: Lambert-shaded views around the mesh.
+              texture: KeptTexture | None = None, axis: torch.Tensor | None = None) -> np.ndarray:
+    """(resolution, views·resolution, 3) float image in [0, 1]: Lambert-shaded views around the mesh,
+    or, with an `axis` (3,) in the frame (a region edit's mean normal), around that axis
+    REGION_VIEW_TILT_DEG off it, so every view sees the edited side.
 
     Base colour: white, or `face_colors` (F, 3), or the edit's look: `color_fn` (local points ->
     linear RGB, the appearance field) with `texture` on the kept faces."""
     vertices = frame.to_frame(mesh.vertices.detach().float())
     azimuth = torch.arange(views, dtype=torch.float32) * (2 * math.pi / views)
-    cameras = orbit_cameras(
-        elevation=torch.full((views,), math.radians(TURNTABLE_ELEVATION_DEG)),
-        azimuth=azimuth,
-        distance=TURNTABLE_DISTANCE,
-        fov_y=math.radians(TURNTABLE_FOV_DEG),
-        up_axis=up_axis,
-        device=vertices.device,
-    )
+    if axis is None:
+        cameras = orbit_cameras(
+            elevation=torch.full((views,), math.radians(TURNTABLE_ELEVATION_DEG)),
+            azimuth=azimuth,
+            distance=TURNTABLE_DISTANCE,
+            fov_y=math.radians(TURNTABLE_FOV_DEG),
+            up_axis=up_axis,
+            device=vertices.device,
+        )
+    else:
+        directions = cone_directions(axis.float().cpu(), torch.full((views,), math.radians(REGION_VIEW_TILT_DEG)), azimuth)
+        cameras = cameras_along(directions, TURNTABLE_DISTANCE, math.radians(TURNTABLE_FOV_DEG), up_axis=up_axis)
     field = (lambda points: color_fn(frame.to_local(points))) if color_fn is not None else None
     with torch.no_grad():
         out = render_mesh(vertices, mesh.faces, cameras, resolution, color_fn=field,
@@ -120,18 +127,21 @@ def loss_plot(history: LossHistory, path: Path) -> None:
 
 
 def write_previews(folder: Path, before: SurfaceMesh, after: SurfaceMesh, history: LossHistory, up_axis: str,
-                   appearance: Callable[[torch.Tensor], torch.Tensor] | None = None, texture=None) -> list[Path]:
+                   appearance: Callable[[torch.Tensor], torch.Tensor] | None = None, texture=None,
+                   region: tuple[Normalization, torch.Tensor] | None = None) -> list[Path]:
     """before.png, after.png, density.png, losses.png in `folder`; with the edit's
-    `appearance` (and the input's `texture`, e.g. `FrozenTexture`) also after_color.png."""
-    frame = Normalization.fit(before.vertices.float())
+    `appearance` (and the input's `texture`, e.g. `FrozenTexture`) also after_color.png.
+    `region` (a region edit's frame and mean normal) frames the views on the edit."""
+    frame, axis = region if region is not None else (Normalization.fit(before.vertices.float()), None)
+    views = {"up_axis": up_axis, "axis": axis}
     paths = {
-        "before.png": turntable(before, frame, up_axis, face_colors=region_colors(before)),
-        "after.png": turntable(after, frame, up_axis, face_colors=region_colors(after)),
-        "density.png": turntable(after, frame, up_axis, face_colors=density_colors(after)),
+        "before.png": turntable(before, frame, face_colors=region_colors(before), **views),
+        "after.png": turntable(after, frame, face_colors=region_colors(after), **views),
+        "density.png": turntable(after, frame, face_colors=density_colors(after), **views),
     }
     if appearance is not None:
         kept = KeptTexture.of(texture, after.device)
-        paths["after_color.png"] = turntable(after, frame, up_axis, color_fn=appearance, texture=kept)
+        paths["after_color.png"] = turntable(after, frame, color_fn=appearance, texture=kept, **views)
     written = []
     for name, image in paths.items():
         write_png(folder / name, image)

@@ -9,7 +9,8 @@ EDIT_ITERATIONS iterations and one thread. Keys:
 * hybrid_iter_scale_ratio: seconds per guided iteration, large over small;
 * edit_peak_rss_ratio: peak resident memory of the whole edit process, large over small;
 * edit_seconds_scale_ratio: wall time of the whole edit (read, fit, loop, bake, write, validate);
-* read_write_2m_s: reading a 2,000,000-triangle stage and committing an edit of a small patch.
+* read_write_2m_s: reading a 2,000,000-triangle stage and committing an edit of a small patch;
+* read_write_linearity: its seconds per face over those of a 500,000-triangle grid (1 = linear).
 
 Quick mode shrinks the large asset to 93,696 faces and the edits to a few iterations.
 """
@@ -48,7 +49,9 @@ def run_benchmarks(quick: bool, device: str) -> dict:
         large = build_cheek_case(out / "large", QUICK_LARGE_FACES if quick else LARGE_FACES, selected)
         small = build_cheek_case(out / "small", 0, selected)
         runs = {name: _timed_edit(case, out / name, quick, device) for name, case in (("large", large), ("small", small))}
-        grid = _read_write_grid(out / "grid", QUICK_GRID_SIDE if quick else GRID_SIDE)
+        side = QUICK_GRID_SIDE if quick else GRID_SIDE
+        grid = _read_write_grid(out / "grid", side)
+        quarter = _read_write_grid(out / "grid-quarter", side // 2)
     big, little = runs["large"], runs["small"]
     return {
         "region_large_faces": large.faces,
@@ -64,6 +67,8 @@ def run_benchmarks(quick: bool, device: str) -> dict:
         "region_large_peak_rss_gb": big["peak_rss_gb"],
         "region_small_peak_rss_gb": little["peak_rss_gb"],
         f"read_write_{'quick' if quick else '2m'}_s": grid,
+        # Seconds per face at four times the faces over seconds per face at a quarter: 1 is linear.
+        "read_write_linearity": (grid / quarter) / 4.0,
     }
 
 

@@ -199,31 +199,28 @@ def sample_cameras(
     )
 
 
-def _cone_directions(axis: Tensor, half_angle: float, batch: int, generator: torch.Generator) -> Tensor:
-    """(B, 3) unit vectors uniform in area on the spherical cap of `half_angle` radians about
-    the unit `axis` (3,); their angles about the axis spread evenly, as `sample_cameras` does."""
-    axis = axis.to(device=generator.device, dtype=torch.float32)
+def cone_directions(axis: Tensor, theta: Tensor, phi: Tensor) -> Tensor:
+    """(B, 3) unit vectors at angles `theta` (B,) from the unit `axis` (3,) and `phi` (B,) about
+    it (radians), phi measured from a fixed vector perpendicular to the axis."""
+    axis = axis.to(theta)
     helper = torch.zeros_like(axis)
     helper[int(torch.argmin(axis.abs()))] = 1.0
     first = torch.linalg.cross(axis, helper, dim=-1)
     first = first / first.norm()
     second = torch.linalg.cross(axis, first, dim=-1)
-    cos_theta = 1.0 - (1.0 - math.cos(half_angle)) * torch.rand(batch, generator=generator, device=generator.device)
-    sin_theta = (1.0 - cos_theta.square()).clamp(min=0.0).sqrt()
-    offset = _uniform(0.0, 2.0 * math.pi, 1, generator)
-    phi = offset + torch.arange(batch, device=generator.device, dtype=torch.float32) * (2.0 * math.pi / batch)
-    return (cos_theta[:, None] * axis + sin_theta[:, None] * (torch.cos(phi)[:, None] * first
-                                                               + torch.sin(phi)[:, None] * second))
+    around = torch.cos(phi)[:, None] * first + torch.sin(phi)[:, None] * second
+    return torch.cos(theta)[:, None] * axis + torch.sin(theta)[:, None] * around
 
 
-def _orbit_angles(directions: Tensor, up_axis: str) -> tuple[Tensor, Tensor]:
-    """(elevation, azimuth) (B,) radians of `orbit_cameras` whose eyes lie along `directions` (B, 3)."""
+def cameras_along(directions: Tensor, distance, fov_y, near: float = 0.1, far: float = 100.0,
+                  up_axis: str = "Y") -> Cameras:
+    """`orbit_cameras` looking at the origin from `distance` along the unit `directions` (B, 3)."""
     if up_axis == "Z":
         to_z = torch.tensor(_Y_TO_Z_UP, device=directions.device, dtype=directions.dtype)
         directions = directions @ to_z  # the inverse rotation: back to the Y-up rig
     elevation = torch.asin(directions[:, 1].clamp(-1.0, 1.0))
     azimuth = torch.remainder(torch.atan2(directions[:, 0], directions[:, 2]), 2.0 * math.pi)
-    return elevation, azimuth
+    return orbit_cameras(elevation, azimuth, distance, fov_y, near, far, up_axis, device=directions.device)
 
 
 def sample_cone_cameras(
@@ -239,15 +236,16 @@ def sample_cone_cameras(
     """`batch` random cameras looking at the origin from inside the cone of `cone_deg` about
     `axis` (3,): distance and fov uniform in `ranges`, each view `wide_zoom` times further away
     with probability `wide_fraction` (the region seen in its context)."""
-    directions = _cone_directions(axis, math.radians(cone_deg), batch, generator)
-    elevation, azimuth = _orbit_angles(directions, up_axis)
+    # Uniform in area on the cap: cos θ uniform in [cos cone, 1]; φ spread evenly, as in sample_cameras.
+    cos_theta = 1.0 - (1.0 - math.cos(math.radians(cone_deg))) * torch.rand(batch, generator=generator, device=generator.device)
+    offset = _uniform(0.0, 2.0 * math.pi, 1, generator)
+    phi = offset + torch.arange(batch, device=generator.device, dtype=torch.float32) * (2.0 * math.pi / batch)
+    directions = cone_directions(axis.to(generator.device), torch.acos(cos_theta.clamp(-1.0, 1.0)), phi)
     distance = _uniform(*ranges.distance, batch, generator)
     wide = torch.rand(batch, generator=generator, device=generator.device) < wide_fraction
     distance = torch.where(wide, distance * wide_zoom, distance)
     fov_y = torch.deg2rad(_uniform(*ranges.fov_y_deg, batch, generator))
-    return orbit_cameras(
-        elevation, azimuth, distance, fov_y, ranges.near, ranges.far, up_axis, device=generator.device
-    )
+    return cameras_along(directions, distance, fov_y, ranges.near, ranges.far, up_axis)
 
 
 def to_clip(vertices: Tensor, cameras: Cameras) -> Tensor:

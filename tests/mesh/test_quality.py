@@ -78,3 +78,34 @@ def test_min_corner_angles():
     angles = min_corner_angles(vertices, torch.tensor([[0, 1, 2], [0, 1, 3]]))
     assert math.isclose(float(angles[0]), 45.0, rel_tol=1e-9)
     assert math.isclose(float(angles[1]), math.degrees(math.atan(0.1)), rel_tol=1e-6)
+
+
+def test_far_geometry_does_not_change_the_figures():
+    """The figures judge the region's neighbourhood (`near_region`): a distant sphere appended
+    to the mesh changes nothing, a crossing face inside the region's box is still found."""
+    original = grid_mesh(8, dtype=torch.float64)
+    centre = original.vertices[:, :2] - 0.5
+    original.frozen = ~(centre.abs().amax(dim=1) < 0.3)
+    result = SurfaceMesh(original.vertices.clone(), original.faces, original.frozen.clone(), {}, {})
+    result.vertices[~original.frozen, 2] = 0.05 * torch.rand(int((~original.frozen).sum()), generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    far = icosphere(2, dtype=torch.float64)
+    far.vertices += 10.0
+    far.frozen[:] = True
+
+    def with_far(mesh: SurfaceMesh) -> SurfaceMesh:
+        offset = mesh.num_vertices
+        return SurfaceMesh(torch.cat([mesh.vertices, far.vertices]), torch.cat([mesh.faces, far.faces + offset]),
+                           torch.cat([mesh.frozen, far.frozen]), {}, {})
+
+    assert measure_quality(with_far(result), with_far(original)) == measure_quality(result, original)
+    spike = result.vertices[~result.frozen][0].clone()
+    blade = torch.stack([spike + torch.tensor([0.0, 0.0, -0.5], dtype=torch.float64),
+                         spike + torch.tensor([0.05, 0.0, 0.5], dtype=torch.float64),
+                         spike + torch.tensor([-0.05, 0.0, 0.5], dtype=torch.float64)])
+
+    def with_blade(mesh: SurfaceMesh) -> SurfaceMesh:
+        mesh = with_far(mesh)
+        return SurfaceMesh(torch.cat([mesh.vertices, blade]), torch.cat([mesh.faces, torch.arange(3)[None] + mesh.num_vertices]),
+                           torch.cat([mesh.frozen, torch.ones(3, dtype=torch.bool)]), {}, {})
+
+    assert measure_quality(with_blade(result), with_blade(original)).self_intersecting > 0
