@@ -32,9 +32,11 @@ LARGE_FACES = 1_400_000
 QUICK_LARGE_FACES = 90_000
 QUICK_SELECTED_FACES = 300
 EDIT_ITERATIONS = 60
-QUICK_ITERATIONS = 12
-# The draft preset's 40-iteration warm-up, shortened in quick mode so some iterations are guided.
+QUICK_ITERATIONS = 8
+# Quick mode shortens the draft preset's 40-iteration warm-up (so some iterations are guided)
+# and its 200-step SDF fit.
 QUICK_WARMUP = 4
+QUICK_FIT_STEPS = 40
 GRID_SIDE = 1000  # 1000 × 1000 quads: 2,000,000 triangles
 QUICK_GRID_SIDE = 200
 GRID_PATCH_RADIUS = 0.01
@@ -98,7 +100,7 @@ def _timed_edit(case, folder: Path, quick: bool, device: str) -> dict:
 
 def _quick_config(folder: Path) -> Path:
     path = folder / "quick.toml"
-    path.write_text(f"[schedule]\nwarmup_iterations = {QUICK_WARMUP}\nroar_every = 4\n")
+    path.write_text(f"[schedule]\nwarmup_iterations = {QUICK_WARMUP}\nroar_every = 4\n[sdf]\nfit_steps = {QUICK_FIT_STEPS}\n")
     return path
 
 

@@ -17,6 +17,9 @@ from magicclay.mesh import SurfaceMesh
 from magicclay.mesh.geometry import vertex_normals as mesh_vertex_normals
 from magicclay.usd.read import SOURCE_INDEX, SOURCE_TRIANGLE, EditInput, first_points, triangulate
 
+# Triangles of fewer points than this get one int64 key (its cube stays below 2**63).
+MAX_FLAT_KEY_POINTS = 2_097_151
+
 
 @dataclass
 class OutputLayout:
@@ -151,23 +154,34 @@ def _place_points(edit_input: EditInput, vertices: np.ndarray, source: np.ndarra
 def _match_kept_faces(edit_input: EditInput, faces: np.ndarray, source: np.ndarray, vertices: np.ndarray):
     """Intact input polygons (every unselected one must be) and which mesh triangles belong to
     them; a triangle with a moved vertex is not intact."""
-    input_keys = _canonical(edit_input.point_to_welded[edit_input.triangles])
     mesh_welded = source[faces]
     present = source >= 0
     unmoved = present.copy()
     unmoved[present] = (edit_input.welded_points[source[present]].view(np.uint32) == vertices[present].view(np.uint32)).all(axis=1)
     valid = (mesh_welded >= 0).all(axis=1) & unmoved[faces].all(axis=1)
-    mesh_keys = _canonical(np.where(valid[:, None], mesh_welded, -1 - np.arange(len(faces))[:, None]))
-    _, inverse = np.unique(np.concatenate([input_keys, mesh_keys]), axis=0, return_inverse=True)
-    input_ids, mesh_ids = inverse.ravel()[: len(input_keys)], inverse.ravel()[len(input_keys):]
-    present = np.isin(input_ids, mesh_ids[valid])
+    input_ids, mesh_ids = _triangle_ids(edit_input.point_to_welded[edit_input.triangles], mesh_welded[valid],
+                                        len(edit_input.welded_points))
+    present = np.isin(input_ids, mesh_ids)
     missing_per_face = np.bincount(edit_input.tri_face, weights=~present, minlength=len(edit_input.counts))
     intact = missing_per_face == 0
     broken = np.flatnonzero(~intact & ~edit_input.selected_faces)
     if broken.size:
         raise OptimizationError(f"{edit_input.prim_path}: the edit changed unselected face {broken[0]}; refusing to write")
-    kept_ids = input_ids[intact[edit_input.tri_face]]
-    return np.flatnonzero(intact), np.isin(mesh_ids, kept_ids) & valid
+    kept = np.zeros(len(faces), dtype=bool)
+    kept[valid] = np.isin(mesh_ids, input_ids[intact[edit_input.tri_face]])
+    return np.flatnonzero(intact), kept
+
+
+def _triangle_ids(first: np.ndarray, second: np.ndarray, num_points: int) -> tuple[np.ndarray, np.ndarray]:
+    """Equal ids for triangles (rows of point ids < num_points) with the same corners in the same
+    cyclic order: one int64 per triangle while num_points³ fits (O(n log n) on flat keys, ~10×
+    faster than sorting rows), else ids from sorting the rows."""
+    a, b = _canonical(first), _canonical(second)
+    if num_points < MAX_FLAT_KEY_POINTS:
+        flat = [(t[:, 0] * num_points + t[:, 1]) * num_points + t[:, 2] for t in (a.astype(np.int64), b.astype(np.int64))]
+        return flat[0], flat[1]
+    _, inverse = np.unique(np.concatenate([a, b]), axis=0, return_inverse=True)
+    return inverse.ravel()[: len(a)], inverse.ravel()[len(a):]
 
 
 def _canonical(triangles: np.ndarray) -> np.ndarray:

@@ -80,3 +80,22 @@ def test_quads_outside_selection_stay_quads(tmp_path):
     left = UsdGeom.Subset(stage.GetPrimAtPath(f"{prim}/left"))
     assert list(face_id[np.asarray(left.GetIndicesAttr().Get())]) == [0, 4, 8, 12]
     assert check_mesh(stage, prim) == []
+
+
+def test_triangle_ids_agree_with_and_without_flat_keys(monkeypatch):
+    """Both ways of matching triangles (flat int64 keys, sorted rows for huge meshes) pair the
+    same triangles: equal corners in the same cyclic order, in either list."""
+    from magicclay.usd import transfer
+
+    rng = np.random.default_rng(0)
+    first = np.stack([rng.choice(30, 3, replace=False) for _ in range(400)])
+    second = np.concatenate([np.roll(first[:200], 1, axis=1), first[200:, ::-1], first[:50] + 30])
+
+    def pairs(ids):
+        a, b = ids
+        return a[:, None] == b[None, :]
+
+    flat = pairs(transfer._triangle_ids(first, second, 60))
+    monkeypatch.setattr(transfer, "MAX_FLAT_KEY_POINTS", 0)
+    assert np.array_equal(flat, pairs(transfer._triangle_ids(first, second, 60)))
+    assert flat[np.arange(200), np.arange(200)].all()
