@@ -94,7 +94,11 @@ class RegionConfig:
     context_margin: float = 0.5
     crop_rings: int = 4
     context_faces: int = 20_000
-    auto_fraction: float = 0.5
+    # The demo's head selection (0.42 of Spot's radius once grown) stays in the object frame: framed
+    # on the region, its horn came out closer to the concept (head Chamfer 62-74% lower against
+    # 55-71%) but thinner with a knob at its tip and a crease at its lower flank by 2,000
+    # iterations (docs/experiments.md); the cheek bump (0.14) is what region framing is for.
+    auto_fraction: float = 0.3
 
     def check(self, where: str) -> None:
         if self.framing not in FRAMINGS:

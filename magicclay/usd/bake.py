@@ -32,7 +32,7 @@ from magicclay.render.raster import interpolate, rasterize
 from magicclay.usd.assets import define_textured_material
 from magicclay.usd.atomic import temporary_path, write_bytes
 from magicclay.usd.primvars import PrimvarData, vt_array, vt_int_array
-from magicclay.usd.read import EditInput, flattened, triangulate
+from magicclay.usd.read import EditInput, flattened
 from magicclay.usd.transfer import OutputLayout
 
 TEXTURE_FORMATS = ("png", "exr")

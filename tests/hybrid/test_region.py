@@ -20,8 +20,9 @@ from tests.hybrid.helpers import cap_input, tiny_config
 
 
 def small_cap():
-    """An icosphere of 1,280 faces with a small cap around +Y selected."""
-    return cap_input(subdivisions=3, cap=0.47)
+    """An icosphere of 5,120 faces with a small cap around +Y selected (about 0.17 of the
+    sphere's radius, so `auto` frames it)."""
+    return cap_input(subdivisions=4, cap=0.493)
 
 
 def test_auto_frames_a_small_selection_and_not_a_large_one():
@@ -145,3 +146,38 @@ def test_bad_region_settings_are_refused(tmp_path):
     config.write_text("[region]\ncrop_rings = 0\n")
     with pytest.raises(InputError, match="crop_rings"):
         build_config(config, 0, "cpu", None, None)
+
+
+def test_a_region_framed_edit_of_a_skinned_textured_asset_writes_a_valid_layer(tmp_path):
+    """CesiumMan (skinned, textured): a small patch of the torso edited in a region frame. The
+    merged crop carries every primvar and skin weight into a layer that validates (exit 0)."""
+    import json
+    import shutil
+
+    import numpy as np
+    from pxr import Usd, UsdGeom
+
+    from magicclay.cli import main
+    from tests.conftest import shared_data
+    from tests.hybrid.helpers import TINY_SETTINGS, settings_toml
+    from tests.usd.helpers import CESIUM_MAN
+
+    asset = tmp_path / "CesiumMan.usdz"
+    shutil.copyfile(shared_data(*CESIUM_MAN), asset)
+    source = Usd.Stage.Open(str(asset))
+    shot = tmp_path / "shot.usda"
+    shot.write_text(f'#usda 1.0\n(\n    defaultPrim = "{source.GetDefaultPrim().GetName()}"\n'
+                    f'    metersPerUnit = {source.GetMetadata("metersPerUnit")}\n    upAxis = "{source.GetMetadata("upAxis")}"\n'
+                    f'    subLayers = [@./{asset.name}@]\n)\n')
+    settings, report = tmp_path / "tiny.toml", tmp_path / "report.json"
+    settings.write_text(settings_toml({**TINY_SETTINGS, "region": {"framing": "region"}}))
+    assert main(["select", str(shot), "--sphere", "0,0,1,0.12"]) == 0
+    assert main(["edit", str(shot), "--reference", str(asset), "--config", str(settings), "--no-quality-gate",
+                 "--json", str(report)]) == 0
+    result = json.loads(report.read_text())
+    assert result["framing"] == "region" and result["working_faces"] < result["faces_before"] / 4
+    assert result["frozen_max_abs_change"] == 0.0
+    composed = Usd.Stage.Open(result["root_layer"])
+    mesh = UsdGeom.Mesh(composed.GetPrimAtPath(result["prim"]))
+    weights = np.asarray(UsdGeom.PrimvarsAPI(mesh).GetPrimvar("skel:jointWeights").Get()).reshape(len(mesh.GetPointsAttr().Get()), -1)
+    np.testing.assert_allclose(weights.sum(axis=1), 1.0, atol=1e-5)
