@@ -140,8 +140,18 @@ def decimate(vertices: torch.Tensor, faces: torch.Tensor, target_faces: int) -> 
     reduced_points, reduced_faces = fast_simplification.simplify(
         points.detach().cpu().numpy().astype(np.float32), triangles.cpu().numpy().astype(np.int32),
         target_reduction=1.0 - target_faces / len(triangles))
+    reduced_faces = reduced_faces[_proper(reduced_points.astype(np.float64), reduced_faces)]
     return (torch.from_numpy(np.ascontiguousarray(reduced_points)).to(vertices),
             torch.from_numpy(reduced_faces.astype(np.int64)).to(faces.device))
+
+
+def _proper(points: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(G,) bool: faces with three distinct corners and a non-zero area (decimation can leave
+    others, and a face without a plane cannot be shaded)."""
+    distinct = (faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2])
+    corners = points[faces]
+    area = np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1)
+    return distinct & (area > 0)
 
 
 def merge_crop(edited: SurfaceMesh, original: SurfaceMesh, crop_faces: torch.Tensor) -> SurfaceMesh:

@@ -61,9 +61,15 @@ def render_all(vertices: torch.Tensor, faces: torch.Tensor, field: SDFField, cam
 
 
 def render_context(context, cameras: Cameras, resolution: int) -> dict[str, torch.Tensor]:
-    """The context's render (no gradients), flat grey."""
+    """The context's render (no gradients), flat grey. Pixels it cannot shade (a face seen
+    exactly edge-on gives no barycentrics) are left empty rather than poisoning every render
+    it is composited into."""
     with torch.no_grad():
         images = render_mesh(context.vertices, context.faces, cameras, resolution)
+        broken = ~torch.isfinite(images["normal"]).all(dim=-1) | ~torch.isfinite(images["depth"])
+        for key in ("normal", "opacity", "depth", "hit_points"):
+            images[key] = torch.where(broken[..., None] if images[key].dim() == 4 else broken, 0.0, images[key])
+        images["face_id"] = torch.where(broken, -1, images["face_id"])
     images["rgb"] = CONTEXT_GREY * images["opacity"].expand(*images["opacity"].shape[:-1], 3)
     return images
 

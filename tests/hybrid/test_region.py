@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
 import pytest
 import torch
 
@@ -181,3 +183,33 @@ def test_a_region_framed_edit_of_a_skinned_textured_asset_writes_a_valid_layer(t
     mesh = UsdGeom.Mesh(composed.GetPrimAtPath(result["prim"]))
     weights = np.asarray(UsdGeom.PrimvarsAPI(mesh).GetPrimvar("skel:jointWeights").Get()).reshape(len(mesh.GetPointsAttr().Get()), -1)
     np.testing.assert_allclose(weights.sum(axis=1), 1.0, atol=1e-5)
+
+
+def test_a_context_pixel_that_cannot_be_shaded_is_left_empty(monkeypatch):
+    """One non-finite normal in the context's render once turned every render it is composited
+    into to NaN (a 1.5M-face asset's context, iteration 594): such pixels are dropped instead."""
+    import magicclay.hybrid.renders as renders
+
+    quad = torch.tensor([[-1.0, -1.0, 0.0], [1.0, -1.0, 0.0], [1.0, 1.0, 0.0], [-1.0, 1.0, 0.0]])
+    context = ContextMesh(quad, torch.tensor([[0, 1, 2], [0, 2, 3]]), torch.ones(2, dtype=torch.bool))
+    cameras = orbit_cameras(0.0, 0.0, 3.0, math.radians(40.0))
+    real = renders.render_mesh
+
+    def one_broken_pixel(*args, **kwargs):
+        images = real(*args, **kwargs)
+        images["normal"][0, 8, 8] = float("nan")
+        return images
+
+    monkeypatch.setattr(renders, "render_mesh", one_broken_pixel)
+    images = render_context(context, cameras, 16)
+    assert all(torch.isfinite(images[k]).all() for k in ("rgb", "normal", "opacity", "depth"))
+    assert images["face_id"][0, 8, 8] == -1 and images["opacity"][0, 8, 8] == 0
+    assert (images["face_id"] >= 0).sum() > 100
+
+
+def test_decimation_drops_faces_without_a_plane():
+    from magicclay.hybrid.region import _proper
+
+    points = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [2, 0, 0]], dtype=np.float64)
+    faces = np.array([[0, 1, 2], [0, 0, 2], [0, 1, 3]])
+    assert _proper(points, faces).tolist() == [True, False, False]
