@@ -9,7 +9,7 @@ grep -qx '/.whl/' .git/info/exclude 2>/dev/null || echo '/.whl/' >> .git/info/ex
 platforms=()
 for n in 17 27 28 31 34; do platforms+=(--platform "manylinux_2_${n}_x86_64"); done
 platforms+=(--platform manylinux2014_x86_64)
-for spec in usd-core trimesh xatlas OpenImageIO embreex; do
+for spec in usd-core trimesh xatlas OpenImageIO embreex fast-simplification; do
   python3 -m pip download -q --no-deps --only-binary=:all: --python-version 3.12 --implementation cp \
     "${platforms[@]}" -d .whl "$spec"
 done
