@@ -18,6 +18,8 @@ from pathlib import Path
 from typing import Any
 
 from magicclay.errors import InputError
+from magicclay.field.hashgrid import HashGridConfig
+from magicclay.field.sdf import FieldConfig
 from magicclay.mesh.quality import out_of_bounds
 from magicclay.mesh.roar import RoarConfig
 
@@ -33,11 +35,12 @@ class ScheduleConfig:
 
 @dataclass
 class FieldSettings:
-    """Hash grid of the SDF/appearance field and its initial fit to the input mesh."""
+    """Hash grid of the SDF/appearance field and its initial fit to the input mesh; the grid's
+    and the network's sizes default to `HashGridConfig`'s and `FieldConfig`'s own."""
 
-    levels: int = 16
-    log2_table_size: int = 19
-    hidden_dim: int = 64
+    levels: int = HashGridConfig.levels
+    log2_table_size: int = HashGridConfig.log2_table_size
+    hidden_dim: int = FieldConfig.hidden_dim
     fit_steps: int = 800
     fit_batch: int = 1 << 14  # volume and near-surface samples per fit step (as many on the surface)
     fit_pool: int = 1 << 17  # signed-distance samples computed once before the fit
