@@ -2,7 +2,7 @@
 
 import pytest
 
-from magicclay.guidance.tiny import write_tiny_deepfloyd_if, write_tiny_stable_diffusion
+from tests.guidance.tiny_models import write_tiny_deepfloyd_if, write_tiny_stable_diffusion
 
 
 @pytest.fixture(scope="session")

@@ -10,7 +10,7 @@ import torch
 from magicclay.errors import InputError
 from magicclay.guidance import Guidance, SDSGuidance, make_guidance
 from magicclay.guidance.sds import DEEPFLOYD_IF, PICKLE_SUFFIXES, STABLE_DIFFUSION, SDSConfig, detect_backbone
-from magicclay.guidance.tiny import write_tiny_deepfloyd_if
+from tests.guidance.tiny_models import write_tiny_deepfloyd_if
 from magicclay.render.camera import orbit_cameras
 
 PROMPT = "a cow with a horn"

@@ -126,7 +126,7 @@ def test_output_leaves_the_input_untouched(tmp_path, tiny_toml, demo_stage):
 
 
 def test_tiny_sds_edit_through_the_cli(tmp_path, tiny_toml, demo_stage):
-    from magicclay.guidance.tiny import write_tiny_stable_diffusion
+    from tests.guidance.tiny_models import write_tiny_stable_diffusion
 
     stage, prim, _ = demo_stage
     model = write_tiny_stable_diffusion(tmp_path / "tiny-sd")

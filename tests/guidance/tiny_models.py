@@ -1,6 +1,6 @@
 """Tiny randomly initialised diffusion models written as ordinary diffusers folders.
 
-Real weights cannot be downloaded here, so tests and demos build models from config with
+Real weights cannot be downloaded here, so the tests build models from config with
 the component sizes of diffusers' own `get_dummy_components` tests, a tokenizer made
 offline from a hand-written vocabulary, and save them with `save_pretrained(...,
 safe_serialization=True)`. `SDSGuidance.from_pretrained` then loads them through exactly
