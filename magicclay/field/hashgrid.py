@@ -43,7 +43,7 @@ BACKENDS = (AUTO, TORCH_BACKEND, NATIVE_BACKEND)
 
 @dataclass(frozen=True)
 class HashGridConfig:
-    """Numbers of the authors' configuration (DESIGN.md §2)."""
+    """Numbers of the authors' configuration (docs/hyperparameters.md)."""
 
     levels: int = 16
     features_per_level: int = 2

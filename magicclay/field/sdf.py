@@ -243,7 +243,7 @@ class SDFField(nn.Module):
         return sdf, rgb, gradient
 
     def param_groups(self, grid_lr: float = 1e-2, mlp_lr: float = 1e-3) -> list[dict]:
-        """Adam parameter groups of DESIGN.md §2: grid 1e-2, MLPs and NeuS variance 1e-3."""
+        """Adam parameter groups of the authors' settings (docs/hyperparameters.md): grid 1e-2, MLPs and NeuS variance 1e-3."""
         return [
             {"params": self.residual.grid_parameters(), "lr": grid_lr},
             {"params": self.residual.mlp_parameters() + [self.neus_theta], "lr": mlp_lr},

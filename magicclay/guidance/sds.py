@@ -54,7 +54,7 @@ FRONT, SIDE, BACK, OVERHEAD = range(len(VIEW_NAMES))
 
 @dataclass(frozen=True)
 class SDSConfig:
-    """Every SDS hyper-parameter. Defaults are the low-res SDF term of DESIGN.md §2.
+    """Every SDS hyper-parameter. Defaults are the authors' low-res SDF term (docs/hyperparameters.md).
 
     Timesteps are fractions of the model's training steps: t is drawn uniformly from
     [min_step_fraction, max(step)] where max(step) goes linearly from max_step_fraction at
@@ -98,7 +98,7 @@ class SDSConfig:
             raise InputError(f"SDS timestep fractions must satisfy 0 <= min <= max <= 1: {fractions}")
 
 
-# The two guidance terms of DESIGN.md §2: SDS on the 128² SDF render, and on the 512²
+# The authors' two guidance terms (docs/hyperparameters.md): SDS on the 128² SDF render, and on the 512²
 # mesh-guided render with the max timestep annealed from 0.98 to 0.5 by step 5000.
 LOW_RES_SDF = SDSConfig()
 HIGH_RES = SDSConfig(guidance_scale=7.5, max_step_fraction=0.98, max_step_fraction_end=0.5)

@@ -1,6 +1,6 @@
 """`EditConfig`: every hyper-parameter of an edit in one typed value, paper defaults.
 
-Numbers come from DESIGN.md §2 (the authors' settings). A TOML file overrides any field by
+Numbers are the authors' settings; docs/hyperparameters.md says where each comes from. A TOML file overrides any field by
 section, e.g.
 
     [schedule]

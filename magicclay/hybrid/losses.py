@@ -1,7 +1,7 @@
 """The loss terms of the hybrid loop, each a small function of tensors.
 
 Images are (B, H, W, C). `x_from_y` terms pull x toward a detached y, so each direction of a
-consistency pair is weighted on its own (DESIGN.md §2).
+consistency pair is weighted on its own (docs/hyperparameters.md).
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The optimisation frame: the input mesh centred and scaled so every camera of DESIGN.md §2 sees it whole."""
+"""The optimisation frame: the input mesh centred and scaled so every camera of the rig (docs/hyperparameters.md) sees it whole."""
 
 from __future__ import annotations
 

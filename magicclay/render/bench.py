@@ -1,8 +1,9 @@
 """Render benchmarks for `magicclay-usd bench`: rasterize + interpolate + antialias.
 
 Keys: `raster_100k_{R}_fwd_ms` and `raster_100k_{R}_fwd_bwd_ms` for R in (128, 512): one
-view of a closed 100k-face torus filling most of the image (the setting of the numbers in
-DESIGN.md section 3), median of a few runs; the backward pass starts from the vertices.
+view of a closed 100k-face torus filling most of the image (the setting of the design card's
+rasterizer estimates: ~27 ms forward and backward at 128², ~140 ms at 512² on two cores),
+median of a few runs; the backward pass starts from the vertices.
 `quick` runs fewer repeats. Each key has a `_cpu_ms` twin: process CPU time, summed
 over threads, which separates compute cost from waiting for cores on a shared machine.
 """

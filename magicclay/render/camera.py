@@ -87,7 +87,7 @@ class Cameras:
 
 @dataclass(frozen=True)
 class CameraRanges:
-    """Sampling ranges of `sample_cameras` (DESIGN.md section 2 defaults)."""
+    """Sampling ranges of `sample_cameras` (the authors' rig, docs/hyperparameters.md)."""
 
     distance: tuple[float, float] = (2.0, 2.5)
     fov_y_deg: tuple[float, float] = (40.0, 70.0)

@@ -28,7 +28,7 @@ from magicclay.render.raster import antialias, antialias_topology, interpolate, 
 from magicclay.render.raster import texture as sample_texture
 
 # Default MeshColors lattice spacing in world units: about four pixels at 512^2 for the
-# DESIGN.md camera rig (distance ~2.25, fov ~55 deg). On Spot scaled to radius 1 (5856
+# default camera rig (docs/hyperparameters.md) (distance ~2.25, fov ~55 deg). On Spot scaled to radius 1 (5856
 # faces) it gives R = 1..5 and ~50k lattice points, i.e. field queries stay well below
 # the pixel count while colour detail is finer than the faces.
 DEFAULT_TEXEL_SIZE = 0.02

@@ -10,7 +10,7 @@ from trimesh.ray.ray_pyembree import RayMeshIntersector
 from tests.conftest import shared_data
 
 # Spot is normalised to a bounding sphere of radius 1 (inside the radius-2 box), which
-# keeps the DESIGN.md cameras (distance 2 - 2.5) outside the shape.
+# keeps the default cameras (distance 2 - 2.5) outside the shape.
 UNIT_RADIUS = 1.0
 
 
