@@ -20,7 +20,7 @@ import torch
 from magicclay.errors import OptimizationError
 from magicclay.hybrid.config import FRAMINGS, EditConfig
 from magicclay.hybrid.normalize import Normalization
-from magicclay.mesh.surface import SurfaceMesh, sub_mesh
+from magicclay.mesh.surface import SurfaceMesh, compact_faces, sub_mesh
 
 AUTO, REGION, OBJECT = FRAMINGS
 # Below this length the selection's area-weighted mean normal has no direction (a closed or
@@ -117,12 +117,11 @@ def context_mesh(vertices: torch.Tensor, faces: torch.Tensor, config: EditConfig
     decimated to at most `region.context_faces` faces."""
     near = (vertices[faces].norm(dim=-1) < config.render.volume_bound_radius).any(dim=1)
     far_vertices, far_faces = decimate(vertices, faces[~near], config.region.context_faces)
-    exact_faces = faces[near]
-    used, compact = torch.unique(exact_faces, return_inverse=True)
+    used, exact_faces = compact_faces(faces[near])
     exact_vertices = vertices[used]
     return ContextMesh(
         vertices=torch.cat([exact_vertices, far_vertices]),
-        faces=torch.cat([compact.reshape(exact_faces.shape), far_faces + len(exact_vertices)]),
+        faces=torch.cat([exact_faces, far_faces + len(exact_vertices)]),
         fit_faces=torch.cat([torch.ones(len(exact_faces), dtype=torch.bool, device=faces.device),
                              torch.zeros(len(far_faces), dtype=torch.bool, device=faces.device)]),
     )
@@ -131,8 +130,8 @@ def context_mesh(vertices: torch.Tensor, faces: torch.Tensor, config: EditConfig
 def decimate(vertices: torch.Tensor, faces: torch.Tensor, target_faces: int) -> tuple[torch.Tensor, torch.Tensor]:
     """(vertices (C, 3), faces (G, 3)) of the triangles `faces` of `vertices`, compacted and
     quadric-decimated to about `target_faces` when they have more."""
-    used, compact = torch.unique(faces, return_inverse=True)
-    points, triangles = vertices[used], compact.reshape(faces.shape)
+    used, triangles = compact_faces(faces)
+    points = vertices[used]
     if len(triangles) <= target_faces:
         return points, triangles
     import fast_simplification
@@ -192,8 +191,8 @@ def crop_target(vertices: torch.Tensor, faces: torch.Tensor, bound: float) -> tu
     """The target triangles (frame coordinates) with a corner inside the sphere of radius `bound`,
     compacted: what a cropped edit's target renders show over the context."""
     near = (vertices[faces].norm(dim=-1) < bound).any(dim=1)
-    used, compact = torch.unique(faces[near], return_inverse=True)
-    return vertices[used], compact.reshape(-1, 3)
+    used, compacted = compact_faces(faces[near])
+    return vertices[used], compacted
 
 
 @dataclass

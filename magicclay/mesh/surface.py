@@ -67,13 +67,18 @@ def frozen_from_selection(faces: torch.Tensor, selected: torch.Tensor, num_verti
     return frozen
 
 
+def compact_faces(faces: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The vertex ids (U,) that `faces` (F, 3) use, ascending, and the faces renumbered into them."""
+    used, compact = torch.unique(faces, return_inverse=True)
+    return used, compact.reshape(faces.shape)
+
+
 def sub_mesh(mesh: SurfaceMesh, keep: torch.Tensor) -> SurfaceMesh:
     """The faces `keep` (F,) of `mesh` with their vertices, compacted, attribute rows kept."""
-    faces = mesh.faces[keep]
-    used, compact = torch.unique(faces, return_inverse=True)
+    used, faces = compact_faces(mesh.faces[keep])
     return SurfaceMesh(
         vertices=mesh.vertices[used],
-        faces=compact.reshape(faces.shape),
+        faces=faces,
         frozen=mesh.frozen[used],
         vertex_attrs={k: v[used] for k, v in mesh.vertex_attrs.items()},
         face_attrs={k: v[keep] for k, v in mesh.face_attrs.items()},

@@ -176,6 +176,12 @@ def _uniform(low: float, high: float, batch: int, generator: torch.Generator) ->
     return low + (high - low) * u
 
 
+def _even_angles(batch: int, generator: torch.Generator) -> Tensor:
+    """(B,) angles 2π / B apart from one uniform random offset (one draw from `generator`)."""
+    offset = _uniform(0.0, 2.0 * math.pi, 1, generator)
+    return offset + torch.arange(batch, device=generator.device, dtype=torch.float32) * (2.0 * math.pi / batch)
+
+
 def sample_cameras(
     batch: int,
     generator: torch.Generator,
@@ -191,9 +197,7 @@ def sample_cameras(
     distance = _uniform(*ranges.distance, batch, generator)
     fov_y = torch.deg2rad(_uniform(*ranges.fov_y_deg, batch, generator))
     elevation = torch.deg2rad(_uniform(*ranges.elevation_deg, batch, generator))
-    offset = _uniform(0.0, 2.0 * math.pi, 1, generator)
-    spread = torch.arange(batch, device=generator.device, dtype=torch.float32) * (2.0 * math.pi / batch)
-    azimuth = torch.remainder(offset + spread, 2.0 * math.pi)
+    azimuth = torch.remainder(_even_angles(batch, generator), 2.0 * math.pi)
     return orbit_cameras(
         elevation, azimuth, distance, fov_y, ranges.near, ranges.far, up_axis, device=generator.device
     )
@@ -238,8 +242,7 @@ def sample_cone_cameras(
     with probability `wide_fraction` (the region seen in its context)."""
     # Uniform in area on the cap: cos θ uniform in [cos cone, 1]; φ spread evenly, as in sample_cameras.
     cos_theta = 1.0 - (1.0 - math.cos(math.radians(cone_deg))) * torch.rand(batch, generator=generator, device=generator.device)
-    offset = _uniform(0.0, 2.0 * math.pi, 1, generator)
-    phi = offset + torch.arange(batch, device=generator.device, dtype=torch.float32) * (2.0 * math.pi / batch)
+    phi = _even_angles(batch, generator)
     directions = cone_directions(axis.to(generator.device), torch.acos(cos_theta.clamp(-1.0, 1.0)), phi)
     distance = _uniform(*ranges.distance, batch, generator)
     wide = torch.rand(batch, generator=generator, device=generator.device) < wide_fraction
