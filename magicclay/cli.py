@@ -197,8 +197,9 @@ def _run_collect(args) -> int:
 
 
 def _add_edit_options(p) -> None:
-    p.add_argument("--prompt", help="text prompt (sds guidance, needs --model; also passed to a --guidance backend)")
-    p.add_argument("--model", type=Path, help="local diffusers-format folder (safetensors weights)")
+    p.add_argument("--prompt", help="text prompt (sds guidance; also passed to a --guidance backend)")
+    p.add_argument("--model", type=Path, help="local diffusers-format folder (safetensors weights); "
+                                              "default with --prompt: the bundled shape prior")
     p.add_argument("--prompt-embeddings", type=Path, metavar="FILE",
                    help="the prompt as `embed-prompt` wrote it, with --model (its text encoder is then never loaded)")
     p.add_argument("--reference", type=Path, help="target mesh or USD stage to sculpt toward (reference guidance)")
@@ -263,8 +264,9 @@ def _recipe(args):
         if args.model is None:
             raise InputError("--prompt-embeddings needs --model DIR, the model it was embedded for")
         return guidance.sds(args.model, args.prompt, embeddings=args.prompt_embeddings)
-    if args.prompt is None or args.model is None:
-        raise InputError("edit needs --reference FILE, --prompt TEXT with --model DIR, or --guidance NAME")
+    if args.prompt is None:
+        raise InputError("edit needs --reference FILE, --prompt TEXT (with --model DIR, or the bundled shape prior) "
+                         "or --guidance NAME")
     return guidance.sds(args.model, args.prompt)
 
 
@@ -404,10 +406,13 @@ def build_parser() -> argparse.ArgumentParser:
 def _add_demo(sub) -> None:
     from magicclay.demo import DEMO_ITERATIONS, DEMO_RESOLUTION
 
-    p = sub.add_parser("demo", help="the bundled Spot: select its head and sculpt it toward Spot-with-a-horn")
+    p = sub.add_parser("demo", help="the bundled Spot: select its head and sculpt it toward Spot-with-a-horn, "
+                                    "then toward a prompt through the bundled shape prior")
     p.add_argument("--out", type=Path, default=Path("magicclay-demo"))
     p.add_argument("--iterations", type=int, default=DEMO_ITERATIONS)
     p.add_argument("--resolution", type=int, default=DEMO_RESOLUTION)
+    p.add_argument("--no-prompt-edit", dest="prompt_edit", action="store_false",
+                   help="only the reference-guided edit (not the prompt-guided one in OUT/prompt)")
     _add_threads(p)
     p.set_defaults(run=_run_demo)
 
@@ -415,7 +420,7 @@ def _add_demo(sub) -> None:
 def _run_demo(args) -> int:
     from magicclay.demo import run_demo
 
-    return run_demo(args.out, iterations=args.iterations, resolution=args.resolution)
+    return run_demo(args.out, iterations=args.iterations, resolution=args.resolution, prompt_edit=args.prompt_edit)
 
 
 # A comma-separated list of numbers whose first starts with a minus sign ("-0.1,0.5,0.2,0.3"):

@@ -48,6 +48,9 @@ HORN_SECTIONS = 24
 # The horn-region score: samples per surface and the margin around the selection ball.
 HORN_EVAL_SAMPLES = 20_000
 HORN_EVAL_MARGIN = 0.1
+# The demo's second edit: the same head, guided by a prompt through the bundled shape prior.
+DEMO_PROMPT = "a horn on top"
+PROMPT_FOLDER = "prompt"
 DEMO_ITERATIONS = DRAFT_ITERATIONS
 DEMO_RESOLUTION = DRAFT_RESOLUTION
 # The demo runs the draft preset (magicclay.hybrid.config.PRESETS); its settings without the
@@ -115,6 +118,32 @@ def horn_region_chamfer(points: np.ndarray, triangles: np.ndarray, samples: int 
     return chamfer_distance(region(result), region(torch.cat(target)))
 
 
+def head_change(points: np.ndarray, triangles: np.ndarray) -> dict[str, float]:
+    """How an edited Spot (points (N, 3), triangles (T, 3), Spot's local space) differs from the
+    bundled one at the head selection: `max_outward` (the largest distance of a vertex outside
+    the input surface), `selection_radius` (of the selected vertices about their centroid) and,
+    over the vertices inside the selection ball, the area-weighted mean curvature and the RMS
+    deviation from it (roughness), each before and after. Curvatures are in 1/Spot units."""
+    import torch
+
+    from magicclay.mesh.metrics import region_curvature, signed_surface_distance
+
+    obj, _ = bundled_spot()
+    spot_points, spot_faces, _ = load_obj(obj)
+    before_points, before_faces = torch.from_numpy(spot_points).double(), torch.from_numpy(spot_faces).long()
+    after_points, after_faces = torch.from_numpy(np.asarray(points)).double(), torch.from_numpy(np.asarray(triangles)).long()
+    centre = torch.tensor(HEAD_CENTRE, dtype=torch.float64)
+    selected = before_points[torch.unique(before_faces[torch.from_numpy(faces_in_sphere(
+        spot_points, np.full(len(spot_faces), 3), spot_faces.reshape(-1), HEAD_CENTRE, HEAD_RADIUS))])]
+    radius = float((selected - selected.mean(dim=0)).norm(dim=1).max())
+    outward = float(signed_surface_distance(after_points, before_points, before_faces).max())
+    curvature_before, rough_before = region_curvature(before_points, before_faces, (before_points - centre).norm(dim=1) < HEAD_RADIUS)
+    curvature_after, rough_after = region_curvature(after_points, after_faces, (after_points - centre).norm(dim=1) < HEAD_RADIUS)
+    return {"selection_radius": radius, "max_outward": outward, "max_outward_ratio": outward / radius,
+            "mean_curvature_before": curvature_before, "mean_curvature_after": curvature_after,
+            "roughness_before": rough_before, "roughness_after": rough_after}
+
+
 def write_target(path: Path) -> Path:
     vertices, faces = spot_with_horn()
     with temporary_path(path) as temp:
@@ -132,22 +161,35 @@ def build_demo_stage(out: Path) -> tuple[Path, str, int]:
     return stage_path, prim, len(faces)
 
 
-def run_demo(out: Path, iterations: int = DEMO_ITERATIONS, resolution: int = DEMO_RESOLUTION) -> int:
+def run_demo(out: Path, iterations: int = DEMO_ITERATIONS, resolution: int = DEMO_RESOLUTION, prompt_edit: bool = True) -> int:
+    """The demo's edits, each on its own copy of the Spot stage: toward the horn concept model
+    (reference guidance, in `out`), then toward DEMO_PROMPT through the bundled shape prior (in
+    `out`/prompt); each with previews and a report."""
     from magicclay.api import edit, write_report
-    from magicclay.guidance import reference
+    from magicclay.guidance import reference, sds
     from magicclay.hybrid.config import build_config
     from magicclay.hybrid.events import ProgressPrinter
 
-    out.mkdir(parents=True, exist_ok=True)
-    stage_path, prim, selected = build_demo_stage(out)
-    target = write_target(out / "spot_with_horn.obj")
     config = build_config(None, seed=0, device="auto", iterations=iterations, resolution=resolution, preset="draft")
-    report = edit(stage_path, reference(target), prim=prim, config=config, events=[ProgressPrinter()],
-                  preview=out / "previews", label="horn").to_dict()
-    write_report(out / "report.json", report)
-    print(f"demo: {selected} head faces of {prim} edited toward {target.name}")
-    print(f"demo: {report['edit_id']} {report['faces_before']} -> {report['faces_after']} faces, "
-          f"frozen max change {report['frozen_max_abs_change']}, {report['seconds']:.0f} s on {report['device']}")
-    print(f"demo: stage {stage_path}, previews in {out / 'previews'}, report {out / 'report.json'}")
-    write_bytes(out / "summary.json", json.dumps({"stage": str(stage_path), "report": str(out / "report.json")}).encode())
+    target = write_target(_demo_folder(out) / "spot_with_horn.obj")
+    runs = [(out, reference(target), "horn", target.name)]
+    if prompt_edit:
+        runs.append((out / PROMPT_FOLDER, sds(None, DEMO_PROMPT), "prompt", repr(DEMO_PROMPT)))
+    summary = {}
+    for folder, guidance, label, toward in runs:
+        stage_path, prim, selected = build_demo_stage(_demo_folder(folder))
+        report = edit(stage_path, guidance, prim=prim, config=config, events=[ProgressPrinter()],
+                      preview=folder / "previews", label=label).to_dict()
+        write_report(folder / "report.json", report)
+        print(f"demo: {selected} head faces of {prim} edited toward {toward}")
+        print(f"demo: {report['edit_id']} {report['faces_before']} -> {report['faces_after']} faces, "
+              f"frozen max change {report['frozen_max_abs_change']}, {report['seconds']:.0f} s on {report['device']}")
+        print(f"demo: stage {stage_path}, previews in {folder / 'previews'}, report {folder / 'report.json'}")
+        summary[label] = {"stage": str(stage_path), "report": str(folder / "report.json")}
+    write_bytes(out / "summary.json", json.dumps({**summary["horn"], "edits": summary}).encode())
     return EXIT_OK
+
+
+def _demo_folder(folder: Path) -> Path:
+    folder.mkdir(parents=True, exist_ok=True)
+    return folder

@@ -8,6 +8,7 @@ rendering code it needs is imported when it builds.
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
 from importlib.metadata import entry_points
 from pathlib import Path
@@ -35,12 +36,19 @@ def reference(path: str | Path, *, noise_sigma: float = 0.0, weights: dict[str, 
     return ReferenceRecipe(path, float(noise_sigma), dict(REFERENCE_WEIGHTS if weights is None else weights))
 
 
-def sds(model: str | Path, prompt: str | None = None, *, embeddings: str | Path | None = None) -> "SDSRecipe":
-    """Score distillation toward `prompt` with a local diffusers folder (Stable Diffusion 1.5/2.x or
-    DeepFloyd IF, safetensors only). `embeddings` instead: a file of `magicclay-usd embed-prompt`
-    (the prompt embedded beforehand, so the text encoder is never loaded; its prompt is the
-    edit's). The SDS settings are the edit's `config.sds_low` (the SDF render's term) and
-    `config.sds_high` (the mesh-guided render's)."""
+def sds(model: str | Path | None = None, prompt: str | None = None, *,
+        embeddings: str | Path | None = None) -> "SDSRecipe":
+    """Score distillation toward `prompt` with a local diffusers folder (Stable Diffusion 1.5/2.x,
+    DeepFloyd IF or a shape prior, safetensors only); `model=None` is the bundled shape prior
+    (magicclay.guidance.shape_prior), said as a notice on the `magicclay` logger. `embeddings`
+    instead of the prompt: a file of `magicclay-usd embed-prompt` (the prompt embedded beforehand,
+    so the text encoder is never loaded; its prompt is the edit's). The SDS settings are the
+    edit's `config.sds_low` (the SDF render's term) and `config.sds_high` (the mesh-guided render's)."""
+    if model is None:
+        from magicclay.guidance.shape_prior import bundled_prior, default_notice
+
+        model = bundled_prior()
+        logging.getLogger("magicclay").info(default_notice(model))
     model = Path(model)
     if not model.is_dir():
         raise InputError(f"model {model}: not a folder")

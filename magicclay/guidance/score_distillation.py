@@ -1,8 +1,9 @@
 """Score Distillation Sampling (DreamFusion) over diffusers text-to-image models.
 
-Backbones: Stable Diffusion 1.5 / 2.x (latent space; the render is VAE-encoded) and
-DeepFloyd IF stage I (64² pixel space, T5 text encoder). Weights come only from a local
-diffusers-format folder, loaded offline and only from safetensors.
+Backbones: Stable Diffusion 1.5 / 2.x (latent space; the render is VAE-encoded), DeepFloyd IF
+stage I (64² pixel space, T5 text encoder) and the bundled shape prior (camera-space normals
+and opacity, pixel space, CLIP-shaped text encoder: magicclay.guidance.shape_prior). Weights
+come only from a local diffusers-format folder, loaded offline and only from safetensors.
 
 Per call: encode the render to x0 (with gradient), draw t and ε from the guidance's own
 generator, run the UNet on x_t = √ᾱ x0 + √(1−ᾱ) ε twice (unconditional and prompted) in
@@ -31,14 +32,17 @@ if TYPE_CHECKING:
 
 STABLE_DIFFUSION = "stable_diffusion"
 DEEPFLOYD_IF = "deepfloyd_if"
+SHAPE_PRIOR = "shape_prior"
 # model_index.json `_class_name` → backbone. IF super-resolution stages are not text-to-image.
 PIPELINE_CLASSES = {
     "StableDiffusionPipeline": STABLE_DIFFUSION,
     "IFPipeline": DEEPFLOYD_IF,
+    "MagicClayShapePrior": SHAPE_PRIOR,
 }
 WEIGHT_COMPONENTS = {
     STABLE_DIFFUSION: ("unet", "vae", "text_encoder"),
     DEEPFLOYD_IF: ("unet", "text_encoder"),
+    SHAPE_PRIOR: ("unet", "text_encoder"),
 }
 PICKLE_SUFFIXES = (".bin", ".ckpt", ".pt", ".pth", ".pkl")
 # Both Stable Diffusion (CLIP's context) and the IF pipeline pad prompts to 77 tokens.
@@ -340,7 +344,7 @@ def load_diffusion_model(folder: str | Path, device: str | torch.device, config:
     dtype = _model_dtype(device, config)
     # diffusers warns on every load when asked for accelerate's low-memory path without it.
     lean = {"low_cpu_mem_usage": importlib.util.find_spec("accelerate") is not None}
-    encoder_class = CLIPTextModel if backbone == STABLE_DIFFUSION else T5EncoderModel
+    encoder_class = T5EncoderModel if backbone == DEEPFLOYD_IF else CLIPTextModel
     with_vae = backbone == STABLE_DIFFUSION and denoiser
     return DiffusionModel(
         backbone=backbone,
@@ -527,12 +531,17 @@ class SDSGuidance:
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.generator.set_state(state["generator"])
 
-    def model_input(self, renders: dict[str, Tensor]) -> Tensor:
+    def model_input(self, renders: dict[str, Tensor], cameras: Cameras | None = None) -> Tensor:
         """x0 the diffusion model sees, differentiable w.r.t. the renders: (B,C,h,w) float32.
 
-        SD: 4-channel latents scaled by the VAE's scaling_factor; IF: rgb in [−1, 1] at 64².
+        SD: 4-channel latents scaled by the VAE's scaling_factor; IF: rgb in [−1, 1] at 64²;
+        the shape prior: `normal_images` (it needs the `cameras`).
         """
         sample_size = self.model.unet.config.sample_size
+        if self.model.backbone == SHAPE_PRIOR:
+            if cameras is None:
+                raise InputError("the shape prior's guidance needs the cameras of its renders")
+            return normal_images(renders, cameras, sample_size)
         if self.model.backbone == DEEPFLOYD_IF:
             return _resize(_render(renders, "rgb"), sample_size) * 2.0 - 1.0
         if self.config.latent_mode == "rgb_as_latents":
@@ -587,7 +596,7 @@ class SDSGuidance:
         `cameras` (B views) picks the view-dependent prompts; None uses the plain prompt.
         The loss value is 0.5·‖g‖²/B; its gradient w.r.t. x0 is g/B.
         """
-        x0 = self.model_input(renders)
+        x0 = self.model_input(renders, cameras)
         batch = x0.shape[0]
         timesteps = self.sample_timesteps(batch, step)
         noise = torch.randn(x0.shape, generator=self.generator, device=self.device)
@@ -599,6 +608,17 @@ class SDSGuidance:
             "sds_timestep": float(timesteps.float().mean()),
         }
         return GuidanceOutput(loss=loss, terms=terms)
+
+
+def normal_images(renders: dict[str, Tensor], cameras: Cameras, size: int) -> Tensor:
+    """The shape prior's images: camera-space normals (x right, y up, z towards the eye; zero
+    on the background) and opacity mapped to [−1, 1], (B,4,size,size) float32, from
+    renders["normal"] (B,H,W,3) world-space and renders["opacity"] (B,H,W,1). Camera space makes
+    the picture of a shape independent of where the orbit put the eye."""
+    rotation = cameras.world_to_cam[:, :3, :3].to(renders["normal"])
+    normals = torch.einsum("bij,bhwj->bhwi", rotation, _render(renders, "normal"))
+    images = torch.cat([normals, _render(renders, "opacity") * 2.0 - 1.0], dim=-1)
+    return _resize(images.float(), size)
 
 
 def _render(renders: dict[str, Tensor], key: str) -> Tensor:

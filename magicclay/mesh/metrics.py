@@ -18,3 +18,48 @@ def chamfer_distance(a: torch.Tensor, b: torch.Tensor) -> float:
     """Two-sided Chamfer distance: the mean of both mean nearest-neighbour distances between
     point sets a (N,3) and b (M,3), in their units (not squared)."""
     return float(0.5 * (_nearest(a, b).mean() + _nearest(b, a).mean()))
+
+
+def signed_surface_distance(points: torch.Tensor, vertices: torch.Tensor, faces: torch.Tensor,
+                            samples: int = 200_000, seed: int = 0) -> torch.Tensor:
+    """Distance (N,) float64 from points (N,3) to the closed surface (vertices (V,3), faces (F,3)):
+    positive outside, negative inside (winding number). The surface is taken as its vertices plus
+    `samples` area-uniform points, so a point on a vertex reads 0 and one elsewhere on the
+    surface reads at most about the samples' spacing."""
+    from magicclay.field.fit import sample_surface
+    from magicclay.field.winding import winding_number
+
+    cloud = torch.cat([vertices.float(), sample_surface(vertices.float(), faces, samples, torch.Generator().manual_seed(seed))])
+    inside = winding_number(points.double(), vertices.double(), faces) > 0.5
+    distance = _nearest(points, cloud)
+    return torch.where(inside, -distance, distance)
+
+
+def mean_curvature(vertices: torch.Tensor, faces: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(H (V,), area (V,)) float64: the discrete mean curvature at each vertex (cotangent
+    Laplacian over the barycentric area; 1/r on a sphere of radius r with outward faces, 0 on
+    a plane, negative in a hollow) and that vertex area."""
+    from magicclay.mesh.geometry import face_area_normals, vertex_normals
+
+    v, f = vertices.double(), faces.long()
+    laplacian = torch.zeros_like(v)
+    doubled_areas = face_area_normals(v, f).norm(dim=-1)
+    for corner in range(3):
+        i, j, k = f[:, corner], f[:, (corner + 1) % 3], f[:, (corner + 2) % 3]
+        a, b = v[j] - v[i], v[k] - v[i]
+        cotangent = (a * b).sum(-1) / doubled_areas.clamp(min=1e-300)  # the angle at i faces edge (j, k)
+        edge = v[k] - v[j]
+        laplacian.index_add_(0, j, (cotangent / 2)[:, None] * edge)
+        laplacian.index_add_(0, k, -(cotangent / 2)[:, None] * edge)
+    area = torch.zeros(len(v), dtype=v.dtype).index_add_(0, f.reshape(-1), (doubled_areas / 6).repeat_interleave(3))
+    curvature = -(laplacian * vertex_normals(v, f)).sum(-1) / (2 * area.clamp(min=1e-300))
+    return curvature, area
+
+
+def region_curvature(vertices: torch.Tensor, faces: torch.Tensor, region: torch.Tensor) -> tuple[float, float]:
+    """(area-weighted mean of H, area-weighted RMS deviation of H from that mean) over the
+    vertices flagged in `region` (V,) bool: how curved a region is, and how rough."""
+    curvature, area = mean_curvature(vertices, faces)
+    h, w = curvature[region], area[region] / area[region].sum()
+    mean = float((w * h).sum())
+    return mean, float((w * (h - mean).square()).sum().sqrt())

@@ -64,7 +64,8 @@ def tiny_toml(tmp_path_factory):
 
 def test_demo_result(tmp_path):
     out = tmp_path / "demo"
-    assert main(["demo", "--out", str(out), "--iterations", str(DEMO_ITERATIONS), "--resolution", str(DEMO_RESOLUTION)]) == 0
+    assert main(["demo", "--out", str(out), "--iterations", str(DEMO_ITERATIONS), "--resolution", str(DEMO_RESOLUTION),
+                 "--no-prompt-edit"]) == 0
     stage = out / "spot.usda"
     report = json.loads((out / "report.json").read_text())
     view = only_mesh(blender_view(stage, tmp_path))

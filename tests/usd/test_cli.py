@@ -59,12 +59,19 @@ def test_inspect_json_on_cesium_man(capsys):
 
 
 def test_demo_smoke_run(tmp_path, capsys):
-    """`demo` end to end, one guided iteration past the demo's warm-up (the real run is `make demo`)."""
-    from magicclay.demo import DEMO_SETTINGS
+    """`demo` end to end, one guided iteration past the demo's warm-up (the real run is `make demo`):
+    the reference-guided edit, then the prompt-guided one through the bundled shape prior."""
+    from magicclay.demo import DEMO_PROMPT, DEMO_SETTINGS, PROMPT_FOLDER
+    from magicclay.guidance.shape_prior import BUNDLED_FOLDER, default_notice
 
     iterations = DEMO_SETTINGS["schedule"]["warmup_iterations"] + 1
     assert main(["demo", "--out", str(tmp_path / "demo"), "--iterations", str(iterations), "--resolution", "32"]) == 0
-    assert "frozen max change 0.0" in capsys.readouterr().out
+    captured = capsys.readouterr()
+    assert captured.out.count("frozen max change 0.0") == 2
+    assert default_notice() in captured.err
+    prompted = json.loads((tmp_path / "demo" / PROMPT_FOLDER / "report.json").read_text())
+    assert prompted["guidance"] == "sds" and prompted["prompt"] == DEMO_PROMPT and prompted["model"] == str(BUNDLED_FOLDER)
+    assert (tmp_path / "demo" / PROMPT_FOLDER / "previews" / "after.png").exists()
     stage = Usd.Stage.Open(str(tmp_path / "demo" / "spot.usda"))
     mesh = UsdGeom.Mesh(stage.GetPrimAtPath("/Spot/Mesh"))
     subsets = [s for s in UsdGeom.Subset.GetAllGeomSubsets(mesh) if s.GetFamilyNameAttr().Get() == SELECTION_FAMILY]

@@ -1,0 +1,32 @@
+"""The shape prior that ships in the package: a small text-conditioned diffusion model over
+camera-space normal images of procedural shapes, trained here by pipelines/prior/train.py
+(docs/shape_prior.md: its vocabulary, data and limits). It is an ordinary diffusers-format
+folder (`MagicClayShapePrior`) that the SDS loader reads like any other; it is what `--prompt`
+uses when no `--model` is given."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from magicclay.errors import InputError
+
+BUNDLED_FOLDER = Path(__file__).resolve().parents[1] / "data" / "shape_prior"
+RECORD = "prior.json"
+
+
+def bundled_prior() -> Path:
+    """The bundled prior's folder; InputError when the installation lacks it."""
+    if not (BUNDLED_FOLDER / "model_index.json").is_file():
+        raise InputError(f"{BUNDLED_FOLDER}: the bundled shape prior is missing from this installation; pass --model DIR")
+    return BUNDLED_FOLDER
+
+
+def concepts(folder: Path = BUNDLED_FOLDER) -> list[str]:
+    """The concepts a prior folder was trained on (its prior.json), [] when it has no record."""
+    record = folder / RECORD
+    return list(json.loads(record.read_text())["concepts"]) if record.is_file() else []
+
+
+def default_notice(folder: Path = BUNDLED_FOLDER) -> str:
+    return f"the bundled shape prior knows {len(concepts(folder))} concepts; pass --model for a Stable Diffusion or IF folder"

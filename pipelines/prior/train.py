@@ -1,0 +1,240 @@
+"""Train the bundled shape prior: a small text-conditioned pixel-space diffusion model over the
+images the SDS path feeds it (camera-space normals and opacity, `normal_images`), rendered here
+from procedural shapes (pipelines/prior/shapes.py) with the project's renderer.
+
+    python pipelines/prior/train.py --out magicclay/data/shape_prior
+
+Seeded end to end: the same arguments give the same weights on the same machine and thread
+count. docs/shape_prior.md records the run that made the bundled weights.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import shapes  # noqa: E402
+
+from magicclay.guidance.score_distillation import PROMPT_TOKENS, VIEW_NAMES, SDSConfig, normal_images, view_indices  # noqa: E402
+from magicclay.hybrid.normalize import NORMALIZED_RADIUS  # noqa: E402
+from magicclay.render.camera import CameraRanges, sample_cameras  # noqa: E402
+from magicclay.render.mesh_renderer import render_mesh  # noqa: E402
+
+PIPELINE_CLASS = "MagicClayShapePrior"
+IMAGE_SIZE = 32  # the model's sample size: renders are area-downsampled to it
+RENDER_RESOLUTION = 64
+CHANNELS = 4  # camera-space normal (3) and opacity
+# The UNet: attention only at the 8² level (at 16² it doubled the step time on this CPU).
+BLOCK_CHANNELS = (24, 48, 96)
+DOWN_BLOCKS = ("DownBlock2D", "DownBlock2D", "CrossAttnDownBlock2D")
+UP_BLOCKS = ("CrossAttnUpBlock2D", "UpBlock2D", "UpBlock2D")
+NORM_GROUPS = 8
+HEAD_DIM = 8
+TEXT_WIDTH = 64
+TEXT_LAYERS = 2
+TEXT_HEADS = 4
+TEXT_INTERMEDIATE = 128
+SPECIAL_TOKENS = ("<pad>", "<unk>", ",")
+# IF's cosine schedule: at SDS's timesteps (2-98% of the steps) a 32² image keeps some signal.
+SCHEDULER = dict(num_train_timesteps=1000, beta_schedule="squaredcos_cap_v2", prediction_type="epsilon",
+                 clip_sample=False)
+# Share of captions replaced by the empty prompt, so the model also learns the unconditional
+# score classifier-free guidance subtracts.
+UNCONDITIONAL_FRACTION = 0.15
+# Share of captions that get the view suffix the SDS path appends (", front view"): the model
+# sees it often enough to ignore it.
+VIEW_SUFFIX_FRACTION = 0.5
+# Shapes fill 75-100% of the optimisation frame's radius, as an edited asset does.
+SCALE_RANGE = (0.75, 1.0)
+LEARNING_RATE = 1e-3
+WARMUP_STEPS = 100
+EMA_DECAY = 0.995
+LOG_EVERY = 50
+
+
+def render_dataset(count: int, views: int, seed: int) -> tuple[torch.Tensor, list[tuple[str, str | None]], torch.Tensor]:
+    """(images (count·views, 4, 32², float16), (base, part) per image, view index per image)."""
+    rng = np.random.default_rng(seed)
+    generator = torch.Generator().manual_seed(seed)
+    images, labels, view_ids = [], [], []
+    for _ in range(count):
+        mesh, base, part = shapes.random_shape(rng)
+        scale = NORMALIZED_RADIUS * rng.uniform(*SCALE_RANGE)
+        vertices = torch.tensor(mesh.vertices * scale, dtype=torch.float32)
+        faces = torch.tensor(mesh.faces, dtype=torch.long)
+        cameras = sample_cameras(views, generator, CameraRanges())
+        with torch.no_grad():
+            renders = render_mesh(vertices, faces, cameras, RENDER_RESOLUTION)
+            images.append(normal_images(renders, cameras, IMAGE_SIZE).half())
+        labels += [(base, part)] * views
+        view_ids.append(view_indices(cameras.elevation, cameras.azimuth, SDSConfig()))
+    return torch.cat(images), labels, torch.cat(view_ids)
+
+
+def build_tokenizer(words: list[str]):
+    """A word-level tokenizer over the caption vocabulary (lower-cased, split at spaces and
+    punctuation); words outside it read as <unk>."""
+    from tokenizers import Tokenizer, models, normalizers, pre_tokenizers
+    from transformers import PreTrainedTokenizerFast
+
+    vocab = {token: index for index, token in enumerate([*SPECIAL_TOKENS, *words])}
+    core = Tokenizer(models.WordLevel(vocab, unk_token="<unk>"))
+    core.normalizer = normalizers.Lowercase()
+    core.pre_tokenizer = pre_tokenizers.Whitespace()
+    return PreTrainedTokenizerFast(tokenizer_object=core, pad_token="<pad>", unk_token="<unk>",
+                                   model_max_length=PROMPT_TOKENS)
+
+
+def build_text_encoder(tokenizer):
+    from transformers import CLIPTextConfig, CLIPTextModel
+
+    config = CLIPTextConfig(vocab_size=len(tokenizer), hidden_size=TEXT_WIDTH, intermediate_size=TEXT_INTERMEDIATE,
+                            num_hidden_layers=TEXT_LAYERS, num_attention_heads=TEXT_HEADS,
+                            max_position_embeddings=PROMPT_TOKENS, pad_token_id=tokenizer.pad_token_id,
+                            bos_token_id=None, eos_token_id=tokenizer.pad_token_id)
+    return CLIPTextModel(config)
+
+
+def build_unet():
+    from diffusers import UNet2DConditionModel
+
+    return UNet2DConditionModel(sample_size=IMAGE_SIZE, in_channels=CHANNELS, out_channels=CHANNELS,
+                                block_out_channels=BLOCK_CHANNELS, layers_per_block=1, down_block_types=DOWN_BLOCKS,
+                                up_block_types=UP_BLOCKS, cross_attention_dim=TEXT_WIDTH, attention_head_dim=HEAD_DIM,
+                                norm_num_groups=NORM_GROUPS)
+
+
+def sample_captions(labels, views: torch.Tensor, rng: np.random.Generator) -> list[str]:
+    """A fresh caption per image per visit: a random form of its label, sometimes with the
+    view suffix, sometimes empty."""
+    captions = []
+    for (base, part), view in zip(labels, views.tolist()):
+        if rng.random() < UNCONDITIONAL_FRACTION:
+            captions.append("")
+            continue
+        text = shapes.caption(base, part, rng)
+        if rng.random() < VIEW_SUFFIX_FRACTION:
+            text = f"{text}, {VIEW_NAMES[view]} view"
+        captions.append(text)
+    return captions
+
+
+def _learning_rate(step: int, steps: int) -> float:
+    """Linear warm-up, then cosine decay to zero."""
+    if step < WARMUP_STEPS:
+        return LEARNING_RATE * (step + 1) / WARMUP_STEPS
+    return LEARNING_RATE * 0.5 * (1.0 + math.cos(math.pi * (step - WARMUP_STEPS) / max(steps - WARMUP_STEPS, 1)))
+
+
+def train(images, labels, views, steps: int, batch: int, seed: int, device: str) -> tuple[dict, list[float]]:
+    """The trained (EMA) models, tokenizer and scheduler, and the loss per step."""
+    from diffusers import DDPMScheduler
+
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed + 1)
+    tokenizer = build_tokenizer(shapes.vocabulary() + ["view", *VIEW_NAMES])
+    text_encoder, unet = build_text_encoder(tokenizer).to(device), build_unet().to(device)
+    scheduler = DDPMScheduler(**SCHEDULER)
+    ema = {name: [p.detach().clone() for p in module.parameters()] for name, module in (("unet", unet), ("text", text_encoder))}
+    parameters = [*unet.parameters(), *text_encoder.parameters()]
+    optimizer = torch.optim.AdamW(parameters, lr=LEARNING_RATE, weight_decay=0.0)
+    losses = []
+    started = time.time()
+    for step in range(steps):
+        pick = torch.from_numpy(rng.integers(0, len(images), batch))
+        x0 = images[pick].float().to(device)
+        tokens = tokenizer(sample_captions([labels[i] for i in pick], views[pick], rng), padding="max_length",
+                           max_length=PROMPT_TOKENS, truncation=True, return_tensors="pt")
+        states = text_encoder(tokens.input_ids.to(device)).last_hidden_state
+        timesteps = torch.randint(0, SCHEDULER["num_train_timesteps"], (batch,), device=device)
+        noise = torch.randn_like(x0)
+        prediction = unet(scheduler.add_noise(x0, noise, timesteps), timesteps, encoder_hidden_states=states).sample
+        loss = F.mse_loss(prediction, noise)
+        for group in optimizer.param_groups:
+            group["lr"] = _learning_rate(step, steps)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        with torch.no_grad():
+            for name, module in (("unet", unet), ("text", text_encoder)):
+                for average, parameter in zip(ema[name], module.parameters()):
+                    average.lerp_(parameter, 1.0 - EMA_DECAY)
+        losses.append(loss.item())
+        if step % LOG_EVERY == 0 or step == steps - 1:
+            elapsed = time.time() - started
+            recent = float(np.mean(losses[-LOG_EVERY:]))
+            eta = elapsed / (step + 1) * (steps - step - 1)
+            print(f"step {step + 1}/{steps} loss {recent:.4f} {elapsed:.0f} s, eta {eta:.0f} s", flush=True)
+    with torch.no_grad():
+        for name, module in (("unet", unet), ("text", text_encoder)):
+            for average, parameter in zip(ema[name], module.parameters()):
+                parameter.copy_(average)
+    return {"unet": unet.cpu(), "text_encoder": text_encoder.cpu(), "tokenizer": tokenizer, "scheduler": scheduler}, losses
+
+
+def save_prior(folder: Path, parts: dict, record: dict) -> None:
+    """A diffusers-format folder the SDS loader reads (`MagicClayShapePrior`), plus prior.json."""
+    import diffusers
+    import transformers
+
+    folder.mkdir(parents=True, exist_ok=True)
+    for name in ("unet", "text_encoder"):
+        parts[name].save_pretrained(folder / name, safe_serialization=True)
+    parts["tokenizer"].save_pretrained(folder / "tokenizer")
+    parts["scheduler"].save_pretrained(folder / "scheduler")
+    index = {"_class_name": PIPELINE_CLASS, "_diffusers_version": diffusers.__version__,
+             "unet": ["diffusers", "UNet2DConditionModel"], "text_encoder": ["transformers", "CLIPTextModel"],
+             "tokenizer": ["transformers", "PreTrainedTokenizerFast"], "scheduler": ["diffusers", "DDPMScheduler"]}
+    (folder / "model_index.json").write_text(json.dumps(index, indent=2) + "\n")
+    record = {**record, "transformers": transformers.__version__, "diffusers": diffusers.__version__}
+    (folder / "prior.json").write_text(json.dumps(record, indent=2) + "\n")
+
+
+def concepts() -> list[str]:
+    """What the prior is taught, for the CLI's notice and the docs: bases and parts."""
+    return [shapes.BASE_NOUNS[b] for b in shapes.BASES] + [shapes.PART_PHRASES[p][1][0] for p in shapes.PARTS]
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=Path, required=True, help="the prior's folder (overwritten)")
+    parser.add_argument("--shapes", type=int, default=3000)
+    parser.add_argument("--views", type=int, default=4, help="renders per shape")
+    parser.add_argument("--steps", type=int, default=1500)
+    parser.add_argument("--batch", type=int, default=64)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--threads", type=int, default=1)
+    args = parser.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    started = time.time()
+    images, labels, views = render_dataset(args.shapes, args.views, args.seed)
+    rendered = time.time() - started
+    print(f"rendered {len(images)} images of {args.shapes} shapes in {rendered:.0f} s", flush=True)
+    parts, losses = train(images, labels, views, args.steps, args.batch, args.seed, args.device)
+    record = {
+        "concepts": concepts(), "vocabulary": shapes.vocabulary(), "shapes": args.shapes, "views": args.views,
+        "steps": args.steps, "batch": args.batch, "seed": args.seed, "device": args.device, "threads": args.threads,
+        "render_seconds": round(rendered, 1), "train_seconds": round(time.time() - started - rendered, 1),
+        "machine": platform.processor() or platform.machine(), "torch": torch.__version__,
+        "loss_first_100": float(np.mean(losses[:100])), "loss_last_100": float(np.mean(losses[-100:])),
+        "image_size": IMAGE_SIZE, "render_resolution": RENDER_RESOLUTION,
+    }
+    save_prior(args.out, parts, record)
+    (args.out / "losses.json").write_text(json.dumps([round(v, 5) for v in losses]) + "\n")
+    print(f"wrote {args.out} ({record['train_seconds']:.0f} s of training)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
