@@ -126,7 +126,8 @@ def head_change(points: np.ndarray, triangles: np.ndarray) -> dict[str, float]:
     deviation from it (roughness), each before and after. Curvatures are in 1/Spot units."""
     import torch
 
-    from magicclay.mesh.metrics import region_curvature, signed_surface_distance
+    from magicclay.field.winding import signed_distance
+    from magicclay.mesh.metrics import region_curvature
 
     obj, _ = bundled_spot()
     spot_points, spot_faces, _ = load_obj(obj)
@@ -136,7 +137,7 @@ def head_change(points: np.ndarray, triangles: np.ndarray) -> dict[str, float]:
     selected = before_points[torch.unique(before_faces[torch.from_numpy(faces_in_sphere(
         spot_points, np.full(len(spot_faces), 3), spot_faces.reshape(-1), HEAD_CENTRE, HEAD_RADIUS))])]
     radius = float((selected - selected.mean(dim=0)).norm(dim=1).max())
-    outward = float(signed_surface_distance(after_points, before_points, before_faces).max())
+    outward = float(signed_distance(after_points, before_points, before_faces).max())
     curvature_before, rough_before = region_curvature(before_points, before_faces, (before_points - centre).norm(dim=1) < HEAD_RADIUS)
     curvature_after, rough_after = region_curvature(after_points, after_faces, (after_points - centre).norm(dim=1) < HEAD_RADIUS)
     return {"selection_radius": radius, "max_outward": outward, "max_outward_ratio": outward / radius,

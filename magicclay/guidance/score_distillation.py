@@ -331,7 +331,7 @@ def load_diffusion_model(folder: str | Path, device: str | torch.device, config:
         from diffusers import AutoencoderKL, DDPMScheduler, UNet2DConditionModel
         from transformers import CLIPTextModel, T5EncoderModel
     except ImportError as error:
-        raise InputError(f"SDS needs the 'sds' extra (pip install 'magicclay-usd[sds]'): {error}") from None
+        raise InputError(f"SDS needs diffusers and transformers (pip install 'magicclay-usd[sds]'): {error}") from None
 
     folder = Path(folder)
     if not folder.is_dir():

@@ -20,21 +20,6 @@ def chamfer_distance(a: torch.Tensor, b: torch.Tensor) -> float:
     return float(0.5 * (_nearest(a, b).mean() + _nearest(b, a).mean()))
 
 
-def signed_surface_distance(points: torch.Tensor, vertices: torch.Tensor, faces: torch.Tensor,
-                            samples: int = 200_000, seed: int = 0) -> torch.Tensor:
-    """Distance (N,) float64 from points (N,3) to the closed surface (vertices (V,3), faces (F,3)):
-    positive outside, negative inside (winding number). The surface is taken as its vertices plus
-    `samples` area-uniform points, so a point on a vertex reads 0 and one elsewhere on the
-    surface reads at most about the samples' spacing."""
-    from magicclay.field.fit import sample_surface
-    from magicclay.field.winding import winding_number
-
-    cloud = torch.cat([vertices.float(), sample_surface(vertices.float(), faces, samples, torch.Generator().manual_seed(seed))])
-    inside = winding_number(points.double(), vertices.double(), faces) > 0.5
-    distance = _nearest(points, cloud)
-    return torch.where(inside, -distance, distance)
-
-
 def mean_curvature(vertices: torch.Tensor, faces: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """(H (V,), area (V,)) float64: the discrete mean curvature at each vertex (cotangent
     Laplacian over the barycentric area; 1/r on a sphere of radius r with outward faces, 0 on
