@@ -48,10 +48,10 @@ def unconditional(config):
     return sds_pair(load_diffusion_model(bundled_prior(), "cpu", low), "", low, high, config.seed)
 
 
-def run_prompt(prompt: str, out: Path, iterations: int, seed: int) -> dict:
+def run_prompt(prompt: str, out: Path, iterations: int, seed: int, config_file: Path | None = None) -> dict:
     slug = re.sub(r"[^a-z0-9]+", "-", prompt).strip("-") or "empty-prompt"
     stage, prim, _ = build_demo_stage(out / slug)
-    config = build_config(None, seed=seed, device="cpu", iterations=iterations, resolution=DEMO_RESOLUTION,
+    config = build_config(config_file, seed=seed, device="cpu", iterations=iterations, resolution=DEMO_RESOLUTION,
                           quality_gate=False, preset="draft")
     guidance = sds(None, prompt) if prompt else unconditional(config)
     report = edit(stage, guidance, prim=prim, config=config, preview=out / slug / "previews", label=slug)
@@ -77,11 +77,12 @@ def main(argv=None) -> int:
     parser.add_argument("--iterations", type=int, default=200)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--prompts", nargs="*", default=list(PROMPTS))
+    parser.add_argument("--config", type=Path, help="TOML overrides on the draft preset (as `edit --config`)")
     args = parser.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     rows = []
     for prompt in args.prompts:
-        rows.append(run_prompt(prompt, args.out, args.iterations, args.seed))
+        rows.append(run_prompt(prompt, args.out, args.iterations, args.seed, args.config))
         print(json.dumps(rows[-1]), flush=True)
     (args.out / "results.json").write_text(json.dumps({"iterations": args.iterations, "rows": rows}, indent=2) + "\n")
     (args.out / "table.md").write_text(table(rows))

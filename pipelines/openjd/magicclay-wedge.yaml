@@ -35,7 +35,7 @@ parameterDefinitions:
   - name: Prompt
     type: STRING
     default: ""
-    description: Text prompt for score-distillation guidance (needs ModelDir). Leave empty when ReferencePath is set.
+    description: Text prompt for score-distillation guidance (with ModelDir, or the bundled shape prior without). Leave empty when ReferencePath is set.
     userInterface:
       control: LINE_EDIT
       groupLabel: Guidance
@@ -174,7 +174,7 @@ steps:
             elif [[ -n $prompt && -n $model ]]; then
               args+=(--prompt "$prompt" --model "$model")
             elif [[ -n $prompt ]]; then
-              echo "magicclay wedge: Prompt needs ModelDir, a local diffusers model folder" >&2; exit 2
+              args+=(--prompt "$prompt")
             elif [[ -n $reference ]]; then
               args+=(--reference "$reference")
             else

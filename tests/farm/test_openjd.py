@@ -114,6 +114,15 @@ def test_a_registered_guidance_is_picked_by_name(tmp_path):
     assert "--model" not in edit and "--reference" not in edit
 
 
+def test_a_prompt_without_a_model_folder_takes_the_bundled_prior(tmp_path):
+    script, log = recorder(tmp_path)
+    params = job_params(StagePath=tmp_path / "shot.usda", OutputDir=tmp_path / "out", MagicClayUsd=script, Seeds="1",
+                        Prompt="a horn on top")
+    assert openjd("run", str(TEMPLATE), *params).returncode == 0
+    edit = next(c for c in map(json.loads, log.read_text().splitlines()) if c[0] == "edit")
+    assert edit[edit.index("--prompt") + 1] == "a horn on top" and "--model" not in edit
+
+
 @pytest.mark.parametrize(
     ("guidance", "message"),
     [
@@ -121,7 +130,6 @@ def test_a_registered_guidance_is_picked_by_name(tmp_path):
         ({"Guidance": "studio-clay", "ReferencePath": "/tmp/target.usda"}, "Guidance takes no ModelDir or ReferencePath"),
         ({"GuidanceOptions": "strength=2"}, "GuidanceOptions needs Guidance"),
         ({"Prompt": "horns", "ReferencePath": "/tmp/target.usda"}, "set Prompt or ReferencePath, not both"),
-        ({"Prompt": "horns"}, "Prompt needs ModelDir"),
     ],
 )
 def test_unusable_guidance_fails_before_any_edit(tmp_path, guidance, message):

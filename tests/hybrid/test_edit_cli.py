@@ -63,8 +63,10 @@ def test_second_edit_stacks_a_second_layer(tiny_toml, demo_stage):
 def test_bad_guidance_options_fail_before_any_write(tmp_path, demo_stage, capsys):
     stage, _, _ = demo_stage
     before = sorted(p.name for p in stage.parent.rglob("*"))
-    assert main(["edit", str(stage), "--prompt", "a horn"]) == 2
-    assert "--model" in capsys.readouterr().err
+    assert main(["edit", str(stage), "--model", str(tmp_path / "no-such-model")]) == 2
+    assert "--prompt" in capsys.readouterr().err
+    assert main(["edit", str(stage), "--prompt", "a horn", "--model", str(tmp_path / "no-such-model")]) == 2
+    assert "no-such-model: not a folder" in capsys.readouterr().err
     assert main(["edit", str(stage), "--reference", str(tmp_path / "missing.obj"), "--json", str(tmp_path / "r.json")]) == 2
     assert json.loads((tmp_path / "r.json").read_text())["exit_code"] == 2
     assert sorted(p.name for p in stage.parent.rglob("*")) == before
