@@ -1,9 +1,15 @@
-"""Known answers of the bundled shape prior on Spot's head selection (the demo's stage, draft
-settings at 64², quality gate off so every figure is seen): each prompt's edit is measured by
-`magicclay.demo.head_change` (outward displacement against the selection radius, mean curvature
-and roughness of the head before and after) and by the edit's own quality figures.
+"""Known answers of the bundled shape prior, at draft settings (64², quality gate off so every
+figure is seen), in two settings:
 
-    python pipelines/experiments/prior_known_answers.py --out experiment-prior [--iterations 200]
+* Spot's head selection (the demo's stage; Spot is not in the prior's training data): each
+  prompt's edit is measured by `magicclay.demo.head_change` (outward displacement against the
+  selection radius, mean curvature and roughness of the head before and after);
+* `generate` from a sphere (`--sphere`; the prior's own kind of shape): measured by
+  `sphere_change` (the top's height above the sphere, the top cap's mean curvature, roughness);
+
+and both by the edit's own quality figures.
+
+    python pipelines/experiments/prior_known_answers.py --out experiment-prior [--iterations 200] [--sphere]
 
 Writes results.json, table.md and each edit's stage and previews into --out. The empty prompt
 runs unconditional SDS (the prompted and unprompted estimates are the same, so classifier-free
@@ -21,13 +27,16 @@ from pathlib import Path
 import numpy as np
 from pxr import Usd, UsdGeom
 
-from magicclay.api import edit
+from magicclay.api import edit, generate
 from magicclay.demo import DEMO_RESOLUTION, build_demo_stage, head_change
 from magicclay.guidance import sds
 from magicclay.hybrid.config import build_config
 from magicclay.usd.read import triangulate
 
 PROMPTS = ("a horn on top", "flat top", "spiky", "")
+SPHERE_PROMPTS = ("a ball with a horn on top", "a ball with a flat top", "a spiky ball", "")
+# The top cap of a generated sphere: vertices above this fraction of its radius.
+TOP_CAP = 0.5
 QUALITY_KEYS = ("self_intersecting", "folded_edges", "slivers", "seam_ridge_p95_deg")
 
 
@@ -60,6 +69,48 @@ def run_prompt(prompt: str, out: Path, iterations: int, seed: int, config_file: 
             "seconds": report.seconds}
 
 
+def sphere_change(points: np.ndarray, triangles: np.ndarray) -> dict[str, float]:
+    """The shape of a mesh generated from the primitive sphere (Y up), about its own area
+    centroid: `top_protrusion`, how far its top reaches above the centroid beyond its largest
+    horizontal radius, as a fraction of that radius (0 on a sphere, > 0 for a horn, < 0 for a
+    flattened top); the mean curvature of its top cap (the vertices more than TOP_CAP radii above
+    the centroid) in units of 1/radius (1 on a sphere); and its roughness in the same unit (0 on
+    a sphere) (magicclay.mesh.metrics.region_curvature)."""
+    import torch
+
+    from magicclay.mesh.metrics import mean_curvature, region_curvature
+
+    vertices, faces = torch.from_numpy(points), torch.from_numpy(triangles).long()
+    _, area = mean_curvature(vertices, faces)
+    centroid = (area[:, None] * vertices).sum(dim=0) / area.sum()
+    offset = vertices - centroid
+    radius = float(offset[:, [0, 2]].norm(dim=1).max())
+    cap_curvature, _ = region_curvature(vertices, faces, offset[:, 1] > TOP_CAP * radius)
+    _, roughness = region_curvature(vertices, faces, torch.ones(len(vertices), dtype=torch.bool))
+    return {"top_protrusion": float(offset[:, 1].max()) / radius - 1.0, "top_curvature": cap_curvature * radius,
+            "roughness": roughness * radius}
+
+
+def run_sphere(prompt: str, out: Path, iterations: int, seed: int, config_file: Path | None = None) -> dict:
+    slug = "sphere-" + (re.sub(r"[^a-z0-9]+", "-", prompt).strip("-") or "empty-prompt")
+    config = build_config(config_file, seed=seed, device="cpu", iterations=iterations, resolution=DEMO_RESOLUTION,
+                          quality_gate=False, preset="draft")
+    guidance = sds(None, prompt) if prompt else unconditional(config)
+    report = generate(out / slug / "generated.usda", guidance, config=config, preview=out / slug / "previews", label=slug)
+    figures = sphere_change(*composed_mesh(report.root_layer, report.prim))
+    return {"prompt": prompt, "slug": slug, **figures, **{k: report.quality[k] for k in QUALITY_KEYS},
+            "seconds": report.seconds}
+
+
+def sphere_table(rows: list[dict]) -> str:
+    lines = ["| prompt | top protrusion (sphere: 0) | top-cap curvature (sphere: 1) | "
+             "roughness (sphere: 0) | self-intersecting | folded edges | slivers |", "|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['prompt']!r} | {r['top_protrusion']:.2f} | {r['top_curvature']:.2f} | "
+                     f"{r['roughness']:.2f} | {r['self_intersecting']:.3f} | {r['folded_edges']:.3f} | {r['slivers']:.3f} |")
+    return "\n".join(lines) + "\n"
+
+
 def table(rows: list[dict]) -> str:
     lines = ["| prompt | max outward / radius | mean curvature before → after | roughness before → after | "
              "self-intersecting | folded edges | slivers | seam ridge p95 |", "|---|---|---|---|---|---|---|---|"]
@@ -76,17 +127,19 @@ def main(argv=None) -> int:
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--iterations", type=int, default=200)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--prompts", nargs="*", default=list(PROMPTS))
+    parser.add_argument("--prompts", nargs="*", help=f"default: {PROMPTS}, with --sphere {SPHERE_PROMPTS}")
+    parser.add_argument("--sphere", action="store_true", help="generate from a sphere instead of editing Spot's head")
     parser.add_argument("--config", type=Path, help="TOML overrides on the draft preset (as `edit --config`)")
     args = parser.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
+    run, prompts, tabulate = (run_sphere, SPHERE_PROMPTS, sphere_table) if args.sphere else (run_prompt, PROMPTS, table)
     rows = []
-    for prompt in args.prompts:
-        rows.append(run_prompt(prompt, args.out, args.iterations, args.seed, args.config))
+    for prompt in args.prompts if args.prompts is not None else prompts:
+        rows.append(run(prompt, args.out, args.iterations, args.seed, args.config))
         print(json.dumps(rows[-1]), flush=True)
     (args.out / "results.json").write_text(json.dumps({"iterations": args.iterations, "rows": rows}, indent=2) + "\n")
-    (args.out / "table.md").write_text(table(rows))
-    print(table(rows))
+    (args.out / "table.md").write_text(tabulate(rows))
+    print(tabulate(rows))
     return 0
 
 

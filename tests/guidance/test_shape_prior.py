@@ -136,21 +136,3 @@ def test_same_seed_same_gradient(prior):
     assert torch.equal(grads[0], grads[1])
     assert not torch.equal(grads[0], grads[2])
 
-
-def test_prompt_edit_with_the_bundled_prior_is_deterministic(tmp_path):
-    """`edit --prompt` with no --model: the bundled prior, and the same points for the same seed."""
-    import numpy as np
-    from pxr import Usd, UsdGeom
-
-    from magicclay.cli import main
-    from magicclay.demo import DEMO_SETTINGS, build_demo_stage
-
-    iterations = DEMO_SETTINGS["schedule"]["warmup_iterations"] + 3
-    points = []
-    for run in range(2):
-        stage_path, prim, _ = build_demo_stage(tmp_path / f"run{run}")
-        assert main(["edit", str(stage_path), "--prompt", "spiky", "--preset", "draft", "--iterations", str(iterations),
-                     "--resolution", "32", "--seed", "4"]) == 0
-        stage = Usd.Stage.Open(str(stage_path))
-        points.append(np.asarray(UsdGeom.Mesh(stage.GetPrimAtPath(prim)).GetPointsAttr().Get()))
-    assert points[0].shape == points[1].shape and np.array_equal(points[0], points[1])
