@@ -48,8 +48,8 @@ HORN_SECTIONS = 24
 # The horn-region score: samples per surface and the margin around the selection ball.
 HORN_EVAL_SAMPLES = 20_000
 HORN_EVAL_MARGIN = 0.1
-# The demo's second edit: the same head, guided by a prompt through the bundled shape prior.
-DEMO_PROMPT = "a horn on top"
+# The demo's second run: a sphere generated toward a prompt through the bundled shape prior.
+DEMO_PROMPT = "a ball with a horn on top"
 PROMPT_FOLDER = "prompt"
 DEMO_ITERATIONS = DRAFT_ITERATIONS
 DEMO_RESOLUTION = DRAFT_RESOLUTION
@@ -163,32 +163,41 @@ def build_demo_stage(out: Path) -> tuple[Path, str, int]:
 
 
 def run_demo(out: Path, iterations: int = DEMO_ITERATIONS, resolution: int = DEMO_RESOLUTION, prompt_edit: bool = True) -> int:
-    """The demo's edits, each on its own copy of the Spot stage: toward the horn concept model
-    (reference guidance, in `out`), then toward DEMO_PROMPT through the bundled shape prior (in
-    `out`/prompt); each with previews and a report."""
-    from magicclay.api import edit, write_report
+    """The reference-guided edit of Spot's head toward the horn concept model (in `out`), then a
+    prompt-guided run through the bundled shape prior (in `out`/PROMPT_FOLDER): a sphere
+    generated toward DEMO_PROMPT, the kind of shape the prior knows (on Spot's head its edits are
+    not acceptable yet: docs/experiments.md). Each with previews and a report."""
+    from magicclay.api import edit, generate
     from magicclay.guidance import reference, sds
     from magicclay.hybrid.config import build_config
     from magicclay.hybrid.events import ProgressPrinter
 
     config = build_config(None, seed=0, device="auto", iterations=iterations, resolution=resolution, preset="draft")
-    target = write_target(_demo_folder(out) / "spot_with_horn.obj")
-    runs = [(out, reference(target), "horn", target.name)]
+    stage_path, prim, selected = build_demo_stage(_demo_folder(out))
+    target = write_target(out / "spot_with_horn.obj")
+    report = edit(stage_path, reference(target), prim=prim, config=config, events=[ProgressPrinter()],
+                  preview=out / "previews", label="horn")
+    edits = {"horn": _record(out, report, f"{selected} head faces of {prim} edited toward {target.name}")}
     if prompt_edit:
-        runs.append((out / PROMPT_FOLDER, sds(None, DEMO_PROMPT), "prompt", repr(DEMO_PROMPT)))
-    summary = {}
-    for folder, guidance, label, toward in runs:
-        stage_path, prim, selected = build_demo_stage(_demo_folder(folder))
-        report = edit(stage_path, guidance, prim=prim, config=config, events=[ProgressPrinter()],
-                      preview=folder / "previews", label=label).to_dict()
-        write_report(folder / "report.json", report)
-        print(f"demo: {selected} head faces of {prim} edited toward {toward}")
-        print(f"demo: {report['edit_id']} {report['faces_before']} -> {report['faces_after']} faces, "
-              f"frozen max change {report['frozen_max_abs_change']}, {report['seconds']:.0f} s on {report['device']}")
-        print(f"demo: stage {stage_path}, previews in {folder / 'previews'}, report {folder / 'report.json'}")
-        summary[label] = {"stage": str(stage_path), "report": str(folder / "report.json")}
-    write_bytes(out / "summary.json", json.dumps({**summary["horn"], "edits": summary}).encode())
+        folder = _demo_folder(out / PROMPT_FOLDER)
+        report = generate(folder / "ball.usda", sds(None, DEMO_PROMPT), primitive="sphere", config=config,
+                          events=[ProgressPrinter()], preview=folder / "previews", label="prompt")
+        edits["prompt"] = _record(folder, report, f"a sphere generated toward {DEMO_PROMPT!r}")
+    write_bytes(out / "summary.json", json.dumps({**edits["horn"], "edits": edits}).encode())
     return EXIT_OK
+
+
+def _record(folder: Path, report, what: str) -> dict[str, str]:
+    """Writes the run's report into `folder`, says what it did; returns its summary entry."""
+    from magicclay.api import write_report
+
+    summary = report.to_dict()
+    write_report(folder / "report.json", summary)
+    print(f"demo: {what}")
+    print(f"demo: {summary['edit_id']} {summary['faces_before']} -> {summary['faces_after']} faces, "
+          f"frozen max change {summary['frozen_max_abs_change']}, {summary['seconds']:.0f} s on {summary['device']}")
+    print(f"demo: stage {report.root_layer}, previews in {folder / 'previews'}, report {folder / 'report.json'}")
+    return {"stage": str(report.root_layer), "report": str(folder / "report.json")}
 
 
 def _demo_folder(folder: Path) -> Path:
