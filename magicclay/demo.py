@@ -127,7 +127,7 @@ def head_change(points: np.ndarray, triangles: np.ndarray) -> dict[str, float]:
     import torch
 
     from magicclay.field.winding import signed_distance
-    from magicclay.mesh.metrics import region_curvature
+    from magicclay.mesh.metrics import mean_curvature, region_curvature
 
     obj, _ = bundled_spot()
     spot_points, spot_faces, _ = load_obj(obj)
@@ -138,8 +138,10 @@ def head_change(points: np.ndarray, triangles: np.ndarray) -> dict[str, float]:
         spot_points, np.full(len(spot_faces), 3), spot_faces.reshape(-1), HEAD_CENTRE, HEAD_RADIUS))])]
     radius = float((selected - selected.mean(dim=0)).norm(dim=1).max())
     outward = float(signed_distance(after_points, before_points, before_faces).max())
-    curvature_before, rough_before = region_curvature(before_points, before_faces, (before_points - centre).norm(dim=1) < HEAD_RADIUS)
-    curvature_after, rough_after = region_curvature(after_points, after_faces, (after_points - centre).norm(dim=1) < HEAD_RADIUS)
+    curvature_before, rough_before = region_curvature(*mean_curvature(before_points, before_faces),
+                                                      (before_points - centre).norm(dim=1) < HEAD_RADIUS)
+    curvature_after, rough_after = region_curvature(*mean_curvature(after_points, after_faces),
+                                                    (after_points - centre).norm(dim=1) < HEAD_RADIUS)
     return {"selection_radius": radius, "max_outward": outward, "max_outward_ratio": outward / radius,
             "mean_curvature_before": curvature_before, "mean_curvature_after": curvature_after,
             "roughness_before": rough_before, "roughness_after": rough_after}

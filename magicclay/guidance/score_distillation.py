@@ -615,8 +615,8 @@ def normal_images(renders: dict[str, Tensor], cameras: Cameras, size: int) -> Te
     on the background) and opacity mapped to [−1, 1], (B,4,size,size) float32, from
     renders["normal"] (B,H,W,3) world-space and renders["opacity"] (B,H,W,1). Camera space makes
     the picture of a shape independent of where the orbit put the eye."""
-    rotation = cameras.world_to_cam[:, :3, :3].to(renders["normal"])
-    normals = torch.einsum("bij,bhwj->bhwi", rotation, _render(renders, "normal"))
+    world_normals = _render(renders, "normal")
+    normals = torch.einsum("bij,bhwj->bhwi", cameras.world_to_cam[:, :3, :3].to(world_normals), world_normals)
     images = torch.cat([normals, _render(renders, "opacity") * 2.0 - 1.0], dim=-1)
     return _resize(images.float(), size)
 

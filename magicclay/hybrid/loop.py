@@ -150,7 +150,6 @@ def _never() -> bool:
     return False
 
 
-
 def _camera_rig(config: EditConfig, frame: EditFrame, up_axis: str) -> Callable[[int, torch.Generator], Cameras]:
     """The random rig of `config.cameras`: the whole-object orbit, or the cone about the
     selection's mean normal of a region frame."""

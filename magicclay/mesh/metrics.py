@@ -36,15 +36,15 @@ def mean_curvature(vertices: torch.Tensor, faces: torch.Tensor) -> tuple[torch.T
         edge = v[k] - v[j]
         laplacian.index_add_(0, j, (cotangent / 2)[:, None] * edge)
         laplacian.index_add_(0, k, -(cotangent / 2)[:, None] * edge)
-    area = torch.zeros(len(v), dtype=v.dtype).index_add_(0, f.reshape(-1), (doubled_areas / 6).repeat_interleave(3))
+    area = torch.zeros(len(v), dtype=v.dtype, device=v.device).index_add_(0, f.reshape(-1), (doubled_areas / 6).repeat_interleave(3))
     curvature = -(laplacian * vertex_normals(v, f)).sum(-1) / (2 * area.clamp(min=1e-300))
     return curvature, area
 
 
-def region_curvature(vertices: torch.Tensor, faces: torch.Tensor, region: torch.Tensor) -> tuple[float, float]:
+def region_curvature(curvature: torch.Tensor, area: torch.Tensor, region: torch.Tensor) -> tuple[float, float]:
     """(area-weighted mean of H, area-weighted RMS deviation of H from that mean) over the
-    vertices flagged in `region` (V,) bool: how curved a region is, and how rough."""
-    curvature, area = mean_curvature(vertices, faces)
+    vertices flagged in `region` (V,) bool, from `mean_curvature`'s (H, area): how curved a
+    region is, and how rough."""
     h, w = curvature[region], area[region] / area[region].sum()
     mean = float((w * h).sum())
     return mean, float((w * (h - mean).square()).sum().sqrt())

@@ -57,16 +57,28 @@ def unconditional(config):
     return sds_pair(load_diffusion_model(bundled_prior(), "cpu", low), "", low, high, config.seed)
 
 
-def run_prompt(prompt: str, out: Path, iterations: int, seed: int, config_file: Path | None = None) -> dict:
-    slug = re.sub(r"[^a-z0-9]+", "-", prompt).strip("-") or "empty-prompt"
-    stage, prim, _ = build_demo_stage(out / slug)
+def _slug(prompt: str) -> str:
+    return re.sub(r"[^a-z0-9]+", "-", prompt).strip("-") or "empty-prompt"
+
+
+def _guided(prompt: str, iterations: int, seed: int, config_file: Path | None):
+    """The draft settings (gate off) with `config_file` over them, and the prompt's guidance."""
     config = build_config(config_file, seed=seed, device="cpu", iterations=iterations, resolution=DEMO_RESOLUTION,
                           quality_gate=False, preset="draft")
-    guidance = sds(None, prompt) if prompt else unconditional(config)
-    report = edit(stage, guidance, prim=prim, config=config, preview=out / slug / "previews", label=slug)
-    figures = head_change(*composed_mesh(stage, prim))
+    return config, sds(None, prompt) if prompt else unconditional(config)
+
+
+def _row(prompt: str, slug: str, figures: dict, report) -> dict:
     return {"prompt": prompt, "slug": slug, **figures, **{k: report.quality[k] for k in QUALITY_KEYS},
             "seconds": report.seconds}
+
+
+def run_prompt(prompt: str, out: Path, iterations: int, seed: int, config_file: Path | None = None) -> dict:
+    slug = _slug(prompt)
+    stage, prim, _ = build_demo_stage(out / slug)
+    config, guidance = _guided(prompt, iterations, seed, config_file)
+    report = edit(stage, guidance, prim=prim, config=config, preview=out / slug / "previews", label=slug)
+    return _row(prompt, slug, head_change(*composed_mesh(stage, prim)), report)
 
 
 def sphere_change(points: np.ndarray, triangles: np.ndarray) -> dict[str, float]:
@@ -81,25 +93,21 @@ def sphere_change(points: np.ndarray, triangles: np.ndarray) -> dict[str, float]
     from magicclay.mesh.metrics import mean_curvature, region_curvature
 
     vertices, faces = torch.from_numpy(points), torch.from_numpy(triangles).long()
-    _, area = mean_curvature(vertices, faces)
+    curvature, area = mean_curvature(vertices, faces)
     centroid = (area[:, None] * vertices).sum(dim=0) / area.sum()
     offset = vertices - centroid
     radius = float(offset[:, [0, 2]].norm(dim=1).max())
-    cap_curvature, _ = region_curvature(vertices, faces, offset[:, 1] > TOP_CAP * radius)
-    _, roughness = region_curvature(vertices, faces, torch.ones(len(vertices), dtype=torch.bool))
+    cap_curvature, _ = region_curvature(curvature, area, offset[:, 1] > TOP_CAP * radius)
+    _, roughness = region_curvature(curvature, area, torch.ones(len(vertices), dtype=torch.bool))
     return {"top_protrusion": float(offset[:, 1].max()) / radius - 1.0, "top_curvature": cap_curvature * radius,
             "roughness": roughness * radius}
 
 
 def run_sphere(prompt: str, out: Path, iterations: int, seed: int, config_file: Path | None = None) -> dict:
-    slug = "sphere-" + (re.sub(r"[^a-z0-9]+", "-", prompt).strip("-") or "empty-prompt")
-    config = build_config(config_file, seed=seed, device="cpu", iterations=iterations, resolution=DEMO_RESOLUTION,
-                          quality_gate=False, preset="draft")
-    guidance = sds(None, prompt) if prompt else unconditional(config)
+    slug = "sphere-" + _slug(prompt)
+    config, guidance = _guided(prompt, iterations, seed, config_file)
     report = generate(out / slug / "generated.usda", guidance, config=config, preview=out / slug / "previews", label=slug)
-    figures = sphere_change(*composed_mesh(report.root_layer, report.prim))
-    return {"prompt": prompt, "slug": slug, **figures, **{k: report.quality[k] for k in QUALITY_KEYS},
-            "seconds": report.seconds}
+    return _row(prompt, slug, sphere_change(*composed_mesh(report.root_layer, report.prim)), report)
 
 
 def sphere_table(rows: list[dict]) -> str:

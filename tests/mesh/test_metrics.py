@@ -34,9 +34,9 @@ def test_spikes_raise_roughness_and_keep_a_sphere_smooth():
     sphere = trimesh.creation.icosphere(subdivisions=4, radius=0.5)
     vertices, faces = torch.tensor(sphere.vertices), torch.tensor(sphere.faces)
     everywhere = torch.ones(len(vertices), dtype=torch.bool)
-    mean, rough = region_curvature(vertices, faces, everywhere)
+    mean, rough = region_curvature(*mean_curvature(vertices, faces), everywhere)
     spiked = vertices.clone()
     spiked[::40] *= 1.4
-    spiked_mean, spiked_rough = region_curvature(spiked, faces, everywhere)
+    spiked_mean, spiked_rough = region_curvature(*mean_curvature(spiked, faces), everywhere)
     assert math.isclose(mean, 2.0, rel_tol=0.01) and rough < 0.05
     assert spiked_rough > 10 * rough
