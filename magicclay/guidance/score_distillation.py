@@ -16,6 +16,7 @@ from __future__ import annotations
 import importlib.util
 import json
 import math
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -294,20 +295,36 @@ def _encoder_only(vae, config: SDSConfig):
     return vae
 
 
+@contextmanager
+def _no_progress_bars():
+    """transformers draws a progress bar on stderr for every load: noise in a farm log. The
+    host's own setting comes back afterwards."""
+    from transformers.utils import logging as transformers_logging
+
+    enabled = transformers_logging.is_progress_bar_enabled()
+    transformers_logging.disable_progress_bar()
+    try:
+        yield
+    finally:
+        if enabled:
+            transformers_logging.enable_progress_bar()
+
+
 def _load_module(cls, folder: Path, name: str, device: torch.device, dtype: torch.dtype, **options):
     """One weighted component, offline and from safetensors only, frozen in eval mode."""
     from safetensors import SafetensorError
 
     try:
-        module = cls.from_pretrained(
-            folder,
-            subfolder=name,
-            local_files_only=True,
-            use_safetensors=True,
-            variant=_weights_variant(folder, name, half=dtype == torch.float16),
-            torch_dtype=dtype,
-            **options,
-        )
+        with _no_progress_bars():
+            module = cls.from_pretrained(
+                folder,
+                subfolder=name,
+                local_files_only=True,
+                use_safetensors=True,
+                variant=_weights_variant(folder, name, half=dtype == torch.float16),
+                torch_dtype=dtype,
+                **options,
+            )
     # OSError: a missing file; ValueError / RuntimeError: weights that do not fit the config's
     # shapes; SafetensorError: a truncated or corrupt file.
     except (OSError, ValueError, RuntimeError, SafetensorError) as error:

@@ -62,6 +62,15 @@ def test_bundled_prior_is_an_ordinary_small_diffusers_folder(prior):
     assert f"knows {len(concepts())} concepts" in default_notice() and len(concepts()) > 0
 
 
+def test_loading_draws_no_progress_bar(capfd):
+    """A farm log gets no progress bars from transformers, and the host's setting is kept."""
+    from transformers.utils import logging as transformers_logging
+
+    load_diffusion_model(bundled_prior(), "cpu", LOW_RES_SDF)
+    assert "Loading weights" not in capfd.readouterr().err
+    assert transformers_logging.is_progress_bar_enabled()
+
+
 def denoising_loss(guidance: SDSGuidance, x0, timesteps, noise, embeddings) -> torch.Tensor:
     """Σ ½ w(t)‖ε̂(x_t) − ε‖²: the loss whose gradient SDS approximates by dropping the UNet's Jacobian."""
     noisy = guidance.model.scheduler.add_noise(x0, noise, timesteps)
