@@ -20,7 +20,7 @@ import torch
 
 import magicclay.usd  # noqa: F401  (registers the schema before pxr's registry loads)
 from magicclay import __version__
-from magicclay.errors import InputError
+from magicclay.errors import InputError, Interrupted
 from magicclay.guidance.protocol import GuidanceRecipe, GuidanceSetup
 from magicclay.guidance.recipes import as_recipe, describe_built
 from magicclay.hybrid.config import EditConfig
@@ -158,15 +158,39 @@ def generate(
 ) -> EditReport:
     """Text- or reference-to-3D through the same path: a new stage `output` holding a `primitive`
     ("sphere" or "cube") with every face selected, then `edit` of it. A reference places and
-    sizes the primitive on its bounds."""
+    sizes the primitive on its bounds. When the edit fails, the stage and everything written
+    beside it for it are removed again; when it is interrupted they stay, for `edit(output,
+    ..., resume=True)` to continue."""
     from magicclay.usd.assets import build_primitive_stage
 
     recipe = as_recipe(guidance)
     points = recipe.target_points(None)
     bounds = (points.min(axis=0), points.max(axis=0)) if points is not None else None
-    stage_path, prim = build_primitive_stage(Path(output), primitive, bounds)
-    return edit(stage_path, recipe, prim=prim, config=config, events=events, cancel=cancel, resume=resume,
-                label=label or f"generate-{primitive}", bake=bake, preview=preview)
+    output = Path(output)
+    before = set(output.parent.iterdir()) if output.parent.is_dir() else set()
+    stage_path, prim = build_primitive_stage(output, primitive, bounds)
+    try:
+        return edit(stage_path, recipe, prim=prim, config=config, events=events, cancel=cancel, resume=resume,
+                    label=label or f"generate-{primitive}", bake=bake, preview=preview)
+    except Interrupted:
+        raise
+    except BaseException:
+        _remove_generated(output, before)
+        raise
+
+
+def _remove_generated(output: Path, before: set[Path]) -> None:
+    """Removes what generating `output` wrote beside it: the new entries of its folder named
+    after it (the stage, its asset layer, history folder and lock)."""
+    import shutil
+
+    for path in set(output.parent.iterdir()) - before:
+        if not (path.name in (output.name, f".{output.name}.magicclay.lock") or path.name.startswith(f"{output.stem}.")):
+            continue
+        if path.is_dir():
+            shutil.rmtree(path)
+        else:
+            path.unlink()
 
 
 def _check_guided(config: EditConfig) -> None:
@@ -265,10 +289,11 @@ def _run_job(job: _Job, stage: Usd.Stage, edit_input: EditInput) -> EditReport:
 
 
 def plan_and_guidance(edit_input: EditInput, recipe: GuidanceRecipe, config: EditConfig, device: torch.device):
-    """(the edit's plan, framed with the recipe's target shape where it has one; the loop's
-    guidance built for that plan)."""
+    """(the edit's plan, framed with the recipe's target shape where it has one and in the
+    recipe's own `framing` where it names one; the loop's guidance built for that plan)."""
     target = recipe.target_points(edit_input)
-    plan = plan_edit(edit_input.surface_mesh(device), config, None if target is None else torch.from_numpy(target).to(device))
+    plan = plan_edit(edit_input.surface_mesh(device), config, None if target is None else torch.from_numpy(target).to(device),
+                     getattr(recipe, "framing", None))
     return plan, recipe.build(GuidanceSetup(plan, device, config, edit_input))
 
 

@@ -15,7 +15,7 @@ import pytest
 from pxr import Usd
 
 import magicclay
-from magicclay.errors import InputError, Interrupted
+from magicclay.errors import InputError, Interrupted, OptimizationError
 from magicclay.guidance import from_name, reference, registered
 from magicclay.usd.history import list_edits
 from tests.conftest import REPO_ROOT
@@ -91,6 +91,42 @@ def test_a_host_stage_is_edited_in_place_and_a_cancel_keeps_the_checkpoint(spot)
     assert not stopped.value.checkpoint.exists(), "a finished edit removes its checkpoint"
     assert [r.edit_id for r in list_edits(stage.GetRootLayer())] == [report.edit_id], "the host's stage sees the edit"
     assert report.to_dict()["edit_id"] == report.edit_id and report.frozen_max_abs_change == 0.0
+
+
+class Diverging:
+    """A ready guidance whose first loss fails, as a diverged run does."""
+
+    name, resolution_hint = "diverging", 32
+
+    def loss(self, renders, cameras, step):
+        raise OptimizationError("diverged at iteration 1")
+
+    def describe(self):
+        return {}
+
+    def state_dict(self):
+        return {}
+
+    def load_state_dict(self, state):
+        pass
+
+
+def test_a_failed_generate_leaves_nothing_and_an_interrupted_one_can_be_resumed(spot, tmp_path):
+    """No partial output: a generate whose edit fails removes the stage it made; an interrupted
+    one keeps it, for `edit --resume`."""
+    _, target, _ = spot
+    out = tmp_path / "generated"
+    out.mkdir()
+    (out / "keep.usda").write_text("#usda 1.0\n")
+    with pytest.raises(OptimizationError, match="diverged"):
+        magicclay.generate(out / "ball.usda", Diverging(), config=tiny_config())
+    assert sorted(path.name for path in out.iterdir()) == ["keep.usda"]
+    config = tiny_config(schedule={"checkpoint_every": 0})
+    at = CancelAt(2)
+    with pytest.raises(Interrupted):
+        magicclay.generate(out / "ball.usda", reference(target), config=config, events=[at], cancel=at.cancel)
+    report = magicclay.edit(out / "ball.usda", reference(target), config=config, resume=True)
+    assert report.iterations == config.schedule.iterations
 
 
 def test_a_host_stage_with_unsaved_changes_is_refused(spot):
