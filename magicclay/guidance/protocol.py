@@ -79,7 +79,10 @@ class GuidanceRecipe(Protocol):
     `describe()` is JSON-serialisable; it goes into the edit's provenance and keys its checkpoint.
     `target_points(edit_input)` returns the (N, 3) points of the prim-local target shape that
     should take part in framing the edit (world space when `edit_input` is None), or None.
-    `build(setup)` loads what it needs and returns the loop's guidance.
+    `build(setup)` loads what it needs and returns the loop's guidance. Optionally, a `framing`
+    attribute ("region" or "object") is the framing an `auto` edit takes with this guidance
+    (the bundled shape prior was trained on region-framed views); without one, `auto` decides
+    by the selection's size.
     """
 
     name: str

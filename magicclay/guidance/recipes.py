@@ -118,6 +118,14 @@ class SDSRecipe:
     def target_points(self, edit_input) -> None:
         return None
 
+    @property
+    def framing(self) -> str | None:
+        """How a shape prior saw its training views ("region" for one trained on region-framed
+        scenes), which an "auto" edit takes; None for other models."""
+        from magicclay.guidance.shape_prior import trained_framing
+
+        return trained_framing(self.model)
+
     def build(self, setup: GuidanceSetup) -> tuple[Guidance, Guidance]:
         from magicclay.guidance.score_distillation import load_diffusion_model, load_prompt_embeddings, sds_pair
 

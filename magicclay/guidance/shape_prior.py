@@ -28,5 +28,12 @@ def concepts(folder: Path = BUNDLED_FOLDER) -> list[str]:
     return list(json.loads(record.read_text())["concepts"]) if record.is_file() else []
 
 
+def trained_framing(folder: Path) -> str | None:
+    """The framing (magicclay.hybrid.config.FRAMINGS) a prior folder's training views were
+    made with, from its prior.json; None when it records none (or is not a shape prior)."""
+    record = Path(folder) / RECORD
+    return json.loads(record.read_text()).get("framing") if record.is_file() else None
+
+
 def default_notice(folder: Path = BUNDLED_FOLDER) -> str:
     return f"the bundled shape prior knows {len(concepts(folder))} concepts; pass --model for a Stable Diffusion or IF folder"

@@ -62,20 +62,25 @@ class Crop:
     faces: torch.Tensor
 
 
-def frame_edit(mesh: SurfaceMesh, config: EditConfig, target: torch.Tensor | None = None) -> EditFrame:
+def frame_edit(mesh: SurfaceMesh, config: EditConfig, target: torch.Tensor | None = None,
+               guidance_framing: str | None = None) -> EditFrame:
     """The frame of an edit of `mesh` (input coordinates). `target` (N, 3) are the points of the
     guidance's target that belong to the region (reference guidance), framed with it.
 
     region: the bounding sphere of the selected vertices and the target, grown by
     `region.context_margin` of its radius, maps to the normalised radius. object: the whole
-    mesh does (the paper's frame). auto: region when the grown sphere is smaller than
-    `region.auto_fraction` of the whole mesh's bounding sphere."""
+    mesh does (the paper's frame). auto: the guidance's own framing when it has one
+    (`guidance_framing`: a prior trained on region-framed views) and the selection leaves
+    something kept, else region when the grown sphere is smaller than `region.auto_fraction`
+    of the whole mesh's bounding sphere."""
     whole = Normalization.fit(mesh.vertices)
     framing = config.region.framing
     editable = mesh.vertices[~mesh.frozen]
     points = editable if target is None or not len(target) else torch.cat([editable, target.to(editable)])
     grown = Normalization.fit(points, margin=config.region.context_margin)
-    if framing == AUTO:
+    if framing == AUTO and guidance_framing is not None and bool(mesh.frozen.any()):
+        framing = guidance_framing
+    elif framing == AUTO:
         framing = REGION if whole.scale < config.region.auto_fraction * grown.scale else OBJECT
     if framing == OBJECT:
         return EditFrame(whole, None, cropped=False)
@@ -225,12 +230,13 @@ class EditPlan:
         return edited if self.crop is None else merge_crop(edited, self.original, self.crop.faces)
 
 
-def plan_edit(original: SurfaceMesh, config: EditConfig, target: torch.Tensor | None = None) -> EditPlan:
+def plan_edit(original: SurfaceMesh, config: EditConfig, target: torch.Tensor | None = None,
+              guidance_framing: str | None = None) -> EditPlan:
     """The plan of an edit of `original` (input coordinates) toward a reference whose vertices
-    are `target` (N, 3), input coordinates, when there is one."""
+    are `target` (N, 3), input coordinates, when there is one; `guidance_framing` as in frame_edit."""
     if not (~original.frozen).any():
         raise OptimizationError("the selection leaves no editable vertex (select a larger region)")
-    frame = frame_edit(original, config, None if target is None else region_target(target, original))
+    frame = frame_edit(original, config, None if target is None else region_target(target, original), guidance_framing)
     framed = replace(original, vertices=frame.normalization.to_frame(original.vertices))
     if not frame.cropped:
         return EditPlan(original, frame, framed, None)

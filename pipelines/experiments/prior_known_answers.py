@@ -30,6 +30,7 @@ from pxr import Usd, UsdGeom
 from magicclay.api import edit, generate
 from magicclay.demo import DEMO_RESOLUTION, build_demo_stage, head_change
 from magicclay.guidance import sds
+from magicclay.guidance.shape_prior import bundled_prior, trained_framing
 from magicclay.hybrid.config import build_config
 from magicclay.usd.read import triangulate
 
@@ -51,7 +52,6 @@ def composed_mesh(stage_path: Path, prim: str) -> tuple[np.ndarray, np.ndarray]:
 def unconditional(config):
     """The empty prompt's guidance pair: no view suffixes, so both UNet passes read the same states."""
     from magicclay.guidance.score_distillation import load_diffusion_model, sds_pair
-    from magicclay.guidance.shape_prior import bundled_prior
 
     low, high = (replace(c, view_dependent_prompt=False) for c in (config.sds_low, config.sds_high))
     return sds_pair(load_diffusion_model(bundled_prior(), "cpu", low), "", low, high, config.seed)
@@ -65,7 +65,13 @@ def _guided(prompt: str, iterations: int, seed: int, config_file: Path | None):
     """The draft settings (gate off) with `config_file` over them, and the prompt's guidance."""
     config = build_config(config_file, seed=seed, device="cpu", iterations=iterations, resolution=DEMO_RESOLUTION,
                           quality_gate=False, preset="draft")
-    return config, sds(None, prompt) if prompt else unconditional(config)
+    if prompt:
+        return config, sds(None, prompt)
+    # A ready guidance names no framing: the empty prompt is framed as the prior's prompts are.
+    framing = trained_framing(bundled_prior())
+    if framing is not None and config.region.framing == "auto":
+        config = replace(config, region=replace(config.region, framing=framing))
+    return config, unconditional(config)
 
 
 def _row(prompt: str, slug: str, figures: dict, report) -> dict:

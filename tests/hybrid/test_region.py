@@ -40,6 +40,25 @@ def test_auto_frames_a_small_selection_and_not_a_large_one():
     assert not frame_edit(small, apply_overrides(config, {"region": {"framing": "object"}})).cropped
 
 
+def test_auto_takes_the_guidance_framing_unless_told_otherwise():
+    """A prior trained on region-framed views frames even a large selection; an explicit
+    framing wins; a selection of everything stays on the whole object."""
+    config, large = tiny_config(), cap_input().surface_mesh()
+    assert frame_edit(large, config, guidance_framing="region").cropped
+    assert not frame_edit(large, apply_overrides(config, {"region": {"framing": "object"}}), guidance_framing="region").cropped
+    everything = cap_input(cap=-1.0).surface_mesh()
+    everything.frozen[:] = False
+    assert not frame_edit(everything, config, guidance_framing="region").cropped
+
+
+def test_the_bundled_prior_names_the_framing_it_was_trained_in(tmp_path):
+    from magicclay.guidance import sds
+    from magicclay.guidance.shape_prior import bundled_prior, trained_framing
+
+    assert sds(None, "a horn on top").framing == trained_framing(bundled_prior())
+    assert trained_framing(tmp_path) is None
+
+
 def test_a_closed_selection_has_no_axis():
     everything = cap_input(cap=-1.0).surface_mesh()
     everything.frozen[:] = False
