@@ -58,7 +58,7 @@ def _blob(rng: np.random.Generator) -> trimesh.Trimesh:
     return sphere
 
 
-def _base(kind: str, rng: np.random.Generator) -> trimesh.Trimesh:
+def base_mesh(kind: str, rng: np.random.Generator) -> trimesh.Trimesh:
     if kind == "ball":
         return _ellipsoid(rng, rng.uniform(0.85, 1.15, 3))
     if kind == "blob":
@@ -86,22 +86,22 @@ def _rotation_x(angle: float) -> np.ndarray:
     return trimesh.transformations.rotation_matrix(angle, [1.0, 0.0, 0.0])
 
 
-def _surface_point(mesh: trimesh.Trimesh, direction: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def surface_point(mesh: trimesh.Trimesh, direction: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The vertex furthest along `direction` and its normal: where a part sits on the base."""
     index = int(np.argmax(mesh.vertices @ direction))
     return mesh.vertices[index], mesh.vertex_normals[index]
 
 
-def _cone(base: np.ndarray, axis: np.ndarray, radius: float, height: float, sink: float) -> trimesh.Trimesh:
+def cone(base: np.ndarray, axis: np.ndarray, radius: float, height: float, sink: float) -> trimesh.Trimesh:
     """A cone whose base is `sink` below `base` along `axis`, so it meets the surface without a gap."""
-    cone = trimesh.creation.cone(radius=radius, height=height + sink, sections=CONE_SECTIONS)
+    mesh = trimesh.creation.cone(radius=radius, height=height + sink, sections=CONE_SECTIONS)
     axis = axis / np.linalg.norm(axis)
-    cone.apply_transform(trimesh.geometry.align_vectors([0.0, 0.0, 1.0], axis))
-    cone.apply_translation(base - sink * axis)
-    return cone
+    mesh.apply_transform(trimesh.geometry.align_vectors([0.0, 0.0, 1.0], axis))
+    mesh.apply_translation(base - sink * axis)
+    return mesh
 
 
-def _tilted_up(rng: np.random.Generator, max_tilt: float) -> np.ndarray:
+def tilted_up(rng: np.random.Generator, max_tilt: float) -> np.ndarray:
     tilt, turn = rng.uniform(0.0, max_tilt), rng.uniform(0.0, 2 * np.pi)
     return np.array([np.sin(tilt) * np.cos(turn), np.cos(tilt), np.sin(tilt) * np.sin(turn)])
 
@@ -114,27 +114,27 @@ def _random_directions(rng: np.random.Generator, count: int) -> np.ndarray:
 def _with_part(base: trimesh.Trimesh, part: str, rng: np.random.Generator) -> trimesh.Trimesh:
     size = float(np.linalg.norm(base.extents)) / 2
     if part == "horn":
-        point, _ = _surface_point(base, _tilted_up(rng, 0.3))
-        horn = _cone(point, _tilted_up(rng, 0.35), rng.uniform(0.12, 0.2) * size, rng.uniform(0.5, 0.9) * size, 0.1 * size)
+        point, _ = surface_point(base, tilted_up(rng, 0.3))
+        horn = cone(point, tilted_up(rng, 0.35), rng.uniform(0.12, 0.2) * size, rng.uniform(0.5, 0.9) * size, 0.1 * size)
         return trimesh.util.concatenate([base, horn])
     if part == "ears":
         spread = rng.uniform(0.35, 0.6)
         ears = []
         for side in (-1.0, 1.0):
-            point, normal = _surface_point(base, np.array([side * spread, 1.0, 0.0]) / np.hypot(spread, 1.0))
+            point, normal = surface_point(base, np.array([side * spread, 1.0, 0.0]) / np.hypot(spread, 1.0))
             axis = normal + np.array([0.0, 1.0, 0.0])
-            ears.append(_cone(point, axis, rng.uniform(0.12, 0.18) * size, rng.uniform(0.3, 0.45) * size, 0.08 * size))
+            ears.append(cone(point, axis, rng.uniform(0.12, 0.18) * size, rng.uniform(0.3, 0.45) * size, 0.08 * size))
         return trimesh.util.concatenate([base, *ears])
     if part == "spiky":
         spikes = []
         for direction in _random_directions(rng, int(rng.integers(14, 26))):
-            point, normal = _surface_point(base, direction)
-            spikes.append(_cone(point, normal, 0.07 * size, rng.uniform(0.25, 0.4) * size, 0.05 * size))
+            point, normal = surface_point(base, direction)
+            spikes.append(cone(point, normal, 0.07 * size, rng.uniform(0.25, 0.4) * size, 0.05 * size))
         return trimesh.util.concatenate([base, *spikes])
     if part == "bumpy":
         bumps = []
         for direction in _random_directions(rng, int(rng.integers(8, 16))):
-            point, _ = _surface_point(base, direction)
+            point, _ = surface_point(base, direction)
             bump = trimesh.creation.icosphere(subdivisions=2, radius=rng.uniform(0.12, 0.2) * size)
             bump.apply_translation(point)
             bumps.append(bump)
@@ -183,7 +183,7 @@ def vocabulary() -> list[str]:
 def random_shape(rng: np.random.Generator) -> tuple[trimesh.Trimesh, str, str | None]:
     """(mesh centred on its bounding sphere with radius 1 and turned about Y at random, base, part)."""
     base, part = _pick(rng)
-    mesh = _with_part(_base(base, rng), part, rng) if part is not None else _base(base, rng)
+    mesh = _with_part(base_mesh(base, rng), part, rng) if part is not None else base_mesh(base, rng)
     mesh.apply_transform(trimesh.transformations.rotation_matrix(rng.uniform(0, 2 * np.pi), [0.0, 1.0, 0.0]))
     centre = (mesh.vertices.min(axis=0) + mesh.vertices.max(axis=0)) / 2
     mesh.apply_translation(-centre)

@@ -23,11 +23,15 @@ import torch
 import torch.nn.functional as F
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+import regions  # noqa: E402
 import shapes  # noqa: E402
 
 from magicclay.guidance.score_distillation import PROMPT_TOKENS, VIEW_NAMES, SDSConfig, normal_images, view_indices  # noqa: E402
+from magicclay.hybrid.config import EditConfig, RegionConfig  # noqa: E402
 from magicclay.hybrid.normalize import NORMALIZED_RADIUS  # noqa: E402
-from magicclay.render.camera import CameraRanges, sample_cameras  # noqa: E402
+from magicclay.hybrid.region import frame_edit  # noqa: E402
+from magicclay.mesh.surface import SurfaceMesh  # noqa: E402
+from magicclay.render.camera import CameraRanges, sample_cameras, sample_cone_cameras  # noqa: E402
 from magicclay.render.mesh_renderer import render_mesh  # noqa: E402
 
 PIPELINE_CLASS = "MagicClayShapePrior"
@@ -60,6 +64,8 @@ LEARNING_RATE = 1e-3
 WARMUP_STEPS = 100
 EMA_DECAY = 0.995
 LOG_EVERY = 50
+# The region scenes draw from their own stream, so adding them leaves the shapes as they were.
+REGION_SEED_OFFSET = 1000
 
 
 def render_dataset(count: int, views: int, seed: int) -> tuple[torch.Tensor, list[tuple[str, str | None]], torch.Tensor]:
@@ -77,6 +83,31 @@ def render_dataset(count: int, views: int, seed: int) -> tuple[torch.Tensor, lis
             renders = render_mesh(vertices, faces, cameras, RENDER_RESOLUTION)
             images.append(normal_images(renders, cameras, IMAGE_SIZE).half())
         labels += [(base, part)] * views
+        view_ids.append(view_indices(cameras.elevation, cameras.azimuth, SDSConfig()))
+    return torch.cat(images), labels, torch.cat(view_ids)
+
+
+def render_region_dataset(count: int, views: int, seed: int) -> tuple[torch.Tensor, list[tuple[str, str | None]], torch.Tensor]:
+    """As render_dataset, for region scenes (pipelines/prior/regions.py) framed and seen by the
+    edit's own region framing and camera cone (magicclay.hybrid.region.frame_edit); their
+    labels have no base (None)."""
+    rng = np.random.default_rng(seed)
+    generator = torch.Generator().manual_seed(seed)
+    config = EditConfig(region=RegionConfig(framing="region"))
+    c = config.cameras
+    ranges = CameraRanges(distance=c.distance, fov_y_deg=c.fov_deg, elevation_deg=c.elevation_deg)
+    images, labels, view_ids = [], [], []
+    for _ in range(count):
+        scene, carrier, inside, part = regions.random_region_scene(rng)
+        before = SurfaceMesh(torch.tensor(carrier.vertices, dtype=torch.float32), torch.tensor(carrier.faces, dtype=torch.long),
+                             torch.from_numpy(~inside))
+        frame = frame_edit(before, config)
+        vertices = frame.normalization.to_frame(torch.tensor(scene.vertices, dtype=torch.float32))
+        cameras = sample_cone_cameras(views, generator, frame.axis, c.cone_deg, ranges, c.wide_fraction, c.wide_zoom)
+        with torch.no_grad():
+            renders = render_mesh(vertices, torch.tensor(scene.faces, dtype=torch.long), cameras, RENDER_RESOLUTION)
+            images.append(normal_images(renders, cameras, IMAGE_SIZE).half())
+        labels += [(None, part)] * views
         view_ids.append(view_indices(cameras.elevation, cameras.azimuth, SDSConfig()))
     return torch.cat(images), labels, torch.cat(view_ids)
 
@@ -122,32 +153,50 @@ def sample_captions(labels, views: torch.Tensor, rng: np.random.Generator) -> li
         if rng.random() < UNCONDITIONAL_FRACTION:
             captions.append("")
             continue
-        text = shapes.caption(base, part, rng)
+        text = shapes.caption(base, part, rng) if base is not None else regions.caption(part, rng)
+        if not text:
+            captions.append(text)
+            continue
         if rng.random() < VIEW_SUFFIX_FRACTION:
             text = f"{text}, {VIEW_NAMES[view]} view"
         captions.append(text)
     return captions
 
 
-def _learning_rate(step: int, steps: int) -> float:
+def _learning_rate(step: int, steps: int, peak: float) -> float:
     """Linear warm-up, then cosine decay to zero."""
     if step < WARMUP_STEPS:
-        return LEARNING_RATE * (step + 1) / WARMUP_STEPS
-    return LEARNING_RATE * 0.5 * (1.0 + math.cos(math.pi * (step - WARMUP_STEPS) / max(steps - WARMUP_STEPS, 1)))
+        return peak * (step + 1) / WARMUP_STEPS
+    return peak * 0.5 * (1.0 + math.cos(math.pi * (step - WARMUP_STEPS) / max(steps - WARMUP_STEPS, 1)))
 
 
-def train(images, labels, views, steps: int, batch: int, seed: int, device: str) -> tuple[dict, list[float]]:
-    """The trained (EMA) models, tokenizer and scheduler, and the loss per step."""
+def initial_models(tokenizer, init: Path | None):
+    """(text encoder, UNet): fresh, or read from the prior folder `init` to train on."""
+    if init is None:
+        return build_text_encoder(tokenizer), build_unet()
+    from diffusers import UNet2DConditionModel
+    from transformers import CLIPTextModel
+
+    if sorted(json.loads((init / "prior.json").read_text())["vocabulary"]) != shapes.vocabulary():
+        raise SystemExit(f"{init}: its vocabulary is not this script's; train it from scratch")
+    return (CLIPTextModel.from_pretrained(init / "text_encoder", local_files_only=True),
+            UNet2DConditionModel.from_pretrained(init / "unet", local_files_only=True))
+
+
+def train(images, labels, views, steps: int, batch: int, seed: int, device: str, init: Path | None = None,
+          learning_rate: float = LEARNING_RATE) -> tuple[dict, list[float]]:
+    """The trained (EMA) models, tokenizer and scheduler, and the loss per step; from the prior
+    folder `init` when given."""
     from diffusers import DDPMScheduler
 
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed + 1)
     tokenizer = build_tokenizer(shapes.vocabulary() + ["view", *VIEW_NAMES])
-    text_encoder, unet = build_text_encoder(tokenizer).to(device), build_unet().to(device)
+    text_encoder, unet = (module.to(device) for module in initial_models(tokenizer, init))
     scheduler = DDPMScheduler(**SCHEDULER)
     ema = {name: [p.detach().clone() for p in module.parameters()] for name, module in (("unet", unet), ("text", text_encoder))}
     parameters = [*unet.parameters(), *text_encoder.parameters()]
-    optimizer = torch.optim.AdamW(parameters, lr=LEARNING_RATE, weight_decay=0.0)
+    optimizer = torch.optim.AdamW(parameters, lr=learning_rate, weight_decay=0.0)
     losses = []
     started = time.time()
     for step in range(steps):
@@ -161,7 +210,7 @@ def train(images, labels, views, steps: int, batch: int, seed: int, device: str)
         prediction = unet(scheduler.add_noise(x0, noise, timesteps), timesteps, encoder_hidden_states=states).sample
         loss = F.mse_loss(prediction, noise)
         for group in optimizer.param_groups:
-            group["lr"] = _learning_rate(step, steps)
+            group["lr"] = _learning_rate(step, steps, learning_rate)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
@@ -200,6 +249,11 @@ def save_prior(folder: Path, parts: dict, record: dict) -> None:
     (folder / "prior.json").write_text(json.dumps(record, indent=2) + "\n")
 
 
+def previous_record(init: Path | None) -> dict | None:
+    """The record of the run a training went on from (nested: each run keeps its own)."""
+    return None if init is None else json.loads((init / "prior.json").read_text())
+
+
 def concepts() -> list[str]:
     """What the prior is taught, for the CLI's notice and the docs: bases and parts."""
     return [shapes.BASE_NOUNS[b] for b in shapes.BASES] + [shapes.PART_PHRASES[p][1][0] for p in shapes.PARTS]
@@ -209,7 +263,10 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, required=True, help="the prior's folder (overwritten)")
     parser.add_argument("--shapes", type=int, default=3000)
+    parser.add_argument("--region-scenes", type=int, default=0, help="region scenes (pipelines/prior/regions.py) beside the shapes")
     parser.add_argument("--views", type=int, default=4, help="renders per shape")
+    parser.add_argument("--init", type=Path, help="a prior folder to go on training (same vocabulary)")
+    parser.add_argument("--lr", type=float, default=LEARNING_RATE, help="peak learning rate")
     parser.add_argument("--steps", type=int, default=1500)
     parser.add_argument("--batch", type=int, default=64)
     parser.add_argument("--seed", type=int, default=0)
@@ -219,12 +276,20 @@ def main(argv=None) -> int:
     torch.set_num_threads(args.threads)
     started = time.time()
     images, labels, views = render_dataset(args.shapes, args.views, args.seed)
+    if args.region_scenes:
+        more = render_region_dataset(args.region_scenes, args.views, args.seed + REGION_SEED_OFFSET)
+        images, labels, views = torch.cat([images, more[0]]), labels + more[1], torch.cat([views, more[2]])
     rendered = time.time() - started
-    print(f"rendered {len(images)} images of {args.shapes} shapes in {rendered:.0f} s", flush=True)
-    parts, losses = train(images, labels, views, args.steps, args.batch, args.seed, args.device)
+    print(f"rendered {len(images)} images of {args.shapes} shapes and {args.region_scenes} region scenes "
+          f"in {rendered:.0f} s", flush=True)
+    parts, losses = train(images, labels, views, args.steps, args.batch, args.seed, args.device, args.init, args.lr)
     record = {
-        "concepts": concepts(), "vocabulary": shapes.vocabulary(), "shapes": args.shapes, "views": args.views,
-        "steps": args.steps, "batch": args.batch, "seed": args.seed, "device": args.device, "threads": args.threads,
+        "concepts": concepts(), "vocabulary": shapes.vocabulary(), "shapes": args.shapes,
+        "region_scenes": args.region_scenes, "views": args.views, "steps": args.steps, "batch": args.batch,
+        "learning_rate": args.lr, "seed": args.seed, "device": args.device, "threads": args.threads,
+        "init": previous_record(args.init),
+        # Region scenes are seen region-framed: edits with this prior take that framing (shape_prior.trained_framing).
+        **({"framing": "region"} if args.region_scenes else {}),
         "render_seconds": round(rendered, 1), "train_seconds": round(time.time() - started - rendered, 1),
         "machine": platform.processor() or platform.machine(), "torch": torch.__version__,
         "loss_first_100": float(np.mean(losses[:100])), "loss_last_100": float(np.mean(losses[-100:])),
