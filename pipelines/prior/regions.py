@@ -9,8 +9,8 @@ top" presses the region's top onto a plane, "spiky" and "bumpy" put spikes or bu
 freeze loss keeps it in an edit.
 
 A host is a four-legged creature (a body, a neck, a head, sometimes legs and small horns or
-ears of its own) or one of shapes.BASES; the region is a ball on the front and top of the head
-(or on the base's upper half). Y up, random only through the numpy generator it is given.
+ears of its own) or one of shapes.BASES; the region is a ball on the front of the head, from
+the face up to the forehead (or on the base's upper half). Y up, random only through the numpy generator it is given.
 """
 
 from __future__ import annotations
@@ -30,6 +30,12 @@ HEAD_SUBDIVISIONS = 4  # the head carries the region: fine enough for a smooth f
 REGION_RADIUS = {"creature": (0.7, 1.0), "base": (0.35, 0.55)}
 # Parts stay inside this fraction of the region radius, so its border is never touched.
 INNER = 0.7
+# A creature's region faces forward (−Z) and rises by this much: a face and forehead, below the
+# top of the head, where its own horns or ears (in this share of creatures) already stand.
+REGION_RISE = (0.0, 0.9)
+OWN_HORNS_FRACTION = 0.8
+# A region's horn leans from the surface's normal toward straight up by this weight of "up".
+HORN_UPRIGHTNESS = (0.5, 1.5)
 
 
 def _ellipsoid(radii, centre, subdivisions: int = shapes.SPHERE_SUBDIVISIONS) -> trimesh.Trimesh:
@@ -57,7 +63,7 @@ def _creature(rng: np.random.Generator) -> tuple[list[trimesh.Trimesh], trimesh.
                 leg.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2, [1.0, 0.0, 0.0]))
                 leg.apply_translation((x * 0.6 * body_radii[0], -body_radii[1] - height / 2 + 0.1, z * 0.6 * body_radii[2]))
                 pieces.append(leg)
-    if rng.random() < 0.5:  # its own small horns or ears at the back of the head, as Spot has
+    if rng.random() < OWN_HORNS_FRACTION:  # its own small horns or ears at the back of the head
         size = float(head_radii.max())
         for side in (-1.0, 1.0):
             direction = np.array([side * 0.6, 1.0, 0.5])
@@ -71,7 +77,7 @@ def _host(rng: np.random.Generator) -> tuple[list[trimesh.Trimesh], trimesh.Trim
     from that piece's centre)."""
     if rng.random() < CREATURE_FRACTION:
         pieces, head = _creature(rng)
-        direction = np.array([rng.uniform(-0.3, 0.3), rng.uniform(0.3, 1.2), -1.0])
+        direction = np.array([rng.uniform(-0.3, 0.3), rng.uniform(*REGION_RISE), -1.0])
         return pieces, head, REGION_RADIUS["creature"], direction / np.linalg.norm(direction)
     base = shapes.base_mesh(str(rng.choice([b for b in shapes.BASES if b != "ring"])), rng)
     return [base], base, REGION_RADIUS["base"], shapes.tilted_up(rng, 0.6)
@@ -82,11 +88,11 @@ def _region_part(carrier: trimesh.Trimesh, inside: np.ndarray, centre: np.ndarra
     """(the carrier, reshaped where the part changes it, and the part's extra pieces)."""
     points, normals = carrier.vertices[inside], carrier.vertex_normals[inside]
     inner = np.linalg.norm(points - centre, axis=1) < INNER * radius
-    if part == "horn":
+    if part == "horn":  # out of the region's top, between straight up and the surface's normal there
         up = shapes.tilted_up(rng, 0.3)
-        score = np.where(inner, points @ up, -np.inf)
-        base = points[int(np.argmax(score))]
-        return carrier, [shapes.cone(base, shapes.tilted_up(rng, 0.35), rng.uniform(0.25, 0.4) * radius,
+        index = int(np.argmax(np.where(inner, points @ up, -np.inf)))
+        axis = up * rng.uniform(*HORN_UPRIGHTNESS) + normals[index]
+        return carrier, [shapes.cone(points[index], axis, rng.uniform(0.25, 0.4) * radius,
                                       rng.uniform(0.8, 1.4) * radius, 0.2 * radius)]
     if part == "ears":
         ears = []
