@@ -1,15 +1,16 @@
 """Known answers of the bundled shape prior, at draft settings (64², quality gate off so every
-figure is seen), in two settings:
+figure is seen), in three settings:
 
 * Spot's head selection (the demo's stage; Spot is not in the prior's training data): each
   prompt's edit is measured by `magicclay.demo.head_change` (outward displacement against the
   selection radius, mean curvature and roughness of the head before and after);
 * `generate` from a sphere (`--sphere`; the prior's own kind of shape): measured by
   `sphere_change` (the top's height above the sphere, the top cap's mean curvature, roughness);
+* an edit of the sphere's top cap alone (`--cap`): the same figures, with a selection border;
 
-and both by the edit's own quality figures.
+and each by the edit's own quality figures.
 
-    python pipelines/experiments/prior_known_answers.py --out experiment-prior [--iterations 200] [--sphere]
+    python pipelines/experiments/prior_known_answers.py --out experiment-prior [--iterations 200] [--sphere | --cap]
 
 Writes results.json, table.md and each edit's stage and previews into --out. The empty prompt
 runs unconditional SDS (the prompted and unprompted estimates are the same, so classifier-free
@@ -38,6 +39,8 @@ PROMPTS = ("a horn on top", "flat top", "spiky", "")
 SPHERE_PROMPTS = ("a ball with a horn on top", "a ball with a flat top", "a spiky ball", "")
 # The top cap of a generated sphere: vertices above this fraction of its radius.
 TOP_CAP = 0.5
+# `--cap`: the selected top of the sphere, faces above this fraction of its radius.
+CAP_SELECTION = 0.3
 QUALITY_KEYS = ("self_intersecting", "folded_edges", "slivers", "seam_ridge_p95_deg")
 
 
@@ -116,12 +119,33 @@ def run_sphere(prompt: str, out: Path, iterations: int, seed: int, config_file: 
     return _row(prompt, slug, sphere_change(*composed_mesh(report.root_layer, report.prim)), report)
 
 
+def run_cap(prompt: str, out: Path, iterations: int, seed: int, config_file: Path | None = None) -> dict:
+    """The sphere again, but only its top cap selected (faces whose centroid lies above
+    CAP_SELECTION radii): whether a prompt grows its part inside a partial selection, and how
+    the selection's border takes it."""
+    from magicclay.usd.assets import build_primitive_stage
+    from magicclay.usd.read import read_edit_input
+    from magicclay.usd.select_cmd import select_faces
+
+    slug = "cap-" + _slug(prompt)
+    stage, prim = build_primitive_stage(out / slug / "ball.usda", "sphere")
+    primitive = read_edit_input(stage, prim, require_selection=False)
+    corners = primitive.points[triangulate(primitive.counts, primitive.indices)[0]]
+    radius = float(np.linalg.norm(primitive.points, axis=1).max())
+    select_faces(stage, prim, faces=np.flatnonzero(corners.mean(axis=1)[:, 1] > CAP_SELECTION * radius))
+    config, guidance = _guided(prompt, iterations, seed, config_file)
+    report = edit(stage, guidance, prim=prim, config=config, preview=out / slug / "previews", label=slug)
+    return _row(prompt, slug, sphere_change(*composed_mesh(stage, prim)), report)
+
+
 def sphere_table(rows: list[dict]) -> str:
     lines = ["| prompt | top protrusion (sphere: 0) | top-cap curvature (sphere: 1) | "
-             "roughness (sphere: 0) | self-intersecting | folded edges | slivers |", "|---|---|---|---|---|---|---|"]
+             "roughness (sphere: 0) | self-intersecting | folded edges | slivers | seam ridge p95 |",
+             "|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r['prompt']!r} | {r['top_protrusion']:.2f} | {r['top_curvature']:.2f} | "
-                     f"{r['roughness']:.2f} | {r['self_intersecting']:.3f} | {r['folded_edges']:.3f} | {r['slivers']:.3f} |")
+                     f"{r['roughness']:.2f} | {r['self_intersecting']:.3f} | {r['folded_edges']:.3f} | {r['slivers']:.3f} | "
+                     f"{r['seam_ridge_p95_deg']:.1f}° |")
     return "\n".join(lines) + "\n"
 
 
@@ -143,10 +167,13 @@ def main(argv=None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--prompts", nargs="*", help=f"default: {PROMPTS}, with --sphere {SPHERE_PROMPTS}")
     parser.add_argument("--sphere", action="store_true", help="generate from a sphere instead of editing Spot's head")
+    parser.add_argument("--cap", action="store_true", help="edit a sphere's selected top cap (sphere prompts and table)")
     parser.add_argument("--config", type=Path, help="TOML overrides on the draft preset (as `edit --config`)")
     args = parser.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     run, prompts, tabulate = (run_sphere, SPHERE_PROMPTS, sphere_table) if args.sphere else (run_prompt, PROMPTS, table)
+    if args.cap:
+        run, prompts, tabulate = run_cap, SPHERE_PROMPTS, sphere_table
     rows = []
     for prompt in args.prompts if args.prompts is not None else prompts:
         rows.append(run(prompt, args.out, args.iterations, args.seed, args.config))
