@@ -1,0 +1,62 @@
+"""The shape prior's training script (pipelines/prior), CI-sized: its data is seeded, a region
+scene keeps the part inside its region, and a short run from the bundled folder writes a folder
+the ordinary loader reads, whose record names the framing its region scenes were seen in."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from magicclay.guidance.score_distillation import LOW_RES_SDF, load_diffusion_model
+from magicclay.guidance.shape_prior import bundled_prior, trained_framing
+from tests.conftest import REPO_ROOT
+
+PRIOR_SCRIPTS = REPO_ROOT / "pipelines" / "prior"
+
+
+@pytest.fixture(scope="module")
+def prior_modules():
+    sys.path.insert(0, str(PRIOR_SCRIPTS))
+    try:
+        import regions
+        import train
+
+        yield regions, train
+    finally:
+        sys.path.remove(str(PRIOR_SCRIPTS))
+
+
+def test_region_data_is_seeded(prior_modules):
+    _, train = prior_modules
+    first, labels, views = train.render_region_dataset(3, 2, seed=7)
+    again, labels_again, views_again = train.render_region_dataset(3, 2, seed=7)
+    assert torch.equal(first, again) and labels == labels_again and torch.equal(views, views_again)
+    assert first.shape == (6, 4, train.IMAGE_SIZE, train.IMAGE_SIZE) and all(base is None for base, _ in labels)
+
+
+def test_a_region_scene_changes_the_host_only_inside_its_region(prior_modules):
+    regions, _ = prior_modules
+    rng = np.random.default_rng(3)
+    for _ in range(12):
+        scene, before, inside, part = regions.random_region_scene(rng)
+        assert inside.any() and not inside.all()
+        kept = scene.vertices[: len(before.vertices)][~inside]
+        assert np.allclose(kept, before.vertices[~inside]), f"{part} moved the host outside its region"
+        assert part is None or part in regions.REGION_PARTS
+
+
+def test_a_short_run_from_the_bundled_prior_writes_a_loadable_region_framed_folder(tmp_path):
+    out = tmp_path / "prior"
+    done = subprocess.run([sys.executable, str(PRIOR_SCRIPTS / "train.py"), "--out", str(out), "--shapes", "2",
+                           "--region-scenes", "2", "--views", "2", "--steps", "2", "--batch", "4",
+                           "--init", str(bundled_prior())], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    record = json.loads((out / "prior.json").read_text())
+    assert record["init"]["steps"] == json.loads((bundled_prior() / "prior.json").read_text())["steps"]
+    assert trained_framing(out) == "region" and trained_framing(bundled_prior()) is None
+    assert load_diffusion_model(out, "cpu", LOW_RES_SDF).backbone == "shape_prior"
