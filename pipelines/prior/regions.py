@@ -83,48 +83,66 @@ def _host(rng: np.random.Generator) -> tuple[list[trimesh.Trimesh], trimesh.Trim
     return [base], base, REGION_RADIUS["base"], shapes.tilted_up(rng, 0.6)
 
 
+def _horn(points, normals, inner, radius: float, rng: np.random.Generator) -> list[trimesh.Trimesh]:
+    """A cone out of the region's top, leaning from the surface's normal there toward up."""
+    up = shapes.tilted_up(rng, 0.3)
+    index = int(np.argmax(np.where(inner, points @ up, -np.inf)))
+    axis = up * rng.uniform(*HORN_UPRIGHTNESS) + normals[index]
+    return [shapes.cone(points[index], axis, rng.uniform(0.25, 0.4) * radius, rng.uniform(0.8, 1.4) * radius, 0.2 * radius)]
+
+
+def _ears(points, normals, inner, radius: float, rng: np.random.Generator) -> list[trimesh.Trimesh]:
+    """Two cones on the region's upper left and right."""
+    ears = []
+    for side in (-1.0, 1.0):
+        index = int(np.argmax(np.where(inner, points @ np.array([side * 0.8, 1.0, 0.0]), -np.inf)))
+        axis = normals[index] + np.array([0.0, 1.0, 0.0])
+        ears.append(shapes.cone(points[index], axis, rng.uniform(0.15, 0.25) * radius, rng.uniform(0.5, 0.8) * radius,
+                                0.1 * radius))
+    return ears
+
+
+def _scattered(part: str, points, normals, inner, radius: float, rng: np.random.Generator) -> list[trimesh.Trimesh]:
+    """Spikes (cones along the normal) or bumps (half-buried balls) at random inner points."""
+    candidates = np.flatnonzero(inner)
+    picks = rng.choice(candidates, size=min(len(candidates), int(rng.integers(6, 12))), replace=False)
+    extra = []
+    for index in picks:
+        if part == "spiky":
+            extra.append(shapes.cone(points[index], normals[index], 0.12 * radius, rng.uniform(0.4, 0.6) * radius,
+                                     0.05 * radius))
+        else:
+            bump = trimesh.creation.icosphere(subdivisions=2, radius=rng.uniform(0.15, 0.25) * radius)
+            bump.apply_translation(points[index])
+            extra.append(bump)
+    return extra
+
+
+def _flattened(carrier: trimesh.Trimesh, points, centre: np.ndarray, radius: float, rng: np.random.Generator) -> trimesh.Trimesh:
+    """The carrier with the region's top pressed onto a plane, fading out before the region's border."""
+    low, high = points[:, 1].min(), points[:, 1].max()
+    plane = high - rng.uniform(0.3, 0.5) * (high - low)
+    distance = np.linalg.norm(carrier.vertices - centre, axis=1) / radius
+    weight = np.clip((1.0 - distance) / (1.0 - INNER), 0.0, 1.0)
+    weight = weight * weight * (3.0 - 2.0 * weight)
+    vertices = carrier.vertices.copy()
+    vertices[:, 1] -= weight * np.maximum(vertices[:, 1] - plane, 0.0)
+    return trimesh.Trimesh(vertices, carrier.faces, process=False)
+
+
 def _region_part(carrier: trimesh.Trimesh, inside: np.ndarray, centre: np.ndarray, radius: float, part: str,
                  rng: np.random.Generator) -> tuple[trimesh.Trimesh, list[trimesh.Trimesh]]:
     """(the carrier, reshaped where the part changes it, and the part's extra pieces)."""
     points, normals = carrier.vertices[inside], carrier.vertex_normals[inside]
     inner = np.linalg.norm(points - centre, axis=1) < INNER * radius
-    if part == "horn":  # out of the region's top, between straight up and the surface's normal there
-        up = shapes.tilted_up(rng, 0.3)
-        index = int(np.argmax(np.where(inner, points @ up, -np.inf)))
-        axis = up * rng.uniform(*HORN_UPRIGHTNESS) + normals[index]
-        return carrier, [shapes.cone(points[index], axis, rng.uniform(0.25, 0.4) * radius,
-                                      rng.uniform(0.8, 1.4) * radius, 0.2 * radius)]
+    if part == "horn":
+        return carrier, _horn(points, normals, inner, radius, rng)
     if part == "ears":
-        ears = []
-        for side in (-1.0, 1.0):
-            score = np.where(inner, points @ np.array([side * 0.8, 1.0, 0.0]), -np.inf)
-            index = int(np.argmax(score))
-            axis = normals[index] + np.array([0.0, 1.0, 0.0])
-            ears.append(shapes.cone(points[index], axis, rng.uniform(0.15, 0.25) * radius, rng.uniform(0.5, 0.8) * radius,
-                                     0.1 * radius))
-        return carrier, ears
+        return carrier, _ears(points, normals, inner, radius, rng)
     if part in ("spiky", "bumpy"):
-        candidates = np.flatnonzero(inner)
-        picks = rng.choice(candidates, size=min(len(candidates), int(rng.integers(6, 12))), replace=False)
-        extra = []
-        for index in picks:
-            if part == "spiky":
-                extra.append(shapes.cone(points[index], normals[index], 0.12 * radius, rng.uniform(0.4, 0.6) * radius,
-                                          0.05 * radius))
-            else:
-                bump = trimesh.creation.icosphere(subdivisions=2, radius=rng.uniform(0.15, 0.25) * radius)
-                bump.apply_translation(points[index])
-                extra.append(bump)
-        return carrier, extra
-    if part == "flat_top":  # pressed onto a plane, fading out before the region's border
-        low, high = points[:, 1].min(), points[:, 1].max()
-        plane = high - rng.uniform(0.3, 0.5) * (high - low)
-        distance = np.linalg.norm(carrier.vertices - centre, axis=1) / radius
-        weight = np.clip((1.0 - distance) / (1.0 - INNER), 0.0, 1.0)
-        weight = weight * weight * (3.0 - 2.0 * weight)
-        vertices = carrier.vertices.copy()
-        vertices[:, 1] -= weight * np.maximum(vertices[:, 1] - plane, 0.0)
-        return trimesh.Trimesh(vertices, carrier.faces, process=False), []
+        return carrier, _scattered(part, points, normals, inner, radius, rng)
+    if part == "flat_top":
+        return _flattened(carrier, points, centre, radius, rng), []
     raise ValueError(part)
 
 
