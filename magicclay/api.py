@@ -26,7 +26,7 @@ from magicclay.guidance.recipes import as_recipe, describe_built
 from magicclay.hybrid.config import EditConfig
 from magicclay.hybrid.events import EventSink
 from magicclay.hybrid.region import plan_edit
-from magicclay.usd.atomic import stage_lock, write_bytes
+from magicclay.usd.atomic import stage_lock, stage_lock_path, write_bytes
 from magicclay.usd.history import check_root_can_take_history, default_shot, history_folder
 from magicclay.usd.read import EditInput, check_not_animated, read_edit_input
 from magicclay.usd.stage import find_mesh, open_stage
@@ -185,7 +185,7 @@ def _remove_generated(output: Path, before: set[Path]) -> None:
     import shutil
 
     for path in set(output.parent.iterdir()) - before:
-        if not (path.name in (output.name, f".{output.name}.magicclay.lock") or path.name.startswith(f"{output.stem}.")):
+        if not (path.name in (output.name, stage_lock_path(output).name) or path.name.startswith(f"{output.stem}.")):
             continue
         if path.is_dir():
             shutil.rmtree(path)

@@ -22,17 +22,21 @@ def bundled_prior() -> Path:
     return BUNDLED_FOLDER
 
 
+def _training_record(folder: Path) -> dict:
+    """A prior folder's prior.json, {} when it has none (a model that is not a shape prior)."""
+    record = Path(folder) / RECORD
+    return json.loads(record.read_text()) if record.is_file() else {}
+
+
 def concepts(folder: Path = BUNDLED_FOLDER) -> list[str]:
     """The concepts a prior folder was trained on (its prior.json), [] when it has no record."""
-    record = folder / RECORD
-    return list(json.loads(record.read_text())["concepts"]) if record.is_file() else []
+    return list(_training_record(folder).get("concepts", []))
 
 
 def trained_framing(folder: Path) -> str | None:
     """The framing (magicclay.hybrid.config.FRAMINGS) a prior folder's training views were
     made with, from its prior.json; None when it records none (or is not a shape prior)."""
-    record = Path(folder) / RECORD
-    return json.loads(record.read_text()).get("framing") if record.is_file() else None
+    return _training_record(folder).get("framing")
 
 
 def default_notice(folder: Path = BUNDLED_FOLDER) -> str:

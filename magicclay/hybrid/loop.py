@@ -119,7 +119,7 @@ def run(
         plan = plan_edit(edit_input.surface_mesh(device), config)
     up_axis = getattr(edit_input, "up_axis", "Y")
     if camera_fn is None:
-        camera_fn = _camera_rig(config, plan.frame, up_axis)
+        camera_fn = camera_rig(config, plan.frame, up_axis)
     context = plan.context
     cancel = cancel or _never
     guidances = distinct_guidances(guidance)  # each one's state goes into the checkpoint
@@ -150,9 +150,9 @@ def _never() -> bool:
     return False
 
 
-def _camera_rig(config: EditConfig, frame: EditFrame, up_axis: str) -> Callable[[int, torch.Generator], Cameras]:
-    """The random rig of `config.cameras`: the whole-object orbit, or the cone about the
-    selection's mean normal of a region frame."""
+def camera_rig(config: EditConfig, frame: EditFrame, up_axis: str) -> Callable[[int, torch.Generator], Cameras]:
+    """The random rig of `config.cameras` (`config.render.batch` views a call): the whole-object
+    orbit, or the cone about the selection's mean normal of a region frame."""
     ranges, c = _ranges(config), config.cameras
     if frame.axis is None:
         return lambda iteration, generator: sample_cameras(config.render.batch, generator, ranges, up_axis=up_axis)

@@ -59,10 +59,15 @@ def write_bytes(final: Path, data: bytes) -> None:
         os.replace(temp, final)
 
 
+def stage_lock_path(root_layer_path: Path) -> Path:
+    """The file `stage_lock` locks, beside the root layer."""
+    return root_layer_path.with_name(f".{root_layer_path.name}.magicclay.lock")
+
+
 @contextlib.contextmanager
 def stage_lock(root_layer_path: Path, wait: bool = True):
     """Advisory lock on a stage's root layer for the whole read-optimise-write of an edit."""
-    lock_path = root_layer_path.with_name(f".{root_layer_path.name}.magicclay.lock")
+    lock_path = stage_lock_path(root_layer_path)
     check_writable_folder(lock_path.parent, "stage")
     lock_path.parent.mkdir(parents=True, exist_ok=True)
     with open(lock_path, "a+") as handle:

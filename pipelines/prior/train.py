@@ -27,11 +27,12 @@ import regions  # noqa: E402
 import shapes  # noqa: E402
 
 from magicclay.guidance.score_distillation import PROMPT_TOKENS, VIEW_NAMES, SDSConfig, normal_images, view_indices  # noqa: E402
-from magicclay.hybrid.config import EditConfig, RegionConfig  # noqa: E402
+from magicclay.hybrid.config import EditConfig, RegionConfig, RenderConfig  # noqa: E402
+from magicclay.hybrid.loop import camera_rig  # noqa: E402
 from magicclay.hybrid.normalize import NORMALIZED_RADIUS  # noqa: E402
 from magicclay.hybrid.region import frame_edit  # noqa: E402
 from magicclay.mesh.surface import SurfaceMesh  # noqa: E402
-from magicclay.render.camera import CameraRanges, sample_cameras, sample_cone_cameras  # noqa: E402
+from magicclay.render.camera import CameraRanges, sample_cameras  # noqa: E402
 from magicclay.render.mesh_renderer import render_mesh  # noqa: E402
 
 PIPELINE_CLASS = "MagicClayShapePrior"
@@ -93,9 +94,7 @@ def render_region_dataset(count: int, views: int, seed: int) -> tuple[torch.Tens
     labels have no base (None)."""
     rng = np.random.default_rng(seed)
     generator = torch.Generator().manual_seed(seed)
-    config = EditConfig(region=RegionConfig(framing="region"))
-    c = config.cameras
-    ranges = CameraRanges(distance=c.distance, fov_y_deg=c.fov_deg, elevation_deg=c.elevation_deg)
+    config = EditConfig(region=RegionConfig(framing="region"), render=RenderConfig(batch=views))
     images, labels, view_ids = [], [], []
     for _ in range(count):
         scene, carrier, inside, part = regions.random_region_scene(rng)
@@ -103,7 +102,7 @@ def render_region_dataset(count: int, views: int, seed: int) -> tuple[torch.Tens
                              torch.from_numpy(~inside))
         frame = frame_edit(before, config)
         vertices = frame.normalization.to_frame(torch.tensor(scene.vertices, dtype=torch.float32))
-        cameras = sample_cone_cameras(views, generator, frame.axis, c.cone_deg, ranges, c.wide_fraction, c.wide_zoom)
+        cameras = camera_rig(config, frame, "Y")(0, generator)
         with torch.no_grad():
             renders = render_mesh(vertices, torch.tensor(scene.faces, dtype=torch.long), cameras, RENDER_RESOLUTION)
             images.append(normal_images(renders, cameras, IMAGE_SIZE).half())
@@ -177,8 +176,6 @@ def initial_models(tokenizer, init: Path | None):
     from diffusers import UNet2DConditionModel
     from transformers import CLIPTextModel
 
-    if sorted(json.loads((init / "prior.json").read_text())["vocabulary"]) != shapes.vocabulary():
-        raise SystemExit(f"{init}: its vocabulary is not this script's; train it from scratch")
     return (CLIPTextModel.from_pretrained(init / "text_encoder", local_files_only=True),
             UNet2DConditionModel.from_pretrained(init / "unet", local_files_only=True))
 
@@ -250,8 +247,14 @@ def save_prior(folder: Path, parts: dict, record: dict) -> None:
 
 
 def previous_record(init: Path | None) -> dict | None:
-    """The record of the run a training went on from (nested: each run keeps its own)."""
-    return None if init is None else json.loads((init / "prior.json").read_text())
+    """The record of the run a training goes on from (nested: each run keeps its own); exits
+    when that run's vocabulary is not this script's."""
+    if init is None:
+        return None
+    record = json.loads((init / "prior.json").read_text())
+    if sorted(record["vocabulary"]) != shapes.vocabulary():
+        raise SystemExit(f"{init}: its vocabulary is not this script's; train it from scratch")
+    return record
 
 
 def concepts() -> list[str]:
@@ -274,6 +277,7 @@ def main(argv=None) -> int:
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
+    previous = previous_record(args.init)  # before hours of work: a folder of another vocabulary stops here
     started = time.time()
     images, labels, views = render_dataset(args.shapes, args.views, args.seed)
     if args.region_scenes:
@@ -287,7 +291,7 @@ def main(argv=None) -> int:
         "concepts": concepts(), "vocabulary": shapes.vocabulary(), "shapes": args.shapes,
         "region_scenes": args.region_scenes, "views": args.views, "steps": args.steps, "batch": args.batch,
         "learning_rate": args.lr, "seed": args.seed, "device": args.device, "threads": args.threads,
-        "init": previous_record(args.init),
+        "init": previous,
         # Region scenes are seen region-framed: edits with this prior take that framing (shape_prior.trained_framing).
         **({"framing": "region"} if args.region_scenes else {}),
         "render_seconds": round(rendered, 1), "train_seconds": round(time.time() - started - rendered, 1),
