@@ -9,6 +9,10 @@ BLENDER_VENV ?= .venv-blender
 # Intra-op threads for the demo: on a shared 2-core machine one thread is several times faster
 # than two (docs/benchmarks.md); raise it on a dedicated many-core box.
 THREADS ?= 1
+# Test processes, one thread each (tests/conftest.py): the suite is single-threaded, so a 2-core
+# CI machine runs two files at a time (pytest-xdist, a module's tests stay in one process and
+# build its fixtures once). 0 runs it in this process.
+TEST_WORKERS ?= 2
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 BLENDER_STAMP := $(BLENDER_VENV)/.installed
@@ -34,7 +38,7 @@ demo: $(STAMP)
 	OMP_NUM_THREADS=$(THREADS) $(VENV)/bin/magicclay-usd demo --out magicclay-demo
 
 test: $(STAMP) $(BLENDER_STAMP)
-	MAGICCLAY_BLENDER_PYTHON=$(BLENDER_VENV)/bin/python $(PY) -m pytest -q
+	MAGICCLAY_BLENDER_PYTHON=$(BLENDER_VENV)/bin/python $(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile
 
 clean:
 	rm -rf $(VENV) $(BLENDER_VENV) magicclay-demo .pytest_cache

@@ -22,6 +22,9 @@ if TYPE_CHECKING:
     from magicclay.render.camera import Cameras
     from magicclay.usd.read import EditInput
 
+# The renders' key of the per-pixel mask an edit passes with them (`Guidance`).
+GUIDANCE_MASK = "guidance_mask"
+
 
 @dataclass
 class GuidanceOutput:
@@ -38,7 +41,9 @@ class Guidance(Protocol):
 
     `renders` maps a channel name to a (B, H, W, C) float32 tensor with row 0 at the top
     of the image, on the guidance's device: "rgb" (C=3, in [0, 1]), "normal" (C=3),
-    "opacity" (C=1, in [0, 1]); backends read only the keys they need. `cameras` holds the
+    "opacity" (C=1, in [0, 1]); backends read only the keys they need. An edit also passes
+    "guidance_mask" (C=1, in [0, 1]): 0 where the pixel shows the kept surface, which the edit
+    must not move; a backend whose pull is per pixel confines it to the rest. `cameras` holds the
     B views the renders were made from; `step` is the optimisation iteration (schedules
     such as timestep annealing depend on it).
     """

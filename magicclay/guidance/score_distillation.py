@@ -26,7 +26,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from magicclay.errors import InputError
-from magicclay.guidance.protocol import GuidanceOutput
+from magicclay.guidance.protocol import GUIDANCE_MASK, GuidanceOutput
 
 if TYPE_CHECKING:
     from magicclay.render.camera import Cameras
@@ -610,6 +610,10 @@ class SDSGuidance:
     def loss(self, renders: dict[str, Tensor], cameras: Cameras, step: int) -> GuidanceOutput:
         """SDS loss on renders["rgb"] (or renders["latent"] in rgb_as_latents mode), (B,H,W,C).
 
+        With renders["guidance_mask"] (B,H,W,1) the gradient is scaled by the mask resized to
+        the model's input (latents for SD): the denoiser still sees the whole picture, but
+        pixels of the kept surface are not pulled (they are the freeze loss's).
+
         `cameras` (B views) picks the view-dependent prompts; None uses the plain prompt.
         The loss value is 0.5·‖g‖²/B; its gradient w.r.t. x0 is g/B.
         """
@@ -618,6 +622,8 @@ class SDSGuidance:
         timesteps = self.sample_timesteps(batch, step)
         noise = torch.randn(x0.shape, generator=self.generator, device=self.device)
         gradient = self.sds_gradient(x0, timesteps, noise, self.text_embeddings(cameras, batch))
+        if GUIDANCE_MASK in renders:
+            gradient = gradient * _resize(renders[GUIDANCE_MASK].to(gradient), gradient.shape[-1])
         loss = sds_target_loss(x0, gradient)
         terms = {
             "sds": float(loss.detach()),

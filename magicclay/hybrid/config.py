@@ -121,12 +121,20 @@ class LossConfig:
     # its noise-robustness experiment reconstructs from "both SDF and mesh renderings".
     guidance_mesh: float = 0.0
     eikonal: float = 1000.0
-    freeze: float = 1000.0
+    # The authors' 1000 does not hold the kept surface under a prompt's pull: on a sphere's
+    # top-cap edit through the shape prior the SDF left it by 0.07 (40 times its error without
+    # guidance) and the border creased at 54°; 1e6 holds it (0.0005) with a 1.7° ridge, and the
+    # reference-guided demo's horn is as close to its concept (docs/experiments.md).
+    freeze: float = 1_000_000.0
     freeze_samples: int = 100_000
     # The freeze loss reaches this many rings of selected faces into the selection, fading out
     # (hybrid.loop.freeze_pool); 0 is the paper's hard border, which leaves a ridge along it.
     seam_band_rings: int = 2
     laplacian: float = 1.0
+    # Guidance pulls only pixels that do not show a kept face (GUIDANCE_MASK): the kept surface
+    # is the freeze loss's, and a prompt's pull there only fights it (on the sphere's top-cap
+    # edit at freeze 1e5 it halved the SDF's error on the kept faces, 0.0047 to 0.0024).
+    mask_kept_pixels: bool = True
     rgb_sdf_from_mesh: float = 0.1
     rgb_mesh_from_sdf: float = 0.1
     normal_sdf_from_mesh: float = 0.1

@@ -21,6 +21,7 @@ HORN = dict(radius=0.12, height=0.35)
 # The SDS range of the low-resolution term (2-50% of the steps), spread over a batch.
 TIMESTEPS = (60, 180, 300, 420)
 DRAWS = 16  # noise draws per timestep of the classifier test
+MASK_BLUR = 4  # render rows one 32² model pixel reaches (a 64² → 32² antialiased resize)
 
 
 @pytest.fixture(scope="module")
@@ -145,3 +146,26 @@ def test_same_seed_same_gradient(prior):
     assert torch.equal(grads[0], grads[1])
     assert not torch.equal(grads[0], grads[2])
 
+
+
+def test_guidance_mask_confines_the_pull(prior):
+    """renders["guidance_mask"]: no gradient reaches the pixels it zeros (the image's top half;
+    the model input's antialiased resize spreads a pixel over MASK_BLUR render rows), none is
+    changed beyond them, and an all-ones mask changes nothing."""
+    cameras = side_cameras(2)
+    renders = render_mesh(*ball("round"), cameras, RENDER_RESOLUTION)
+    top = torch.ones(2, RENDER_RESOLUTION, RENDER_RESOLUTION, 1)
+    top[:, : RENDER_RESOLUTION // 2] = 0.0
+    grads = {}
+    for name, mask in (("none", None), ("ones", torch.ones_like(top)), ("top", top)):
+        normal = renders["normal"].detach().clone().requires_grad_(True)
+        images = {"normal": normal, "opacity": renders["opacity"].detach()}
+        if mask is not None:
+            images["guidance_mask"] = mask
+        SDSGuidance(prior, "a horn on top", seed=0).loss(images, cameras, step=0).loss.backward()
+        grads[name] = normal.grad
+    assert torch.equal(grads["none"], grads["ones"])
+    half = RENDER_RESOLUTION // 2
+    assert grads["top"][:, : half - MASK_BLUR].abs().max() == 0
+    assert grads["top"][:, half + MASK_BLUR:].abs().max() > 0
+    torch.testing.assert_close(grads["top"][:, half + MASK_BLUR:], grads["none"][:, half + MASK_BLUR:])

@@ -93,6 +93,43 @@ def test_guidance_on_the_mesh_render_is_opt_in():
     assert "guidance_mesh" in history.terms and all(v > 0 for v in history.terms["guidance_mesh"][-2:])
 
 
+class MaskRecorder:
+    """A guidance that pulls nothing and keeps the guidance mask of every render it is given."""
+
+    name, resolution_hint = "mask-recorder", 32
+
+    def __init__(self):
+        self.masks = []
+
+    def loss(self, renders, cameras, step):
+        from magicclay.guidance.protocol import GuidanceOutput
+
+        self.masks.append(renders.get("guidance_mask"))
+        return GuidanceOutput(loss=0.0 * renders["opacity"].sum())
+
+    def describe(self):
+        return {"name": self.name}
+
+    def state_dict(self):
+        return {}
+
+    def load_state_dict(self, state):
+        pass
+
+
+def test_guidance_is_not_asked_to_pull_the_kept_surface():
+    """The cap's renders reach the guidance with a mask that is 0 on the kept sphere's pixels
+    and 1 elsewhere (the selected cap, the background); `mask_kept_pixels = false` drops it."""
+    recorder = MaskRecorder()
+    run(cap_input(), recorder, tiny_config())
+    assert recorder.masks and all(mask is not None for mask in recorder.masks)
+    values = torch.cat([mask.flatten() for mask in recorder.masks])
+    assert values.min() == 0 and values.max() == 1 and ((values > 0) & (values < 1)).any(), "area-averaged at low res"
+    unmasked = MaskRecorder()
+    run(cap_input(), unmasked, tiny_config(loss={"mask_kept_pixels": False}))
+    assert unmasked.masks and all(mask is None for mask in unmasked.masks)
+
+
 def test_kept_faces_drawn_with_the_input_texture_teach_the_field_their_colour():
     from types import SimpleNamespace
 
