@@ -38,6 +38,9 @@ def spot():
 @pytest.fixture(scope="module")
 def fitted(spot):
     _, vertices, faces = spot
+    # The networks' initial weights come from torch's global generator, which a module fixture
+    # would otherwise inherit from whichever test ran before it in this process.
+    torch.manual_seed(0)
     return fit_sdf(vertices, faces, TEST_FIT, torch.Generator().manual_seed(0))
 
 

@@ -1,4 +1,5 @@
-"""The freeze pool's seam band: full weight on kept faces, fading over the band's rings."""
+"""The seam: the freeze pool's band (full weight on kept faces, fading over the band's rings),
+and a prompt edit of a partial selection leaving its border smoothly."""
 
 from __future__ import annotations
 
@@ -7,6 +8,7 @@ import torch
 from magicclay.hybrid.config import EditConfig, apply_overrides
 from magicclay.hybrid.loop import freeze_pool, seam_weights
 from magicclay.mesh.adjacency import build_adjacency
+from tests.hybrid.helpers import cap_input, tiny_config
 from tests.mesh.helpers import grid_mesh
 
 
@@ -39,3 +41,30 @@ def test_pool_lies_on_the_input_with_its_weights():
     assert torch.allclose(points[:, 2], torch.zeros(len(points), dtype=points.dtype)), "on the input surface"
     assert set(weights.double().mul(3).round().unique().tolist()) <= {3.0, 2.0, 1.0}
     assert (weights == 1).any() and (weights < 1).any()
+
+
+# A CI-sized prompt edit: the shape prior works at 32², so the renders need no more.
+PROMPT_EDIT = dict(schedule={"iterations": 100, "warmup_iterations": 20, "roar_every": 20},
+                   sdf={"levels": 12, "log2_table_size": 16, "fit_steps": 100, "fit_batch": 4096, "fit_pool": 1 << 15},
+                   render={"mesh_resolution": 32, "sdf_resolution": 32, "volume_samples": 32, "batch": 2},
+                   loss={"freeze_samples": 20_000})
+
+
+def test_a_prompt_edit_of_a_sphere_cap_leaves_its_border_smoothly():
+    """The bundled prior pulls a sphere's selected top cap toward "a ball with a horn on top";
+    the freeze loss must hold the kept sphere against that pull, or the mesh next to the frozen
+    vertices follows the moved SDF into a crease (at the authors' freeze weight, 1000, this edit's
+    seam ridge is 30°; docs/experiments.md, "Why the border creased")."""
+    from magicclay.guidance.score_distillation import load_diffusion_model, sds_pair
+    from magicclay.guidance.shape_prior import bundled_prior
+    from magicclay.hybrid.config import QualityConfig
+    from magicclay.hybrid.loop import run
+    from magicclay.mesh.quality import measure_quality
+
+    config = tiny_config(**PROMPT_EDIT)
+    edit_input = cap_input(subdivisions=3, cap=0.15)
+    model = load_diffusion_model(bundled_prior(), "cpu", config.sds_low)
+    result = run(edit_input, sds_pair(model, "a ball with a horn on top", config.sds_low, config.sds_high), config)
+    quality = measure_quality(result.mesh, edit_input.surface_mesh())
+    assert quality.seam_ridge_p95_deg <= QualityConfig().max_seam_ridge_deg
+    assert quality.folded_edges == 0 and quality.self_intersecting == 0
