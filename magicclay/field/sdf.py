@@ -121,6 +121,26 @@ def _frozen(module: nn.Module) -> nn.Module:
     return module
 
 
+class ResidualWeight(nn.Module):
+    """w(x) in [0, 1] that scales the residual SDF, read trilinearly with its gradient from a
+    dense grid over the cube [-half_extent, half_extent]^3: `grid` (1, 4, R, R, R) holds w and
+    ∂w/∂x, ∂w/∂y, ∂w/∂z at the nodes, indexed [z, y, x] as grid_sample reads it. A buffer that
+    is not saved: it is rebuilt from the edit's input."""
+
+    def __init__(self, grid: Tensor, half_extent: float) -> None:
+        super().__init__()
+        self.half_extent = half_extent
+        self.register_buffer("grid", grid, persistent=False)
+
+    def value_and_gradient(self, points: Tensor) -> tuple[Tensor, Tensor]:
+        """points (N,3) -> (w (N,), ∇w (N,3)), constants (no graph)."""
+        with torch.no_grad():
+            where = (points.detach() / self.half_extent).to(self.grid.dtype).reshape(1, 1, 1, -1, 3)
+            read = torch.nn.functional.grid_sample(self.grid, where, mode="bilinear", padding_mode="border",
+                                                   align_corners=True).reshape(4, -1)
+        return read[0].to(points.dtype), read[1:].T.to(points.dtype)
+
+
 class SDFField(nn.Module):
     """bias SDF (frozen, optional) + trainable residual SDFNetwork, plus the NeuS variance.
 
@@ -139,6 +159,8 @@ class SDFField(nn.Module):
         self.bias = _frozen(bias) if bias is not None else None
         self.neus_theta = nn.Parameter(torch.tensor(NEUS_INIT_THETA))
         self._bias_cache: tuple[float, Tensor] | None = None
+        # Optional `ResidualWeight`: where it is 0 the field is the bias, whatever the residual.
+        self.residual_weight: ResidualWeight | None = None
 
     @property
     def inv_s(self) -> Tensor:
@@ -150,9 +172,19 @@ class SDFField(nn.Module):
             return residual
         return residual + _first_order(self.bias, points).to(residual.dtype)
 
+    def _weighted(self, points: Tensor, residual: Tensor) -> Tensor:
+        """residual (N,) times the residual weight at points, differentiable w.r.t. points
+        through the weight's gradient (first order, as the bias)."""
+        if self.residual_weight is None:
+            return residual
+        weight, gradient = self.residual_weight.value_and_gradient(points)
+        if torch.is_grad_enabled() and points.requires_grad:
+            weight = weight + (gradient * (points - points.detach())).sum(-1)
+        return residual * weight.to(residual.dtype)
+
     def sdf(self, points: Tensor) -> Tensor:
         """points (N,3) -> signed distance (N,)."""
-        return self._with_bias(points, self.residual.sdf(points))
+        return self._with_bias(points, self._weighted(points, self.residual.sdf(points)))
 
     def pruning_sdf(self, points: Tensor, half_extent: float) -> Tensor:
         """points (N,3) inside the cube [-half_extent, half_extent]^3 -> sdf (N,), no graph.
@@ -162,7 +194,7 @@ class SDFField(nn.Module):
         use, `BIAS_CACHE_RESOLUTION`^3 nodes), halving the cost of the pruning pass.
         """
         with torch.no_grad():
-            residual = self.residual.sdf(points)
+            residual = self._weighted(points, self.residual.sdf(points))
             if self.bias is None:
                 return residual
             cache = self._bias_grid(half_extent, residual.device)
@@ -190,7 +222,7 @@ class SDFField(nn.Module):
     def forward(self, points: Tensor) -> tuple[Tensor, Tensor]:
         """points (N,3) -> (sdf (N,), rgb (N,3)), one grid evaluation of the residual."""
         sdf, rgb = self.residual(points)
-        return self._with_bias(points, sdf), rgb
+        return self._with_bias(points, self._weighted(points, sdf)), rgb
 
     def sdf_and_gradient(self, points: Tensor, method: str = "analytic", eps: float = DEFAULT_FD_EPS,
                          create_graph: bool | None = None) -> tuple[Tensor, Tensor]:
@@ -237,6 +269,9 @@ class SDFField(nn.Module):
         create_graph = torch.is_grad_enabled() if create_graph is None else create_graph
         with torch.set_grad_enabled(create_graph):
             sdf, rgb, gradient = self.residual.evaluate(points, with_rgb)
+        if self.residual_weight is not None:
+            weight, weight_gradient = self.residual_weight.value_and_gradient(points)
+            sdf, gradient = weight * sdf, weight[:, None] * gradient + sdf[:, None] * weight_gradient
         if self.bias is not None:
             bias_sdf, bias_gradient = _value_and_gradient(self.bias, points)
             sdf, gradient = sdf + bias_sdf.to(sdf.dtype), gradient + bias_gradient.to(gradient.dtype)

@@ -17,7 +17,7 @@ import torch
 from magicclay.errors import Interrupted, OptimizationError
 from magicclay.field.fit import FitConfig, fit_sdf, sample_barycentrics
 from magicclay.field.hashgrid import HashGridConfig
-from magicclay.field.sdf import FieldConfig, SDFField, SDFNetwork, SDFOf
+from magicclay.field.sdf import FieldConfig, ResidualWeight, SDFField, SDFNetwork, SDFOf
 from magicclay.guidance.protocol import GUIDANCE_MASK, Guidance, distinct_guidances
 from magicclay.hybrid import losses
 from magicclay.hybrid.checkpoint import load_checkpoint, save_checkpoint
@@ -40,6 +40,11 @@ FREEZE_POINTS_PER_STEP = 8192
 SEAM_POOL_RINGS = 3
 # Points per step of the colour fit to the input texture.
 COLOR_FIT_BATCH = 4096
+# The soft selection's grid: this many cells across the blend, at most this many nodes per axis
+# over the render bound; and its samples of the kept faces.
+SOFT_SELECTION_CELLS_PER_WIDTH = 4
+SOFT_SELECTION_MAX_RESOLUTION = 128
+SOFT_SELECTION_SAMPLES = 1 << 16
 
 
 @dataclass
@@ -174,9 +179,42 @@ def _start(plan: EditPlan, config: EditConfig, device, sinks, cancel: Callable[[
     if look is not None and config.sdf.color_fit_steps > 0:
         points, colors = look.samples(mesh, config.sdf.color_fit_samples, generator)
         fit_colors(field_, points, colors, config, generator, _fit_progress(mesh, sinks, cancel, "color_fit"))
+    field_.residual_weight = soft_selection(mesh, config)
     groups = field_.param_groups(config.sdf_optim.grid_lr, config.sdf_optim.mlp_lr)
     optimizer = torch.optim.Adam(groups, betas=config.sdf_optim.betas, eps=config.sdf_optim.eps)
     return _State(init_state(mesh), field_, optimizer, generator, 0, LossHistory())
+
+
+def soft_selection(mesh: SurfaceMesh, config: EditConfig) -> ResidualWeight | None:
+    """The field's residual weight of `loss.soft_selection` (None when 0 or nothing is kept):
+    smoothstep((d − d₀) / width) of the distance d to the kept faces (area samples), with width
+    that fraction of the selection's radius and d₀ a grid cell's diagonal, so the field is the
+    bias exactly on the kept surface, on a grid of SOFT_SELECTION_CELLS_PER_WIDTH cells across
+    the width. Drawn from the input and the seed."""
+    import numpy as np
+    from scipy.spatial import cKDTree
+
+    kept = mesh.fully_frozen_faces()
+    if config.loss.soft_selection <= 0 or not kept.any():
+        return None
+    generator = torch.Generator(device=mesh.device).manual_seed(config.seed + 2)
+    _, _, points = sample_barycentrics(mesh.vertices, mesh.faces[kept], SOFT_SELECTION_SAMPLES, generator)
+    editable = mesh.vertices[~mesh.frozen]
+    width = config.loss.soft_selection * float((editable - editable.mean(dim=0)).norm(dim=1).max())
+    half = config.render.volume_bound_radius
+    nodes = min(SOFT_SELECTION_MAX_RESOLUTION, math.ceil(2 * half * SOFT_SELECTION_CELLS_PER_WIDTH / width) + 1)
+    axis = np.linspace(-half, half, nodes)
+    z, y, x = np.meshgrid(axis, axis, axis, indexing="ij")
+    cell = axis[1] - axis[0]
+    start = math.sqrt(3.0) * cell
+    # Nodes further than the blend are 1 (inf here): bounding the search keeps it to seconds.
+    distance, _ = cKDTree(points.detach().cpu().double().numpy()).query(
+        np.stack([x, y, z], -1).reshape(-1, 3), distance_upper_bound=start + width)
+    t = np.clip((distance.reshape(z.shape) - start) / width, 0.0, 1.0)
+    weight = t * t * (3.0 - 2.0 * t)
+    dz, dy, dx = np.gradient(weight, cell)
+    grid = torch.from_numpy(np.stack([weight, dx, dy, dz])[None]).float().to(mesh.device)
+    return ResidualWeight(grid, half)
 
 
 def _fit_progress(mesh: SurfaceMesh, sinks: list[EventSink], cancel: Callable[[], bool],
@@ -235,6 +273,7 @@ def _start_shell(plan: EditPlan, config: EditConfig, device) -> _State:
     generator = torch.Generator(device=device).manual_seed(config.seed)
     bias = SDFOf(SDFNetwork(field_config(config))).eval()
     field_ = SDFField(field_config(config), bias=bias).to(device)
+    field_.residual_weight = soft_selection(plan.working, config)
     groups = field_.param_groups(config.sdf_optim.grid_lr, config.sdf_optim.mlp_lr)
     optimizer = torch.optim.Adam(groups, betas=config.sdf_optim.betas, eps=config.sdf_optim.eps)
     return _State(init_state(plan.working), field_, optimizer, generator, 0, LossHistory())

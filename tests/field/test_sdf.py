@@ -101,3 +101,52 @@ def test_constant_point_queries_on_cuda_match_cpu():
     got = field.cuda().query(points.cuda())
     for a, b in zip(got, expected):
         torch.testing.assert_close(a.cpu(), b.detach(), rtol=1e-4, atol=1e-5)
+
+
+def _weighted_field(weight_of_y):
+    """A field with a non-zero residual and a residual weight w(y) on a 128³ grid over [-1, 1]³."""
+    import numpy as np
+
+    from magicclay.field.sdf import ResidualWeight
+
+    torch.manual_seed(0)
+    field = SDFField(TINY, bias=SphereSDF(0.5))
+    torch.nn.init.normal_(field.residual.sdf_head[-1].weight, std=0.5)
+    axis = np.linspace(-1.0, 1.0, 128)
+    z, y, x = np.meshgrid(axis, axis, axis, indexing="ij")
+    weight = weight_of_y(y)
+    dz, dy, dx = np.gradient(weight, axis[1] - axis[0])
+    field.residual_weight = ResidualWeight(torch.from_numpy(np.stack([weight, dx, dy, dz])[None]).float(), 1.0)
+    return field
+
+
+def test_a_zero_residual_weight_leaves_the_bias_exactly():
+    import numpy as np
+
+    field = _weighted_field(np.zeros_like)
+    points = _points().float() * 0.9
+    sdf, gradient = field.sdf_and_gradient(points)
+    expected = points.norm(dim=-1) - 0.5
+    torch.testing.assert_close(sdf, expected)
+    torch.testing.assert_close(gradient, points / points.norm(dim=-1, keepdim=True))
+    with torch.no_grad():
+        torch.testing.assert_close(field.sdf(points), expected)
+    torch.testing.assert_close(field.pruning_sdf(points, 1.0), expected, atol=2e-3, rtol=0)
+
+
+def test_the_weighted_residual_has_one_gradient_on_every_path():
+    """w·r + bias: the forward-mode gradient (constant points) and autograd's agree, and both
+    follow a finite difference within the weight grid's interpolation (its cell is 0.016)."""
+    import numpy as np
+
+    field = _weighted_field(lambda y: 0.5 + 0.5 * np.tanh(3.0 * (y - 0.2)))
+    points = _points().float() * 0.6
+    sdf, forward_mode = field.sdf_and_gradient(points)
+    sdf_autograd, autograd = field.sdf_and_gradient(points.clone().requires_grad_(True), create_graph=False)
+    torch.testing.assert_close(sdf, sdf_autograd)
+    torch.testing.assert_close(forward_mode, autograd, atol=1e-5, rtol=0)
+    finite = field.sdf_and_gradient(points, method="finite_difference", eps=2e-3)[1]
+    assert (forward_mode - finite).abs().max() < 0.03
+    unweighted = SDFField(TINY, bias=SphereSDF(0.5))
+    unweighted.residual.load_state_dict(field.residual.state_dict())
+    assert (unweighted.sdf_and_gradient(points)[0] - sdf).abs().max() > 1e-2, "the weight changes the field"

@@ -68,3 +68,20 @@ def test_a_prompt_edit_of_a_sphere_cap_leaves_its_border_smoothly():
     quality = measure_quality(result.mesh, edit_input.surface_mesh())
     assert quality.seam_ridge_p95_deg <= QualityConfig().max_seam_ridge_deg
     assert quality.folded_edges == 0 and quality.self_intersecting == 0
+
+
+def test_the_soft_selection_is_zero_on_the_kept_surface_and_one_deep_inside():
+    from magicclay.hybrid.loop import soft_selection
+
+    mesh = cap_input(subdivisions=3, cap=0.15).surface_mesh()
+    assert soft_selection(mesh, tiny_config(loss={"soft_selection": 0.0})) is None, "0 turns it off"
+    weight = soft_selection(mesh, tiny_config())
+    kept = mesh.vertices[mesh.frozen & (mesh.vertices[:, 1] < 0.1)]
+    on_kept, _ = weight.value_and_gradient(kept)
+    assert on_kept.abs().max() == 0, "the field is the bias there, whatever the residual"
+    top, _ = weight.value_and_gradient(torch.tensor([[0.0, 0.5, 0.0]]))
+    assert top.item() == 1.0
+    selected = mesh.vertices[~mesh.frozen]
+    inside, _ = weight.value_and_gradient(selected)
+    assert ((inside > 0) & (inside < 1)).any(), "a blend, not a step"
+    assert inside[selected[:, 1] < 0.25].mean() < inside[selected[:, 1] > 0.35].mean()
