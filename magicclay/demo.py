@@ -147,6 +147,9 @@ def head_change(points: np.ndarray, triangles: np.ndarray) -> dict[str, float]:
             "roughness_before": rough_before, "roughness_after": rough_after}
 
 
+SUMMARY = "summary.json"
+
+
 def write_target(path: Path) -> Path:
     vertices, faces = spot_with_horn()
     with temporary_path(path) as temp:
@@ -175,6 +178,7 @@ def run_demo(out: Path, iterations: int = DEMO_ITERATIONS, resolution: int = DEM
     from magicclay.hybrid.events import ProgressPrinter
 
     config = build_config(None, seed=0, device="auto", iterations=iterations, resolution=resolution, preset="draft")
+    start_demo_folder(out)
     stage_path, prim, selected = build_demo_stage(_demo_folder(out))
     target = write_target(out / "spot_with_horn.obj")
     report = edit(stage_path, reference(target), prim=prim, config=config, events=[ProgressPrinter()],
@@ -185,8 +189,23 @@ def run_demo(out: Path, iterations: int = DEMO_ITERATIONS, resolution: int = DEM
         report = generate(folder / "ball.usda", sds(None, DEMO_PROMPT), primitive="sphere", config=config,
                           events=[ProgressPrinter()], preview=folder / "previews", label="prompt")
         edits["prompt"] = _record(folder, report, f"a sphere generated toward {DEMO_PROMPT!r}")
-    write_bytes(out / "summary.json", json.dumps({**edits["horn"], "edits": edits}).encode())
+    write_bytes(out / SUMMARY, json.dumps({**edits["horn"], "edits": edits}).encode())
     return EXIT_OK
+
+
+def start_demo_folder(out: Path) -> None:
+    """A rerun starts over: a previous demo's folder (its summary.json or Spot's history folder)
+    is removed, so a second `make demo` neither stacks a second edit on the first nor stops at
+    the prompt run's existing stage; any other non-empty folder is refused (InputError)."""
+    import shutil
+
+    from magicclay.errors import InputError
+
+    if not out.exists() or not any(out.iterdir()):
+        return
+    if not ((out / SUMMARY).exists() or (out / "spot.magicclay").is_dir()):
+        raise InputError(f"--out {out}: exists and holds no earlier demo; name a new or empty folder")
+    shutil.rmtree(out)
 
 
 def _record(folder: Path, report, what: str) -> dict[str, str]:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import pytest
 from pxr import Usd, UsdGeom
 
 from magicclay.cli import join_negative_values, main
@@ -56,6 +57,23 @@ def test_inspect_json_on_cesium_man(capsys):
     assert {p["name"] for p in mesh["primvars"]} >= {"st", "normals", "skel:jointIndices", "skel:jointWeights"}
     assert report["up_axis"] == "Y"
     assert any("varname" in e for e in report["validation_errors"]), "the asset's own token-typed varname is reported"
+
+
+def test_a_demo_rerun_starts_over_and_a_foreign_folder_is_refused(tmp_path):
+    from magicclay.demo import SUMMARY, start_demo_folder
+    from magicclay.errors import InputError
+
+    previous = tmp_path / "demo"
+    (previous / "spot.magicclay").mkdir(parents=True)
+    (previous / SUMMARY).write_text("{}")
+    start_demo_folder(previous)
+    assert not previous.exists()
+    foreign = tmp_path / "shots"
+    foreign.mkdir()
+    (foreign / "keep.usda").write_text("#usda 1.0\n")
+    with pytest.raises(InputError, match="holds no earlier demo"):
+        start_demo_folder(foreign)
+    assert (foreign / "keep.usda").exists()
 
 
 def test_demo_smoke_run(tmp_path, capsys):
