@@ -133,9 +133,11 @@ class LossConfig:
     # Soft selection: the field's residual is scaled by a weight rising smoothly from 0 on the
     # kept surface to 1 this fraction of the selection's radius away from it (0: off), so the
     # edit blends into the kept surface however far a prompt pulls: the sphere's top-cap edit at
-    # 800 iterations left a 30° ridge without it, 2.4° with it, and the demo's horn came closer
-    # to its concept (head Chamfer 61% lower against 55%; docs/experiments.md).
-    soft_selection: float = 0.5
+    # 800 iterations left a 30° ridge without it, 4.2° at 0.3, and the demo's horn came closer
+    # to its concept (head Chamfer 63% lower against 55%). 0.5 blends the cap more (2.4°) but
+    # the demo's ridge rose with a run four times longer (2.4° to 3.7°); at 0.3 it falls
+    # (3.7° to 1.6°; docs/experiments.md).
+    soft_selection: float = 0.3
     laplacian: float = 1.0
     # Guidance pulls only pixels that do not show a kept face (GUIDANCE_MASK): the kept surface
     # is the freeze loss's, and a prompt's pull there only fights it (on the sphere's top-cap

@@ -12,7 +12,9 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable, Iterable
 
+import numpy as np
 import torch
+from scipy.spatial import cKDTree
 
 from magicclay.errors import Interrupted, OptimizationError
 from magicclay.field.fit import FitConfig, fit_sdf, sample_barycentrics
@@ -191,9 +193,6 @@ def soft_selection(mesh: SurfaceMesh, config: EditConfig) -> ResidualWeight | No
     that fraction of the selection's radius and d₀ a grid cell's diagonal, so the field is the
     bias exactly on the kept surface, on a grid of SOFT_SELECTION_CELLS_PER_WIDTH cells across
     the width. Drawn from the input and the seed."""
-    import numpy as np
-    from scipy.spatial import cKDTree
-
     kept = mesh.fully_frozen_faces()
     if config.loss.soft_selection <= 0 or not kept.any():
         return None

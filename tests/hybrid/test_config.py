@@ -13,7 +13,7 @@ def test_defaults_follow_the_design_card():
     assert config.loss.eikonal == 1000.0
     # The freeze weight is a measured deviation (docs/hyperparameters.md): the authors' 1000 lets
     # a prompt move the SDF off the kept surface.
-    assert config.loss.freeze == 1e6 and config.loss.mask_kept_pixels and config.loss.soft_selection == 0.5
+    assert config.loss.freeze == 1e6 and config.loss.mask_kept_pixels and config.loss.soft_selection == 0.3
     assert config.schedule.warmup_iterations == 300 and config.schedule.roar_every == 100
     assert config.sdf_optim.betas == (0.9, 0.99) and config.sdf_optim.eps == 1e-15
     # The mesh step is the measured deviation (docs/architecture.md): preconditioned, in frame units.
