@@ -17,6 +17,7 @@ from magicclay.errors import EXIT_OK
 from magicclay.hybrid.config import DRAFT_ITERATIONS, DRAFT_RESOLUTION, DRAFT_SETTINGS
 from magicclay.usd.assets import build_spot_stage, bundled_spot, load_obj
 from magicclay.usd.atomic import temporary_path, write_bytes
+from magicclay.usd.history import history_folder
 from magicclay.usd.read import read_edit_input
 from magicclay.usd.select_cmd import select_faces
 from magicclay.usd.selection import faces_in_sphere
@@ -148,6 +149,7 @@ def head_change(points: np.ndarray, triangles: np.ndarray) -> dict[str, float]:
 
 
 SUMMARY = "summary.json"
+SPOT_STAGE = "spot.usda"
 
 
 def write_target(path: Path) -> Path:
@@ -160,7 +162,7 @@ def write_target(path: Path) -> Path:
 
 def build_demo_stage(out: Path) -> tuple[Path, str, int]:
     """The Spot shot stage with its head selected; returns (stage, prim, selected faces)."""
-    stage_path, prim = build_spot_stage(out / "spot.usda")
+    stage_path, prim = build_spot_stage(out / SPOT_STAGE)
     edit_input = read_edit_input(stage_path, prim, require_selection=False)
     faces = faces_in_sphere(edit_input.points, edit_input.counts, edit_input.indices, HEAD_CENTRE, HEAD_RADIUS)
     select_faces(stage_path, prim, faces=faces)
@@ -203,7 +205,7 @@ def start_demo_folder(out: Path) -> None:
 
     if not out.exists() or not any(out.iterdir()):
         return
-    if not ((out / SUMMARY).exists() or (out / "spot.magicclay").is_dir()):
+    if not ((out / SUMMARY).exists() or history_folder(out / SPOT_STAGE).is_dir()):
         raise InputError(f"--out {out}: exists and holds no earlier demo; name a new or empty folder")
     shutil.rmtree(out)
 

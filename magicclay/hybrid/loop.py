@@ -401,22 +401,23 @@ def _loss_terms(state, renders: RenderSet, vertices, cameras, guidance, config: 
         terms["freeze"] = (w.freeze, losses.freeze(state.field.sdf(points[pick]), weights[pick]))
     if guidance is not None:
         low, high = guidance if isinstance(guidance, tuple) else (guidance, guidance)
-        masked = w.mask_kept_pixels and bool(state.mesh.fully_frozen_faces().any())
-        guided = _masked(renders, state.mesh) if masked else (sdf, renders.sdf_high, renders.mesh)
+        kept = state.mesh.fully_frozen_faces()
+        masked = w.mask_kept_pixels and bool(kept.any())
+        sdf_low, sdf_high, mesh = _masked(renders, kept) if masked else (sdf, renders.sdf_high, renders.mesh)
         # High resolution first: reference guidance then serves the low-res targets by area-averaging.
-        high_loss = high.loss(guided[1], cameras, state.iteration).loss
-        terms["guidance_low"] = (w.guidance_low_res, low.loss(guided[0], cameras, state.iteration).loss)
+        high_loss = high.loss(sdf_high, cameras, state.iteration).loss
+        terms["guidance_low"] = (w.guidance_low_res, low.loss(sdf_low, cameras, state.iteration).loss)
         terms["guidance_high"] = (w.guidance_high_res, high_loss)
         if w.guidance_mesh > 0:
-            terms["guidance_mesh"] = (w.guidance_mesh, high.loss(guided[2], cameras, state.iteration).loss)
+            terms["guidance_mesh"] = (w.guidance_mesh, high.loss(mesh, cameras, state.iteration).loss)
     return terms
 
 
-def _masked(renders: RenderSet, mesh: SurfaceMesh) -> tuple[dict, dict, dict]:
+def _masked(renders: RenderSet, kept_faces: torch.Tensor) -> tuple[dict, dict, dict]:
     """The low-res SDF, mesh-guided SDF and mesh renders with their GUIDANCE_MASK: 0 on pixels
-    where the mesh render shows a kept face, area-averaged for the low-res render."""
+    where the mesh render shows one of the (F,) `kept_faces`, area-averaged for the low-res render."""
     face_id = renders.mesh["face_id"]
-    kept = mesh.fully_frozen_faces()[face_id.clamp(min=0)] & (face_id >= 0)
+    kept = kept_faces[face_id.clamp(min=0)] & (face_id >= 0)
     high = (~kept)[..., None].to(renders.mesh["opacity"].dtype)
     low = losses.downsample(high, renders.sdf_low["opacity"].shape[1])
     return ({**renders.sdf_low, GUIDANCE_MASK: low}, {**renders.sdf_high, GUIDANCE_MASK: high},
