@@ -181,6 +181,12 @@ def _start(plan: EditPlan, config: EditConfig, device, sinks, cancel: Callable[[
     if look is not None and config.sdf.color_fit_steps > 0:
         points, colors = look.samples(mesh, config.sdf.color_fit_samples, generator)
         fit_colors(field_, points, colors, config, generator, _fit_progress(mesh, sinks, cancel, "color_fit"))
+    return _optimised_state(mesh, field_, config, generator)
+
+
+def _optimised_state(mesh: SurfaceMesh, field_: SDFField, config: EditConfig, generator: torch.Generator) -> _State:
+    """Iteration 0 of the optimisation of `field_` and `mesh`: the soft selection set on the
+    field, the optimizer built over its parameter groups."""
     field_.residual_weight = soft_selection(mesh, config)
     groups = field_.param_groups(config.sdf_optim.grid_lr, config.sdf_optim.mlp_lr)
     optimizer = torch.optim.Adam(groups, betas=config.sdf_optim.betas, eps=config.sdf_optim.eps)
@@ -272,10 +278,7 @@ def _start_shell(plan: EditPlan, config: EditConfig, device) -> _State:
     generator = torch.Generator(device=device).manual_seed(config.seed)
     bias = SDFOf(SDFNetwork(field_config(config))).eval()
     field_ = SDFField(field_config(config), bias=bias).to(device)
-    field_.residual_weight = soft_selection(plan.working, config)
-    groups = field_.param_groups(config.sdf_optim.grid_lr, config.sdf_optim.mlp_lr)
-    optimizer = torch.optim.Adam(groups, betas=config.sdf_optim.betas, eps=config.sdf_optim.eps)
-    return _State(init_state(plan.working), field_, optimizer, generator, 0, LossHistory())
+    return _optimised_state(plan.working, field_, config, generator)
 
 
 @dataclass
