@@ -261,8 +261,6 @@ def _recipe(args):
             raise InputError("pass either --reference or --prompt, not both")
         return guidance.reference(args.reference, noise_sigma=args.noise)
     if args.prompt_embeddings is not None:
-        if args.model is None:
-            raise InputError("--prompt-embeddings needs --model DIR, the model it was embedded for")
         return guidance.sds(args.model, args.prompt, embeddings=args.prompt_embeddings)
     if args.prompt is None:
         raise InputError("edit needs --reference FILE, --prompt TEXT (with --model DIR, or the bundled shape prior) "
@@ -375,7 +373,8 @@ def cancel_on_signals():
 def _add_embed_prompt(sub) -> None:
     p = sub.add_parser("embed-prompt", help="embed a prompt once with a model's text encoder, for edits that then "
                                             "never load it (--prompt-embeddings; IF's T5 is 4.7 billion weights)")
-    p.add_argument("--model", type=Path, required=True, help="local diffusers-format folder (its tokenizer and text encoder)")
+    p.add_argument("--model", type=Path, help="local diffusers-format folder (its tokenizer and text encoder); "
+                                              "default: the bundled shape prior")
     p.add_argument("--prompt", required=True)
     p.add_argument("--negative-prompt", default="", help="must match the edit's [sds_low] and [sds_high] negative_prompt")
     p.add_argument("--out", type=Path, required=True, metavar="FILE.safetensors")
@@ -387,9 +386,14 @@ def _run_embed_prompt(args) -> int:
     from magicclay.guidance.score_distillation import LOW_RES_SDF, embed_prompt, load_diffusion_model, save_prompt_embeddings
     from magicclay.hybrid.loop import resolve_device
 
-    model = load_diffusion_model(args.model, resolve_device(args.device), LOW_RES_SDF, denoiser=False)
+    folder = args.model
+    if folder is None:
+        from magicclay.guidance.shape_prior import bundled_prior
+
+        folder = bundled_prior()
+    model = load_diffusion_model(folder, resolve_device(args.device), LOW_RES_SDF, denoiser=False)
     save_prompt_embeddings(args.out, embed_prompt(model, args.prompt, args.negative_prompt), model.backbone)
-    print(f"wrote {args.out}: {args.prompt!r} embedded by {args.model} ({model.backbone})")
+    print(f"wrote {args.out}: {args.prompt!r} embedded by {folder} ({model.backbone})")
     return EXIT_OK
 
 

@@ -70,4 +70,21 @@ def test_an_edit_from_embedded_prompts_on_the_cli(tiny_sd, tmp_path):
                  "--no-quality-gate", "--json", str(report)]) == 0
     written = json.loads(report.read_text())
     assert written["guidance"] == "sds" and written["prompt"] == PROMPT and written["prompt_embeddings"] == str(embedded.resolve())
+    # Without --model the bundled shape prior reads the file: one embedded for SD is refused.
     assert main(["edit", str(stage), "--prompt-embeddings", str(embedded), "--config", str(settings)]) == 2
+
+
+def test_embedded_prompts_default_to_the_bundled_prior_as_prompts_do(tmp_path):
+    from magicclay.demo import build_demo_stage
+    from tests.hybrid.helpers import TINY_SETTINGS, settings_toml
+
+    stage, _, _ = build_demo_stage(tmp_path / "shot")
+    settings = tmp_path / "tiny.toml"
+    settings.write_text(settings_toml(TINY_SETTINGS))
+    embedded = tmp_path / "horn.safetensors"
+    assert main(["embed-prompt", "--prompt", "a horn on top", "--out", str(embedded)]) == 0
+    report = tmp_path / "report.json"
+    assert main(["edit", str(stage), "--prompt-embeddings", str(embedded), "--config", str(settings),
+                 "--no-quality-gate", "--json", str(report)]) == 0
+    written = json.loads(report.read_text())
+    assert written["prompt"] == "a horn on top" and written["prompt_embeddings"] == str(embedded.resolve())
