@@ -1,6 +1,7 @@
 """The shape prior's training script (pipelines/prior), CI-sized: its data is seeded, a region
 scene keeps the part inside its region, and a short run from the bundled folder writes a folder
-the ordinary loader reads, whose record names the framing its region scenes were seen in."""
+the ordinary loader reads, whose record names the framing its region scenes were seen in. The
+pictures of what a prior learnt: samples from noise and SDEdit from an edit's own views."""
 
 from __future__ import annotations
 
@@ -24,15 +25,16 @@ def prior_modules():
     sys.path.insert(0, str(PRIOR_SCRIPTS))
     try:
         import regions
+        import samples
         import train
 
-        yield regions, train
+        yield regions, train, samples
     finally:
         sys.path.remove(str(PRIOR_SCRIPTS))
 
 
 def test_region_data_is_seeded(prior_modules):
-    _, train = prior_modules
+    _, train, _ = prior_modules
     first, labels, views = train.render_region_dataset(3, 2, seed=7)
     again, labels_again, views_again = train.render_region_dataset(3, 2, seed=7)
     assert torch.equal(first, again) and labels == labels_again and torch.equal(views, views_again)
@@ -40,7 +42,7 @@ def test_region_data_is_seeded(prior_modules):
 
 
 def test_a_region_scene_changes_the_host_only_inside_its_region(prior_modules):
-    regions, _ = prior_modules
+    regions, _, _ = prior_modules
     rng = np.random.default_rng(3)
     for _ in range(12):
         scene, before, inside, part = regions.random_region_scene(rng)
@@ -60,3 +62,30 @@ def test_a_short_run_from_the_bundled_prior_writes_a_loadable_region_framed_fold
     assert record["init"]["steps"] == json.loads((bundled_prior() / "prior.json").read_text())["steps"]
     assert trained_framing(out) == "region" and trained_framing(bundled_prior()) is None
     assert load_diffusion_model(out, "cpu", LOW_RES_SDF).backbone == "shape_prior"
+
+
+def test_sdedit_keeps_more_of_its_start_the_less_it_noises(prior_modules):
+    _, _, samples = prior_modules
+    model = load_diffusion_model(bundled_prior(), "cpu", LOW_RES_SDF)
+    start = torch.zeros(2, 4, 32, 32)
+    start[:, 3] = -1.0
+    start[:, :, 8:24, 8:24] = torch.tensor([0.0, 0.0, 1.0, 1.0]).view(4, 1, 1)  # a square facing the eye
+
+    def change(strength):
+        out = samples.sample(model, "a horn on top", 2, torch.Generator().manual_seed(0), start=start, strength=strength)
+        return float((out - start).abs().mean())
+
+    light, heavy = change(0.05), change(0.8)
+    assert light < 0.05 < heavy, (light, heavy)
+
+
+def test_the_denoised_views_picture_of_spot_head(tmp_path):
+    out = tmp_path / "denoised.png"
+    done = subprocess.run([sys.executable, str(PRIOR_SCRIPTS / "denoised_views.py"), "--model", str(bundled_prior()),
+                           "--out", str(out), "--prompts", "a horn on top", "--strengths", "0.5"],
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    from magicclay.usd.images import read_texels
+
+    image, _ = read_texels(out)
+    assert image.shape[:2] == (3 * 128, 6 * 128)  # the views, the concept horn, one prompt's row
