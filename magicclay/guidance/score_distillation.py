@@ -615,9 +615,12 @@ class SDSGuidance:
         pixels of the kept surface are not pulled (they are the freeze loss's).
 
         `cameras` (B views) picks the view-dependent prompts; None uses the plain prompt.
-        The loss value is 0.5·‖g‖²/B; its gradient w.r.t. x0 is g/B.
+        The loss value is 0.5·‖g‖²/B; its gradient w.r.t. x0 is g/B. That gradient is taken back
+        to the renders here, so the model input's graph (for SD the VAE encoder's activations at
+        512²) is freed before the caller builds its next term.
         """
-        x0 = self.model_input(renders, cameras)
+        leaves = {k: v.detach().requires_grad_() if v.requires_grad else v for k, v in renders.items()}
+        x0 = self.model_input(leaves, cameras)
         batch = x0.shape[0]
         timesteps = self.sample_timesteps(batch, step)
         noise = torch.randn(x0.shape, generator=self.generator, device=self.device)
@@ -630,7 +633,22 @@ class SDSGuidance:
             "sds_grad_norm": float(gradient.norm()),
             "sds_timestep": float(timesteps.float().mean()),
         }
-        return GuidanceOutput(loss=loss, terms=terms)
+        return GuidanceOutput(loss=_carried_to_renders(loss, renders, leaves), terms=terms)
+
+
+def _carried_to_renders(loss: Tensor, renders: dict[str, Tensor], leaves: dict[str, Tensor]) -> Tensor:
+    """A scalar with `loss`'s value and, w.r.t. `renders`, its gradient, where `loss` was built
+    from `leaves` (detached copies of the renders that need a gradient). The backward pass to
+    the leaves runs now, which frees everything between them and `loss`."""
+    names = [k for k, v in leaves.items() if v.requires_grad]
+    if not names or not loss.requires_grad:
+        return loss.detach()
+    grads = torch.autograd.grad(loss, [leaves[k] for k in names], allow_unused=True)
+    used = [(renders[k] * g).sum() for k, g in zip(names, grads) if g is not None]
+    if not used:
+        return loss.detach()
+    surrogate = torch.stack(used).sum()
+    return surrogate + (loss.detach() - surrogate.detach())
 
 
 def normal_images(renders: dict[str, Tensor], cameras: Cameras, size: int) -> Tensor:

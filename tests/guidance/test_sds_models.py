@@ -219,3 +219,41 @@ def test_tiny_folders_hold_only_safetensors_and_are_reproducible(tiny_if, tmp_pa
     again = write_tiny_deepfloyd_if(tmp_path / "again")
     for relative in weights:
         assert (again / relative).read_bytes() == (tiny_if / relative).read_bytes()
+
+
+def _graph_nodes(loss):
+    seen, stack = set(), [loss.grad_fn]
+    while stack:
+        node = stack.pop()
+        if node is None or node in seen:
+            continue
+        seen.add(node)
+        stack.extend(next_node for next_node, _ in node.next_functions)
+    return {type(node).__name__ for node in seen}
+
+
+def test_the_vae_graph_is_freed_before_the_loss_returns(tiny_sd):
+    """The loss holds no part of the encoder's graph (for SD 1.5 its activations at 512² are
+    most of a step's memory, and the loop builds two SDS terms before its backward pass), and its
+    gradient at the image is the target trick's through the encoder, as if taken in one pass."""
+    from magicclay.guidance.score_distillation import sds_target_loss
+
+    guidance = SDSGuidance.from_pretrained(tiny_sd, PROMPT, seed=0)
+    cameras = front_and_back_cameras()
+    rgb = torch.rand(2, 64, 64, 3, generator=torch.Generator().manual_seed(4))
+    state = guidance.state_dict()
+    carried = rgb.clone().requires_grad_()
+    output = guidance.loss({"rgb": carried * 1.0}, cameras, step=0)
+    assert not any("Convolution" in name for name in _graph_nodes(output.loss))
+    output.loss.backward()
+
+    guidance.load_state_dict(state)
+    whole = rgb.clone().requires_grad_()
+    x0 = guidance.model_input({"rgb": whole}, cameras)
+    timesteps = guidance.sample_timesteps(2, 0)
+    noise = torch.randn(x0.shape, generator=guidance.generator)
+    in_one_pass = sds_target_loss(x0, guidance.sds_gradient(x0, timesteps, noise, guidance.text_embeddings(cameras, 2)))
+    assert any("Convolution" in name for name in _graph_nodes(in_one_pass))
+    in_one_pass.backward()
+    assert float(output.loss.detach()) == pytest.approx(float(in_one_pass.detach()), rel=1e-6)
+    torch.testing.assert_close(carried.grad, whole.grad, rtol=1e-5, atol=1e-7 * float(whole.grad.abs().max()))
