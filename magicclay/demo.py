@@ -119,6 +119,12 @@ def horn_region_chamfer(points: np.ndarray, triangles: np.ndarray, samples: int 
     return chamfer_distance(region(result), region(torch.cat(target)))
 
 
+def head_faces(points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """The demo's head selection of a triangle mesh (points (N, 3), triangles (T, 3)): the sorted
+    indices of the triangles whose centroid lies in the head ball."""
+    return faces_in_sphere(points, np.full(len(triangles), 3), triangles.reshape(-1), HEAD_CENTRE, HEAD_RADIUS)
+
+
 def head_change(points: np.ndarray, triangles: np.ndarray) -> dict[str, float]:
     """How an edited Spot (points (N, 3), triangles (T, 3), Spot's local space) differs from the
     bundled one at the head selection: `max_outward` (the largest distance of a vertex outside
@@ -135,8 +141,7 @@ def head_change(points: np.ndarray, triangles: np.ndarray) -> dict[str, float]:
     before_points, before_faces = torch.from_numpy(spot_points).double(), torch.from_numpy(spot_faces).long()
     after_points, after_faces = torch.from_numpy(np.asarray(points)).double(), torch.from_numpy(np.asarray(triangles)).long()
     centre = torch.tensor(HEAD_CENTRE, dtype=torch.float64)
-    selected = before_points[torch.unique(before_faces[torch.from_numpy(faces_in_sphere(
-        spot_points, np.full(len(spot_faces), 3), spot_faces.reshape(-1), HEAD_CENTRE, HEAD_RADIUS))])]
+    selected = before_points[torch.unique(before_faces[torch.from_numpy(head_faces(spot_points, spot_faces))])]
     radius = float((selected - selected.mean(dim=0)).norm(dim=1).max())
     outward = float(signed_distance(after_points, before_points, before_faces).max())
     curvature_before, rough_before = region_curvature(*mean_curvature(before_points, before_faces),

@@ -18,41 +18,27 @@ import numpy as np
 import torch
 
 from samples import picture, sample
+from train import region_views
 
-from magicclay.demo import HEAD_CENTRE, HEAD_RADIUS, bundled_spot, spot_with_horn
-from magicclay.guidance.score_distillation import LOW_RES_SDF, load_diffusion_model, normal_images
-from magicclay.hybrid.config import EditConfig, RegionConfig, RenderConfig
-from magicclay.hybrid.loop import camera_rig
-from magicclay.hybrid.region import frame_edit
+from magicclay.demo import bundled_spot, head_faces, spot_with_horn
+from magicclay.guidance.score_distillation import LOW_RES_SDF, load_diffusion_model
 from magicclay.mesh.surface import SurfaceMesh
 from magicclay.preview import write_png
-from magicclay.render.mesh_renderer import render_mesh
 from magicclay.usd.assets import load_obj
-from magicclay.usd.selection import faces_in_sphere
 
 VIEWS = 6
-RENDER_RESOLUTION = 64
 CELL = 128
 
 
-def head_views(seed: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """(Spot's views, the concept horn's views), each (VIEWS, 4, 32, 32): the prior's images."""
+def head_views(seed: int) -> list[torch.Tensor]:
+    """[Spot's views, the concept horn's views], each (VIEWS, 4, 32, 32): the prior's images."""
     points, faces, _ = load_obj(bundled_spot()[0])
-    selected = faces_in_sphere(points, np.full(len(faces), 3), faces.reshape(-1), HEAD_CENTRE, HEAD_RADIUS)
     frozen = np.ones(len(points), dtype=bool)
-    frozen[faces[selected].reshape(-1)] = False
-    config = EditConfig(region=RegionConfig(framing="region"), render=RenderConfig(batch=VIEWS))
-    frame = frame_edit(SurfaceMesh(torch.tensor(points, dtype=torch.float32), torch.tensor(faces, dtype=torch.long),
-                                   torch.from_numpy(frozen)), config)
-    cameras = camera_rig(config, frame, "Y")(0, torch.Generator().manual_seed(seed))
-
-    def images(vertices, triangles) -> torch.Tensor:
-        with torch.no_grad():
-            renders = render_mesh(frame.normalization.to_frame(torch.tensor(vertices, dtype=torch.float32)),
-                                  torch.tensor(triangles, dtype=torch.long), cameras, RENDER_RESOLUTION)
-        return normal_images(renders, cameras, 32)
-
-    return images(points, faces), images(*spot_with_horn())
+    frozen[faces[head_faces(points, faces)].reshape(-1)] = False
+    before = SurfaceMesh(torch.tensor(points, dtype=torch.float32), torch.tensor(faces, dtype=torch.long),
+                         torch.from_numpy(frozen))
+    images, _ = region_views(before, [(points, faces), spot_with_horn()], VIEWS, torch.Generator().manual_seed(seed))
+    return images
 
 
 def main(argv=None) -> int:

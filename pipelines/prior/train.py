@@ -94,21 +94,32 @@ def render_region_dataset(count: int, views: int, seed: int) -> tuple[torch.Tens
     labels have no base (None)."""
     rng = np.random.default_rng(seed)
     generator = torch.Generator().manual_seed(seed)
-    config = EditConfig(region=RegionConfig(framing="region"), render=RenderConfig(batch=views))
     images, labels, view_ids = [], [], []
     for _ in range(count):
         scene, carrier, inside, part = regions.random_region_scene(rng)
         before = SurfaceMesh(torch.tensor(carrier.vertices, dtype=torch.float32), torch.tensor(carrier.faces, dtype=torch.long),
                              torch.from_numpy(~inside))
-        frame = frame_edit(before, config)
-        vertices = frame.normalization.to_frame(torch.tensor(scene.vertices, dtype=torch.float32))
-        cameras = camera_rig(config, frame, "Y")(0, generator)
-        with torch.no_grad():
-            renders = render_mesh(vertices, torch.tensor(scene.faces, dtype=torch.long), cameras, RENDER_RESOLUTION)
-            images.append(normal_images(renders, cameras, IMAGE_SIZE).half())
+        (scene_images,), cameras = region_views(before, [(scene.vertices, scene.faces)], views, generator)
+        images.append(scene_images.half())
         labels += [(None, part)] * views
         view_ids.append(view_indices(cameras.elevation, cameras.azimuth, SDSConfig()))
     return torch.cat(images), labels, torch.cat(view_ids)
+
+
+def region_views(before: SurfaceMesh, scenes, views: int, generator: torch.Generator):
+    """([(views, 4, IMAGE_SIZE, IMAGE_SIZE) per scene], the cameras): each scene ((N, 3) points,
+    (F, 3) triangles, in `before`'s coordinates) through one draw of the cameras a region-framed
+    edit of `before`'s selection uses, in that edit's frame."""
+    config = EditConfig(region=RegionConfig(framing="region"), render=RenderConfig(batch=views))
+    frame = frame_edit(before, config)
+    cameras = camera_rig(config, frame, "Y")(0, generator)
+    images = []
+    with torch.no_grad():
+        for points, triangles in scenes:
+            vertices = frame.normalization.to_frame(torch.as_tensor(points, dtype=torch.float32))
+            renders = render_mesh(vertices, torch.as_tensor(triangles, dtype=torch.long), cameras, RENDER_RESOLUTION)
+            images.append(normal_images(renders, cameras, IMAGE_SIZE))
+    return images, cameras
 
 
 def build_tokenizer(words: list[str]):

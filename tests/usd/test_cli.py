@@ -103,3 +103,18 @@ def test_demo_smoke_run(tmp_path, capsys):
     colour, _ = read_texels(tmp_path / "demo" / "previews" / "after_color.png")
     body = colour[..., :3].mean(axis=-1)
     assert (body < 0.2).mean() > 0.005 and ((body > 0.7) & (body < 0.99)).mean() > 0.05
+
+
+def test_the_head_figures_of_an_unedited_spot_show_no_change():
+    """The figures the prompt experiments read (magicclay.demo.head_change) of the bundled Spot
+    itself: nothing outward, curvature and roughness the same before and after."""
+    from magicclay.demo import HEAD_RADIUS, bundled_spot, head_change, head_faces
+    from magicclay.usd.assets import load_obj
+
+    points, faces, _ = load_obj(bundled_spot()[0])
+    assert 0 < len(head_faces(points, faces)) < len(faces)
+    figures = head_change(points, faces)
+    assert figures["max_outward"] <= 1e-9
+    assert figures["mean_curvature_after"] == figures["mean_curvature_before"]
+    assert figures["roughness_after"] == figures["roughness_before"]
+    assert HEAD_RADIUS <= figures["selection_radius"] <= 1.2 * HEAD_RADIUS
