@@ -106,12 +106,17 @@ def render_region_dataset(count: int, views: int, seed: int) -> tuple[torch.Tens
     return torch.cat(images), labels, torch.cat(view_ids)
 
 
+def region_frame(before: SurfaceMesh, views: int = 1):
+    """(the settings, the frame) of a region-framed edit of `before`'s selection that draws `views` cameras a step."""
+    config = EditConfig(region=RegionConfig(framing="region"), render=RenderConfig(batch=views))
+    return config, frame_edit(before, config)
+
+
 def region_views(before: SurfaceMesh, scenes, views: int, generator: torch.Generator):
     """([(views, 4, IMAGE_SIZE, IMAGE_SIZE) per scene], the cameras): each scene ((N, 3) points,
     (F, 3) triangles, in `before`'s coordinates) through one draw of the cameras a region-framed
     edit of `before`'s selection uses, in that edit's frame."""
-    config = EditConfig(region=RegionConfig(framing="region"), render=RenderConfig(batch=views))
-    frame = frame_edit(before, config)
+    config, frame = region_frame(before, views)
     cameras = camera_rig(config, frame, "Y")(0, generator)
     images = []
     with torch.no_grad():

@@ -1,7 +1,8 @@
 """The shape prior's training script (pipelines/prior), CI-sized: its data is seeded, a region
 scene keeps the part inside its region, and a short run from the bundled folder writes a folder
 the ordinary loader reads, whose record names the framing its region scenes were seen in. The
-pictures of what a prior learnt: samples from noise and SDEdit from an edit's own views."""
+pictures of what a prior learnt: samples from noise, SDEdit from an edit's own views, and SDS on
+their pixels with the kept pixels held."""
 
 from __future__ import annotations
 
@@ -79,13 +80,36 @@ def test_sdedit_keeps_more_of_its_start_the_less_it_noises(prior_modules):
     assert light < 0.05 < heavy, (light, heavy)
 
 
-def test_the_denoised_views_picture_of_spot_head(tmp_path):
+@pytest.mark.parametrize("mode, rows", [([], 3), (["--pixel-sds", "1"], 4)])
+def test_the_denoised_views_picture_of_spot_head(tmp_path, mode, rows):
     out = tmp_path / "denoised.png"
     done = subprocess.run([sys.executable, str(PRIOR_SCRIPTS / "denoised_views.py"), "--model", str(bundled_prior()),
-                           "--out", str(out), "--prompts", "a horn on top", "--strengths", "0.5"],
+                           "--out", str(out), "--prompts", "a horn on top", "--strengths", "0.5", *mode],
                           capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-2000:]
     from magicclay.usd.images import read_texels
 
     image, _ = read_texels(out)
-    assert image.shape[:2] == (3 * 128, 6 * 128)  # the views, the concept horn, one prompt's row
+    # The views, the concept horn, (the held pixels,) one prompt's row.
+    assert image.shape[:2] == (rows * 128, 6 * 128)
+
+
+def test_pixel_sds_moves_only_the_pixels_it_may(prior_modules):
+    sys.path.insert(0, str(PRIOR_SCRIPTS))
+    try:
+        import denoised_views
+    finally:
+        sys.path.remove(str(PRIOR_SCRIPTS))
+    before = denoised_views.spot_head()
+    spot, _, cameras = denoised_views.head_views(before, seed=0)
+    held = denoised_views.kept_share(before, cameras)
+    # The kept body shows in every view and the selected face in the close ones.
+    assert float(held.amin()) == 0.0 and float(held.amax()) == 1.0
+    assert bool((held.flatten(1).amax(dim=1) == 1.0).all())
+    model = load_diffusion_model(bundled_prior(), "cpu", LOW_RES_SDF)
+    after = denoised_views.pixel_sds(model, "a horn on top", spot, cameras, held, 3, 20.0, 0.8, seed=0)
+    fully_held = (held == 1.0).expand_as(spot)
+    assert torch.equal(after[fully_held], spot[fully_held])
+    assert float((after - spot)[~fully_held].abs().amax()) > 0.0
+    again = denoised_views.pixel_sds(model, "a horn on top", spot, cameras, held, 3, 20.0, 0.8, seed=0)
+    assert torch.equal(after, again)
