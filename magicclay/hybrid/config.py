@@ -139,9 +139,10 @@ class LossConfig:
     # (3.7° to 1.6°; docs/experiments.md).
     soft_selection: float = 0.3
     laplacian: float = 1.0
-    # Guidance pulls only pixels that do not show a kept face (GUIDANCE_MASK): the kept surface
-    # is the freeze loss's, and a prompt's pull there only fights it (on the sphere's top-cap
-    # edit at freeze 1e5 it halved the SDF's error on the kept faces, 0.0047 to 0.0024).
+    # Guidance pulls only pixels that show neither a kept face nor a cropped edit's context
+    # (GUIDANCE_MASK): the kept surface is the freeze loss's, and a prompt's pull there only
+    # fights it (on the sphere's top-cap edit at freeze 1e5 it halved the SDF's error on the
+    # kept faces, 0.0047 to 0.0024).
     mask_kept_pixels: bool = True
     rgb_sdf_from_mesh: float = 0.1
     rgb_mesh_from_sdf: float = 0.1

@@ -17,6 +17,8 @@ from magicclay.render.volume import DEFAULT_PRUNE_WEIGHT, MeshGuidedConfig, rend
 CONTEXT_GREY = 0.5
 # Images that take the context behind or in front of them.
 COMPOSITED = ("rgb", "normal", "opacity")
+# The key of a composited mesh render's (B, H, W) bool image of the pixels that show the context.
+CONTEXT_SHOWN = "context_shown"
 
 
 @dataclass
@@ -92,7 +94,8 @@ def over(front: dict[str, torch.Tensor], back: dict[str, torch.Tensor]) -> dict[
 def depth_composite(mesh: dict[str, torch.Tensor], context: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     """A mesh render combined with the context's render by depth: the context wherever its
     surface is nearer, the mesh over it elsewhere. Occluded mesh pixels lose their face id (no
-    SDF samples behind the occluder)."""
+    SDF samples behind the occluder); `CONTEXT_SHOWN` (B, H, W) bool marks the pixels that show
+    the context, which are kept surface as much as the kept faces of the mesh are."""
     mine = mesh["face_id"] >= 0
     theirs = context["face_id"] >= 0
     hidden = theirs & (~mine | (context["depth"] < mesh["depth"]))
@@ -101,6 +104,7 @@ def depth_composite(mesh: dict[str, torch.Tensor], context: dict[str, torch.Tens
     for key in COMPOSITED:
         out[key] = torch.where(hidden[..., None], context[key].to(mesh[key]), composited[key])
     out["face_id"] = torch.where(hidden, -1, mesh["face_id"])
+    out[CONTEXT_SHOWN] = hidden
     return out
 
 

@@ -130,6 +130,22 @@ def test_guidance_is_not_asked_to_pull_the_kept_surface():
     assert unmasked.masks and all(mask is None for mask in unmasked.masks)
 
 
+def test_pixels_that_show_the_context_are_masked_as_kept():
+    """A cropped edit's context is kept surface too: its pixels get mask 0, like a kept face's,
+    while the background (no face either) stays 1."""
+    from magicclay.hybrid.loop import _masked
+    from magicclay.hybrid.renders import CONTEXT_SHOWN, RenderSet
+
+    face_id = torch.tensor([[[0, 1], [-1, -1]]])  # face 0 selected, face 1 kept, then context, background
+    shown = torch.tensor([[[False, False], [True, False]]])
+    opacity = torch.ones(1, 2, 2, 1)
+    mesh = {"face_id": face_id, "opacity": opacity, CONTEXT_SHOWN: shown}
+    renders = RenderSet(mesh=mesh, sdf_low={"opacity": opacity}, sdf_high={"opacity": opacity},
+                        sdf_low_directions=torch.zeros(1, 2, 2, 3), hit_points=torch.zeros(0, 3))
+    _, high, _ = _masked(renders, torch.tensor([False, True]))
+    assert high["guidance_mask"][0, :, :, 0].tolist() == [[1.0, 0.0], [0.0, 1.0]]
+
+
 def test_kept_faces_drawn_with_the_input_texture_teach_the_field_their_colour():
     from types import SimpleNamespace
 

@@ -13,7 +13,7 @@ from magicclay.errors import InputError
 from magicclay.hybrid.config import apply_overrides, build_config, load_config
 from magicclay.hybrid.loop import run
 from magicclay.hybrid.region import ContextMesh, crop_mesh, decimate, frame_edit, grow_rings, merge_crop, plan_edit, region_axis
-from magicclay.hybrid.renders import depth_composite, render_context
+from magicclay.hybrid.renders import CONTEXT_SHOWN, depth_composite, render_context
 from magicclay.mesh.weld import edge_statistics
 from magicclay.render.camera import CameraRanges, orbit_cameras, sample_cone_cameras
 from magicclay.render.mesh_renderer import render_mesh
@@ -131,6 +131,7 @@ def test_context_in_front_hides_the_mesh_behind_it():
     hidden = context["face_id"] >= 0
     assert hidden.any() and (mesh["face_id"][hidden] >= 0).all()
     assert (both["face_id"][hidden] == -1).all()
+    assert torch.equal(both[CONTEXT_SHOWN], hidden)
     assert torch.allclose(both["rgb"][hidden], context["rgb"][hidden])
     assert torch.allclose(both["rgb"][~hidden], mesh["rgb"][~hidden])
 
