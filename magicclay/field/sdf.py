@@ -277,11 +277,13 @@ class SDFField(nn.Module):
             sdf, gradient = sdf + bias_sdf.to(sdf.dtype), gradient + bias_gradient.to(gradient.dtype)
         return sdf, rgb, gradient
 
-    def param_groups(self, grid_lr: float = 1e-2, mlp_lr: float = 1e-3) -> list[dict]:
-        """Adam parameter groups of the authors' settings (docs/hyperparameters.md): grid 1e-2, MLPs and NeuS variance 1e-3."""
+    def param_groups(self, grid_lr: float = 1e-2, mlp_lr: float = 1e-3, variance_lr: float = 1e-3) -> list[dict]:
+        """Adam parameter groups (grid, MLPs, NeuS variance) at the authors' settings by default
+        (docs/hyperparameters.md)."""
         return [
             {"params": self.residual.grid_parameters(), "lr": grid_lr},
-            {"params": self.residual.mlp_parameters() + [self.neus_theta], "lr": mlp_lr},
+            {"params": self.residual.mlp_parameters(), "lr": mlp_lr},
+            {"params": [self.neus_theta], "lr": variance_lr},
         ]
 
 

@@ -14,8 +14,9 @@ import torch
 from magicclay.errors import InputError
 from magicclay.mesh import SurfaceMesh
 
-# 2: the guidance's own state (an SDS generator) is saved too.
-FORMAT_VERSION = 2
+# 2: the guidance's own state (an SDS generator) is saved too. 3: the NeuS variance has its own
+# optimizer group (`sdf_optim.variance_lr`).
+FORMAT_VERSION = 3
 
 
 def _mesh_state(mesh: SurfaceMesh) -> dict:

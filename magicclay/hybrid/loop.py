@@ -188,7 +188,8 @@ def _optimised_state(mesh: SurfaceMesh, field_: SDFField, config: EditConfig, ge
     """Iteration 0 of the optimisation of `field_` and `mesh`: the soft selection set on the
     field, the optimizer built over its parameter groups."""
     field_.residual_weight = soft_selection(mesh, config)
-    groups = field_.param_groups(config.sdf_optim.grid_lr, config.sdf_optim.mlp_lr)
+    groups = field_.param_groups(config.sdf_optim.grid_lr, config.sdf_optim.mlp_lr,
+                                  config.sdf_optim.variance_lr)
     optimizer = torch.optim.Adam(groups, betas=config.sdf_optim.betas, eps=config.sdf_optim.eps)
     return _State(init_state(mesh), field_, optimizer, generator, 0, LossHistory())
 

@@ -139,8 +139,8 @@ def run_sdf_only(guidance, train, config: EditConfig):
     start = sphere_input()
     generator = torch.Generator().manual_seed(config.seed)
     field = fit_sdf(start.vertices, start.faces, fit_config(config), generator)
-    optimizer = torch.optim.Adam(field.param_groups(config.sdf_optim.grid_lr, config.sdf_optim.mlp_lr),
-                                 betas=config.sdf_optim.betas, eps=config.sdf_optim.eps)
+    groups = field.param_groups(config.sdf_optim.grid_lr, config.sdf_optim.mlp_lr, config.sdf_optim.variance_lr)
+    optimizer = torch.optim.Adam(groups, betas=config.sdf_optim.betas, eps=config.sdf_optim.eps)
     pick = view_batches(train)
     for iteration in range(1, config.schedule.iterations + 1):
         cameras = pick(iteration, generator)

@@ -192,3 +192,16 @@ def test_nothing_editable_is_refused():
     edit_input = cap_input(cap=2.0)
     with pytest.raises(OptimizationError, match="no editable vertex"):
         run(edit_input, None, tiny_config())
+
+
+def test_the_neus_variance_takes_its_own_learning_rate():
+    """`sdf_optim.variance_lr` reaches the optimizer's group of the NeuS variance and no other."""
+    from magicclay.field.sdf import SDFField
+    from magicclay.hybrid.loop import _optimised_state
+
+    field_ = SDFField()
+    config = tiny_config(sdf_optim={"variance_lr": 0.25})
+    state = _optimised_state(cap_input().mesh, field_, config, torch.Generator().manual_seed(0))
+    rates = {id(p): group["lr"] for group in state.optimizer.param_groups for p in group["params"]}
+    assert rates.pop(id(field_.neus_theta)) == 0.25
+    assert 0.25 not in rates.values() and len(rates) == sum(1 for p in field_.parameters() if p.requires_grad) - 1
