@@ -26,7 +26,7 @@ from magicclay.hybrid.checkpoint import load_checkpoint, save_checkpoint
 from magicclay.hybrid.config import EditConfig
 from magicclay.hybrid.events import FIT_PHASE, EventSink, IterationEvent, LossHistory
 from magicclay.hybrid.region import ContextMesh, EditFrame, EditPlan, plan_edit
-from magicclay.hybrid.renders import CONTEXT_SHOWN, RenderSet, render_all
+from magicclay.hybrid.renders import RenderSet, kept_pixels, render_all
 from magicclay.mesh import SurfaceMesh
 from magicclay.mesh.adjacency import build_adjacency, ring_distance
 from magicclay.mesh.cleanup import smooth_folds
@@ -421,11 +421,7 @@ def _masked(renders: RenderSet, kept_faces: torch.Tensor) -> tuple[dict, dict, d
     """The low-res SDF, mesh-guided SDF and mesh renders with their GUIDANCE_MASK: 0 on pixels
     where the mesh render shows one of the (F,) `kept_faces` or the context of a cropped edit
     (the rest of the kept surface), area-averaged for the low-res render."""
-    face_id = renders.mesh["face_id"]
-    kept = kept_faces[face_id.clamp(min=0)] & (face_id >= 0)
-    if CONTEXT_SHOWN in renders.mesh:
-        kept = kept | renders.mesh[CONTEXT_SHOWN]
-    high = (~kept)[..., None].to(renders.mesh["opacity"].dtype)
+    high = (~kept_pixels(renders.mesh, kept_faces))[..., None].to(renders.mesh["opacity"].dtype)
     low = losses.downsample(high, renders.sdf_low["opacity"].shape[1])
     return ({**renders.sdf_low, GUIDANCE_MASK: low}, {**renders.sdf_high, GUIDANCE_MASK: high},
             {**renders.mesh, GUIDANCE_MASK: high})

@@ -108,6 +108,14 @@ def depth_composite(mesh: dict[str, torch.Tensor], context: dict[str, torch.Tens
     return out
 
 
+def kept_pixels(mesh: dict[str, torch.Tensor], kept_faces: torch.Tensor) -> torch.Tensor:
+    """(B, H, W) bool: the pixels of a mesh render that show one of the (F,) `kept_faces` or,
+    composited, the context (`CONTEXT_SHOWN`): what an edit must not pull."""
+    face_id = mesh["face_id"]
+    kept = kept_faces[face_id.clamp(min=0)] & (face_id >= 0)
+    return kept | mesh[CONTEXT_SHOWN] if CONTEXT_SHOWN in mesh else kept
+
+
 def mesh_target_fn(vertices: torch.Tensor, faces: torch.Tensor, context=None):
     """A reference guidance `target_fn` rendering a target mesh (optimisation frame) like the SDF
     renders: over and under the `context` of a cropped edit when there is one."""

@@ -29,6 +29,7 @@ from train import IMAGE_SIZE, RENDER_RESOLUTION, region_frame, region_views
 
 from magicclay.demo import bundled_spot, head_faces, spot_with_horn
 from magicclay.guidance.score_distillation import LOW_RES_SDF, SDSGuidance, embed_prompt, load_diffusion_model, sds_config
+from magicclay.hybrid.renders import kept_pixels
 from magicclay.mesh.surface import SurfaceMesh
 from magicclay.preview import write_png
 from magicclay.render.camera import Cameras
@@ -58,11 +59,11 @@ def head_views(before: SurfaceMesh, seed: int) -> tuple[torch.Tensor, torch.Tens
 
 @torch.no_grad()
 def kept_share(before: SurfaceMesh, cameras: Cameras) -> torch.Tensor:
-    """(VIEWS, 1, 32, 32): the share of each pixel of `cameras`' views that shows a kept face."""
+    """(VIEWS, 1, 32, 32): the share of each pixel of `cameras`' views that shows a kept face,
+    the pixels the edit's guidance mask holds."""
     _, frame = region_frame(before)
     renders = render_mesh(frame.normalization.to_frame(before.vertices), before.faces, cameras, RENDER_RESOLUTION)
-    face_id = renders["face_id"]
-    kept = before.fully_frozen_faces()[face_id.clamp(min=0)] & (face_id >= 0)
+    kept = kept_pixels(renders, before.fully_frozen_faces())
     return torch.nn.functional.adaptive_avg_pool2d(kept[:, None].float(), IMAGE_SIZE)
 
 
