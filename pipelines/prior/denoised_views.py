@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from samples import picture, sample
@@ -30,7 +29,7 @@ from train import IMAGE_SIZE, RENDER_RESOLUTION, region_frame, region_views
 from magicclay.demo import bundled_spot, head_faces, spot_with_horn
 from magicclay.guidance.score_distillation import LOW_RES_SDF, SDSGuidance, embed_prompt, load_diffusion_model, sds_config
 from magicclay.hybrid.renders import kept_pixels
-from magicclay.mesh.surface import SurfaceMesh
+from magicclay.mesh.surface import SurfaceMesh, frozen_from_selection
 from magicclay.preview import write_png
 from magicclay.render.camera import Cameras
 from magicclay.render.mesh_renderer import render_mesh
@@ -42,12 +41,14 @@ PIXEL_LR = 0.01  # Adam's step on pixels in [−1, 1]: a horn takes a few hundre
 
 
 def spot_head() -> SurfaceMesh:
-    """The demo's Spot with its head selected (the rest kept)."""
+    """The demo's Spot with its head selected, frozen as an edit freezes it (every vertex of a
+    kept face), so its region frame and kept pixels are the edit's own."""
     points, faces, _ = load_obj(bundled_spot()[0])
-    frozen = np.ones(len(points), dtype=bool)
-    frozen[faces[head_faces(points, faces)].reshape(-1)] = False
-    return SurfaceMesh(torch.tensor(points, dtype=torch.float32), torch.tensor(faces, dtype=torch.long),
-                       torch.from_numpy(frozen))
+    triangles = torch.tensor(faces, dtype=torch.long)
+    selected = torch.zeros(len(faces), dtype=torch.bool)
+    selected[torch.from_numpy(head_faces(points, faces))] = True
+    return SurfaceMesh(torch.tensor(points, dtype=torch.float32), triangles,
+                       frozen_from_selection(triangles, selected, len(points)))
 
 
 def head_views(before: SurfaceMesh, seed: int) -> tuple[torch.Tensor, torch.Tensor, Cameras]:

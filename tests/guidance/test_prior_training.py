@@ -113,3 +113,22 @@ def test_pixel_sds_moves_only_the_pixels_it_may(prior_modules):
     assert float((after - spot)[~fully_held].abs().amax()) > 0.0
     again = denoised_views.pixel_sds(model, "a horn on top", spot, cameras, held, 3, 20.0, 0.8, seed=0)
     assert torch.equal(after, again)
+
+
+def test_the_pictures_see_spot_as_the_demo_edit_does(tmp_path):
+    """The head selection of the pictures is the demo stage's, frozen by the edit's rule (every
+    vertex of a kept face), so their frame and kept pixels are the edit's; freeing the selection's
+    border vertices too made the frame 10% smaller in scale."""
+    from magicclay.demo import build_demo_stage
+    from magicclay.usd.read import read_edit_input
+
+    sys.path.insert(0, str(PRIOR_SCRIPTS))
+    try:
+        import denoised_views
+    finally:
+        sys.path.remove(str(PRIOR_SCRIPTS))
+    stage, prim, _ = build_demo_stage(tmp_path)
+    edited = read_edit_input(stage, prim).surface_mesh()
+    pictured = denoised_views.spot_head()
+    assert torch.equal(pictured.faces, edited.faces) and torch.equal(pictured.vertices, edited.vertices)
+    assert torch.equal(pictured.frozen, edited.frozen)
