@@ -132,3 +132,49 @@ def test_the_pictures_see_spot_as_the_demo_edit_does(tmp_path):
     pictured = denoised_views.spot_head()
     assert torch.equal(pictured.faces, edited.faces) and torch.equal(pictured.vertices, edited.vertices)
     assert torch.equal(pictured.frozen, edited.frozen)
+
+
+def _fit_views():
+    sys.path.insert(0, str(PRIOR_SCRIPTS))
+    try:
+        import fit_views
+    finally:
+        sys.path.remove(str(PRIOR_SCRIPTS))
+    return fit_views
+
+
+def test_view_targets_pull_only_free_pixels_toward_their_own_camera_target():
+    from magicclay.guidance.protocol import GUIDANCE_MASK
+    from magicclay.render.camera import orbit_cameras
+
+    fit_views = _fit_views()
+    cameras = orbit_cameras(torch.tensor([10.0, 20.0, 30.0]), torch.tensor([0.0, 90.0, 180.0]), 2.5, torch.tensor([0.8] * 3))
+    generator = torch.Generator().manual_seed(0)
+    normal = torch.nn.functional.normalize(torch.randn(2, 32, 32, 3, generator=generator), dim=-1).requires_grad_()
+    opacity = torch.rand(2, 32, 32, 1, generator=generator).requires_grad_()
+    mask = torch.ones(2, 32, 32, 1)
+    mask[:, :16] = 0.0
+    guidance = fit_views.ViewTargets(torch.rand(3, 4, 32, 32, generator=generator) * 2 - 1)
+    camera_fn = fit_views.cycled(cameras, guidance, 2)
+    shown = camera_fn(1, generator)
+    assert guidance.index.tolist() == [2, 0] and torch.equal(shown.eye, cameras.eye[[2, 0]])
+    renders = {"normal": normal, "opacity": opacity, GUIDANCE_MASK: mask}
+    guidance.loss(renders, shown, 0).loss.backward()
+    assert float(opacity.grad[:, :16].abs().max()) == 0.0 and float(opacity.grad[:, 16:].abs().max()) > 0.0
+    from magicclay.guidance.score_distillation import normal_images
+
+    guidance.targets[guidance.index] = normal_images(renders, shown, 32).detach()
+    assert float(guidance.loss(renders, shown, 0).loss.detach()) == 0.0
+
+
+def test_fit_views_fits_the_head_edit_to_the_concept_views(tmp_path):
+    out = tmp_path / "fit.png"
+    done = subprocess.run([sys.executable, str(PRIOR_SCRIPTS / "fit_views.py"), "--targets", "concept", "--views", "2",
+                           "--iterations", "42", "--out", str(out)], capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
+    row = json.loads(done.stdout.strip().splitlines()[-1])
+    assert row["targets"] == "concept" and row["max_outward_ratio"] >= 0.0
+    from magicclay.usd.images import read_texels
+
+    image, _ = read_texels(out)
+    assert image.shape[:2] == (3 * 64, 2 * 64)

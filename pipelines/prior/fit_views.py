@@ -1,0 +1,139 @@
+"""Do a prior's per-view answers make a shape? The demo's Spot-head edit fitted to fixed target
+views instead of to a prior's score: a fixed set of the region-framed edit's own cameras, each with
+a target picture in the prior's image format (camera-space normals and opacity, 32²), pulled by
+an L2 term on the pixels the guidance mask leaves free, both SDF renders, as SDS pulls them.
+
+The targets are either what SDS on the pixels makes of Spot's views under a prompt
+(`--targets prior`, denoised_views.pixel_sds: each view's own answer, kept pixels held) or the
+demo's concept horn seen through the same cameras (`--targets concept`, one shape seen N times,
+the control). Where the control grows its horn and the prior's answers grow nothing, the answers
+do not agree on one shape, and no setting of the 3D optimisation can make one out of them.
+
+    python pipelines/prior/fit_views.py --model magicclay/data/shape_prior --targets prior \\
+        --prompt "a horn on top" --views 24 --out fit.png [--iterations 200] [--pixel-steps 300]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from denoised_views import kept_share, pixel_sds, spot_head
+from samples import picture
+from train import IMAGE_SIZE, RENDER_RESOLUTION, region_frame, region_views
+
+from magicclay.demo import DEMO_RESOLUTION, build_demo_stage, head_change, spot_with_horn
+from magicclay.guidance.protocol import GUIDANCE_MASK, GuidanceOutput
+from magicclay.guidance.score_distillation import LOW_RES_SDF, load_diffusion_model, normal_images, sds_target_loss
+from magicclay.hybrid.config import apply_overrides, build_config
+from magicclay.hybrid.loop import run
+from magicclay.preview import write_png
+from magicclay.render.camera import Cameras
+from magicclay.render.mesh_renderer import render_mesh
+from magicclay.usd.read import read_edit_input
+
+CELL = 64
+# SDS's settings under which the bundled prior's pixel answers grow a horn (docs/experiments.md).
+PIXEL_GUIDANCE_SCALE = 20.0
+PIXEL_MAX_STEP = 0.8
+
+
+@dataclass
+class ViewTargets:
+    """Guidance toward `targets` (N, 4, 32, 32), one per camera of a fixed set: the renders of
+    camera `index[i]` are pulled by (x0 − target)·mask, x0 the prior's picture of them, as the
+    SDS term pulls by its gradient. `index` is set by the camera function before each step."""
+
+    targets: torch.Tensor
+    index: torch.Tensor | None = None
+    name: str = "view_targets"
+    resolution_hint: int = IMAGE_SIZE
+
+    def loss(self, renders: dict[str, torch.Tensor], cameras: Cameras, step: int) -> GuidanceOutput:
+        x0 = normal_images(renders, cameras, IMAGE_SIZE)
+        gradient = x0.detach() - self.targets[self.index].to(x0)
+        if GUIDANCE_MASK in renders:
+            mask = renders[GUIDANCE_MASK].permute(0, 3, 1, 2)
+            gradient = gradient * torch.nn.functional.adaptive_avg_pool2d(mask.to(gradient), IMAGE_SIZE)
+        loss = sds_target_loss(x0, gradient)
+        return GuidanceOutput(loss=loss, terms={"view_targets": float(loss.detach())})
+
+    def describe(self) -> dict:
+        return {"name": self.name, "views": len(self.targets)}
+
+    def state_dict(self) -> dict:
+        return {}
+
+    def load_state_dict(self, state: dict) -> None:
+        pass
+
+
+def cycled(cameras: Cameras, guidance: ViewTargets, batch: int):
+    """The camera function that shows `cameras` `batch` at a time, in turn, and tells `guidance` which."""
+
+    def camera_fn(iteration: int, generator: torch.Generator) -> Cameras:
+        guidance.index = (torch.arange(batch) + batch * iteration) % len(cameras)
+        return cameras[guidance.index]
+
+    return camera_fn
+
+
+def targets_for(kind: str, views: int, model: Path | None, prompt: str, pixel_steps: int, seed: int):
+    """(Spot's views, the targets, the cameras), each view (N, 4, 32, 32)."""
+    before = spot_head()
+    (spot, horn), cameras = region_views(before, [(before.vertices.numpy(), before.faces.numpy()), spot_with_horn()],
+                                         views, torch.Generator().manual_seed(seed))
+    if kind == "concept":
+        return spot, horn, cameras
+    prior = load_diffusion_model(model, "cpu", LOW_RES_SDF)
+    held = kept_share(before, cameras)
+    return spot, pixel_sds(prior, prompt, spot, cameras, held, pixel_steps, PIXEL_GUIDANCE_SCALE, PIXEL_MAX_STEP, seed), cameras
+
+
+def fit(targets: torch.Tensor, cameras: Cameras, iterations: int, seed: int):
+    """(head_change figures, the fitted mesh's pictures through `cameras`) of the demo's head edit
+    fitted to `targets`, region-framed, draft settings."""
+    config = build_config(None, seed=seed, device="cpu", iterations=iterations, resolution=DEMO_RESOLUTION,
+                          quality_gate=False, preset="draft")
+    config = apply_overrides(config, {"region": {"framing": "region"}})
+    guidance = ViewTargets(targets)
+    with tempfile.TemporaryDirectory() as folder:
+        stage, prim, _ = build_demo_stage(Path(folder))
+        edit_input = read_edit_input(stage, prim)
+    result = run(edit_input, guidance, config, camera_fn=cycled(cameras, guidance, config.render.batch))
+    mesh = result.mesh
+    figures = head_change(mesh.vertices.detach().numpy(), mesh.faces.numpy())
+    _, frame = region_frame(spot_head())
+    with torch.no_grad():
+        renders = render_mesh(frame.normalization.to_frame(mesh.vertices.detach().float()), mesh.faces, cameras, RENDER_RESOLUTION)
+    return figures, normal_images(renders, cameras, IMAGE_SIZE)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--targets", choices=["prior", "concept"], required=True)
+    parser.add_argument("--model", type=Path, help="the prior folder (--targets prior)")
+    parser.add_argument("--prompt", default="a horn on top")
+    parser.add_argument("--views", type=int, default=24)
+    parser.add_argument("--pixel-steps", type=int, default=300)
+    parser.add_argument("--iterations", type=int, default=200)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", type=Path, required=True, help="picture: Spot's views, the targets, the fitted mesh")
+    args = parser.parse_args(argv)
+    if args.targets == "prior" and args.model is None:
+        parser.error("--targets prior needs --model")
+    spot, targets, cameras = targets_for(args.targets, args.views, args.model, args.prompt, args.pixel_steps, args.seed)
+    figures, fitted = fit(targets, cameras, args.iterations, args.seed)
+    shown = min(args.views, 12)
+    write_png(args.out, picture([spot[:shown], targets[:shown], fitted[:shown]], CELL))
+    print(json.dumps({"targets": args.targets, "views": args.views, **figures}))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
