@@ -9,8 +9,13 @@ demo's concept horn seen through the same cameras (`--targets concept`, one shap
 the control). Where the control grows its horn and the prior's answers grow nothing, the answers
 do not agree on one shape, and no setting of the 3D optimisation can make one out of them.
 
+The cameras are the region-framed edit's cone about the selection's mean normal, or with
+`--selection-up LOW HIGH` an orbit stood on that normal (the normal up in every view) at
+elevations LOW..HIGH degrees from the plane across it: the selection is then the top of every view.
+
     python pipelines/prior/fit_views.py --model magicclay/data/shape_prior --targets prior \\
-        --prompt "a horn on top" --views 24 --out fit.png [--iterations 200] [--pixel-steps 300]
+        --prompt "a horn on top" --views 24 --out fit.png [--iterations 200] [--pixel-steps 300] \\
+        [--selection-up -10 20]
 """
 
 from __future__ import annotations
@@ -18,7 +23,7 @@ from __future__ import annotations
 import argparse
 import json
 import tempfile
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import torch
@@ -33,7 +38,7 @@ from magicclay.guidance.score_distillation import LOW_RES_SDF, load_diffusion_mo
 from magicclay.hybrid.config import apply_overrides, build_config
 from magicclay.hybrid.loop import run
 from magicclay.preview import write_png
-from magicclay.render.camera import Cameras
+from magicclay.render.camera import CameraRanges, Cameras, orbit_cameras, sample_cameras
 from magicclay.render.mesh_renderer import render_mesh
 from magicclay.usd.read import read_edit_input
 
@@ -83,16 +88,57 @@ def cycled(cameras: Cameras, guidance: ViewTargets, batch: int):
     return camera_fn
 
 
-def targets_for(kind: str, views: int, model: Path | None, prompt: str, pixel_steps: int, seed: int):
+def rotation_taking_y_to(axis: torch.Tensor) -> torch.Tensor:
+    """(3, 3) the rotation about Y × `axis` that takes +Y onto the unit `axis` (3,)."""
+    up = torch.tensor([0.0, 1.0, 0.0])
+    cosine = float(up @ axis)
+    if cosine < -1.0 + 1e-6:
+        return torch.diag(torch.tensor([1.0, -1.0, -1.0]))
+    v = torch.linalg.cross(up, axis)
+    cross = torch.tensor([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+    return torch.eye(3) + cross + cross @ cross / (1.0 + cosine)
+
+
+def selection_up_cameras(views: int, elevation_deg: tuple[float, float], generator: torch.Generator) -> Cameras:
+    """`views` cameras of the region-framed edit's distances and fovs (a share of them zoomed out
+    to the context, as its cone's are), on an orbit stood on the selection's mean normal."""
+    config, frame = region_frame(spot_head(), views)
+    c = config.cameras
+    orbit = sample_cameras(views, generator, CameraRanges(distance=c.distance, fov_y_deg=c.fov_deg, elevation_deg=elevation_deg))
+    wide = torch.rand(views, generator=generator) < c.wide_fraction
+    orbit = orbit_cameras(orbit.elevation, orbit.azimuth, torch.where(wide, orbit.distance * c.wide_zoom, orbit.distance), orbit.fov_y)
+    turn = rotation_taking_y_to(frame.axis.float())
+    # An orbit's eyes look at the origin, so turning the world about it keeps each view's translation.
+    world_to_cam = orbit.world_to_cam.clone()
+    world_to_cam[:, :3, :3] = orbit.world_to_cam[:, :3, :3] @ turn.T
+    return replace(orbit, world_to_cam=world_to_cam, eye=orbit.eye @ turn.T)
+
+
+def targets_for(kind: str, views: int, model: Path | None, prompt: str, pixel_steps: int, seed: int,
+                selection_up: tuple[float, float] | None = None):
     """(Spot's views, the targets, the cameras), each view (N, 4, 32, 32)."""
     before = spot_head()
-    (spot, horn), cameras = region_views(before, [(before.vertices.numpy(), before.faces.numpy()), spot_with_horn()],
-                                         views, torch.Generator().manual_seed(seed))
+    scenes = [(before.vertices.numpy(), before.faces.numpy()), spot_with_horn()]
+    generator = torch.Generator().manual_seed(seed)
+    if selection_up is None:
+        (spot, horn), cameras = region_views(before, scenes, views, generator)
+    else:
+        cameras = selection_up_cameras(views, selection_up, generator)
+        spot, horn = (views_of(points, triangles, cameras) for points, triangles in scenes)
     if kind == "concept":
         return spot, horn, cameras
     prior = load_diffusion_model(model, "cpu", LOW_RES_SDF)
     held = kept_share(before, cameras)
     return spot, pixel_sds(prior, prompt, spot, cameras, held, pixel_steps, PIXEL_GUIDANCE_SCALE, PIXEL_MAX_STEP, seed), cameras
+
+
+@torch.no_grad()
+def views_of(points, triangles, cameras: Cameras) -> torch.Tensor:
+    """(N, 4, 32, 32): the prior's pictures of a mesh (Spot's local space) in the edit's frame."""
+    _, frame = region_frame(spot_head())
+    vertices = frame.normalization.to_frame(torch.as_tensor(points, dtype=torch.float32))
+    renders = render_mesh(vertices, torch.as_tensor(triangles, dtype=torch.long), cameras, RENDER_RESOLUTION)
+    return normal_images(renders, cameras, IMAGE_SIZE)
 
 
 def fit(targets: torch.Tensor, cameras: Cameras, iterations: int, seed: int):
@@ -107,11 +153,8 @@ def fit(targets: torch.Tensor, cameras: Cameras, iterations: int, seed: int):
         edit_input = read_edit_input(stage, prim)
     result = run(edit_input, guidance, config, camera_fn=cycled(cameras, guidance, config.render.batch))
     mesh = result.mesh
-    figures = head_change(mesh.vertices.detach().numpy(), mesh.faces.numpy())
-    _, frame = region_frame(spot_head())
-    with torch.no_grad():
-        renders = render_mesh(frame.normalization.to_frame(mesh.vertices.detach().float()), mesh.faces, cameras, RENDER_RESOLUTION)
-    return figures, normal_images(renders, cameras, IMAGE_SIZE)
+    vertices = mesh.vertices.detach()
+    return head_change(vertices.numpy(), mesh.faces.numpy()), views_of(vertices, mesh.faces, cameras)
 
 
 def main(argv=None) -> int:
@@ -123,15 +166,18 @@ def main(argv=None) -> int:
     parser.add_argument("--pixel-steps", type=int, default=300)
     parser.add_argument("--iterations", type=int, default=200)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--selection-up", type=float, nargs=2, metavar=("LOW", "HIGH"),
+                        help="an orbit stood on the selection's mean normal, at these elevations (degrees)")
     parser.add_argument("--out", type=Path, required=True, help="picture: Spot's views, the targets, the fitted mesh")
     args = parser.parse_args(argv)
     if args.targets == "prior" and args.model is None:
         parser.error("--targets prior needs --model")
-    spot, targets, cameras = targets_for(args.targets, args.views, args.model, args.prompt, args.pixel_steps, args.seed)
+    spot, targets, cameras = targets_for(args.targets, args.views, args.model, args.prompt, args.pixel_steps, args.seed,
+                                          None if args.selection_up is None else tuple(args.selection_up))
     figures, fitted = fit(targets, cameras, args.iterations, args.seed)
     shown = min(args.views, 12)
     write_png(args.out, picture([spot[:shown], targets[:shown], fitted[:shown]], CELL))
-    print(json.dumps({"targets": args.targets, "views": args.views, **figures}))
+    print(json.dumps({"targets": args.targets, "views": args.views, "selection_up": args.selection_up, **figures}))
     return 0
 
 

@@ -178,3 +178,15 @@ def test_fit_views_fits_the_head_edit_to_the_concept_views(tmp_path):
 
     image, _ = read_texels(out)
     assert image.shape[:2] == (3 * 64, 2 * 64)
+
+
+def test_selection_up_cameras_put_the_selection_normal_up_in_every_view():
+    fit_views = _fit_views()
+    cameras = fit_views.selection_up_cameras(8, (-10.0, 20.0), torch.Generator().manual_seed(0))
+    _, frame = fit_views.region_frame(fit_views.spot_head())
+    in_view = cameras.world_to_cam[:, :3, :3] @ frame.axis.float()
+    assert float(in_view[:, 0].abs().max()) < 1e-5 and bool((in_view[:, 1] > 0.9).all())
+    # The eyes still look at the frame's centre from the distances of the edit's rig.
+    centre = (cameras.world_to_cam @ torch.tensor([0.0, 0.0, 0.0, 1.0]))[:, :3]
+    assert float(centre[:, :2].abs().max()) < 1e-5
+    assert torch.allclose(cameras.eye.norm(dim=1), cameras.distance)
