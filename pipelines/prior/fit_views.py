@@ -27,6 +27,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 import torch
+import trimesh
 
 from denoised_views import kept_share, pixel_sds, spot_head
 from samples import picture
@@ -142,8 +143,8 @@ def views_of(points, triangles, cameras: Cameras) -> torch.Tensor:
 
 
 def fit(targets: torch.Tensor, cameras: Cameras, iterations: int, seed: int):
-    """(head_change figures, the fitted mesh's pictures through `cameras`) of the demo's head edit
-    fitted to `targets`, region-framed, draft settings."""
+    """(head_change figures, the fitted mesh's pictures through `cameras`, the fitted mesh (Spot's
+    local space)) of the demo's head edit fitted to `targets`, region-framed, draft settings."""
     config = build_config(None, seed=seed, device="cpu", iterations=iterations, resolution=DEMO_RESOLUTION,
                           quality_gate=False, preset="draft")
     config = apply_overrides(config, {"region": {"framing": "region"}})
@@ -154,7 +155,7 @@ def fit(targets: torch.Tensor, cameras: Cameras, iterations: int, seed: int):
     result = run(edit_input, guidance, config, camera_fn=cycled(cameras, guidance, config.render.batch))
     mesh = result.mesh
     vertices = mesh.vertices.detach()
-    return head_change(vertices.numpy(), mesh.faces.numpy()), views_of(vertices, mesh.faces, cameras)
+    return head_change(vertices.numpy(), mesh.faces.numpy()), views_of(vertices, mesh.faces, cameras), mesh
 
 
 def main(argv=None) -> int:
@@ -169,12 +170,15 @@ def main(argv=None) -> int:
     parser.add_argument("--selection-up", type=float, nargs=2, metavar=("LOW", "HIGH"),
                         help="an orbit stood on the selection's mean normal, at these elevations (degrees)")
     parser.add_argument("--out", type=Path, required=True, help="picture: Spot's views, the targets, the fitted mesh")
+    parser.add_argument("--mesh", type=Path, help="also write the fitted mesh here (OBJ, Spot's local space)")
     args = parser.parse_args(argv)
     if args.targets == "prior" and args.model is None:
         parser.error("--targets prior needs --model")
     spot, targets, cameras = targets_for(args.targets, args.views, args.model, args.prompt, args.pixel_steps, args.seed,
                                           None if args.selection_up is None else tuple(args.selection_up))
-    figures, fitted = fit(targets, cameras, args.iterations, args.seed)
+    figures, fitted, mesh = fit(targets, cameras, args.iterations, args.seed)
+    if args.mesh is not None:
+        trimesh.Trimesh(mesh.vertices.detach().numpy(), mesh.faces.numpy(), process=False).export(str(args.mesh))
     shown = min(args.views, 12)
     write_png(args.out, picture([spot[:shown], targets[:shown], fitted[:shown]], CELL))
     print(json.dumps({"targets": args.targets, "views": args.views, "selection_up": args.selection_up, **figures}))

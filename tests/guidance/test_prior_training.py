@@ -13,6 +13,7 @@ import sys
 import numpy as np
 import pytest
 import torch
+import trimesh
 
 from magicclay.guidance.score_distillation import LOW_RES_SDF, load_diffusion_model
 from magicclay.guidance.shape_prior import bundled_prior, trained_framing
@@ -170,10 +171,11 @@ def test_view_targets_pull_only_free_pixels_toward_their_own_camera_target():
 def test_fit_views_fits_the_head_edit_to_the_concept_views(tmp_path):
     out = tmp_path / "fit.png"
     done = subprocess.run([sys.executable, str(PRIOR_SCRIPTS / "fit_views.py"), "--targets", "concept", "--views", "2",
-                           "--iterations", "42", "--out", str(out)], capture_output=True, text=True, timeout=600)
+                           "--iterations", "42", "--out", str(out), "--mesh", str(tmp_path / "fit.obj")], capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-2000:]
     row = json.loads(done.stdout.strip().splitlines()[-1])
     assert row["targets"] == "concept" and row["max_outward_ratio"] >= 0.0
+    assert len(trimesh.load(tmp_path / "fit.obj", process=False).faces) > 0
     from magicclay.usd.images import read_texels
 
     image, _ = read_texels(out)
