@@ -50,24 +50,55 @@ PIXEL_MAX_STEP = 0.8
 
 
 @dataclass
+class Renewal:
+    """How ViewTargets renews a view's target (an iterative dataset update): once `every`
+    iterations have passed since its last one, from the view's current picture, by `steps` steps
+    of SDS on its pixels under `prompt`, `held` (N, 1, 32, 32) of each pixel kept."""
+
+    model: object
+    prompt: str
+    held: torch.Tensor
+    every: int
+    steps: int
+    seed: int
+
+
+@dataclass
 class ViewTargets:
     """Guidance toward `targets` (N, 4, 32, 32), one per camera of a fixed set: the renders of
     camera `index[i]` are pulled by (x0 − target)·mask, x0 the prior's picture of them, as the
-    SDS term pulls by its gradient. `index` is set by the camera function before each step."""
+    SDS term pulls by its gradient. `index` is set by the camera function before each step.
+    With a `renewal`, targets are renewed from the renders as the fit goes."""
 
     targets: torch.Tensor
+    renewal: Renewal | None = None
     index: torch.Tensor | None = None
     name: str = "view_targets"
     resolution_hint: int = IMAGE_SIZE
 
+    def __post_init__(self):
+        self.renewed = torch.zeros(len(self.targets), dtype=torch.long)
+
     def loss(self, renders: dict[str, torch.Tensor], cameras: Cameras, step: int) -> GuidanceOutput:
         x0 = normal_images(renders, cameras, IMAGE_SIZE)
+        if self.renewal is not None:
+            self._renew(x0.detach(), cameras, step)
         gradient = x0.detach() - self.targets[self.index].to(x0)
         if GUIDANCE_MASK in renders:
             mask = renders[GUIDANCE_MASK].permute(0, 3, 1, 2)
             gradient = gradient * torch.nn.functional.adaptive_avg_pool2d(mask.to(gradient), IMAGE_SIZE)
         loss = sds_target_loss(x0, gradient)
         return GuidanceOutput(loss=loss, terms={"view_targets": float(loss.detach())})
+
+    def _renew(self, pictures: torch.Tensor, cameras: Cameras, step: int) -> None:
+        r = self.renewal
+        due = step - self.renewed[self.index] >= r.every
+        if not bool(due.any()):
+            return
+        views = self.index[due]
+        self.targets[views] = pixel_sds(r.model, r.prompt, pictures[due], cameras[due], r.held[views], r.steps,
+                                        PIXEL_GUIDANCE_SCALE, PIXEL_MAX_STEP, r.seed + step)
+        self.renewed[views] = step
 
     def describe(self) -> dict:
         return {"name": self.name, "views": len(self.targets)}
@@ -117,7 +148,8 @@ def selection_up_cameras(views: int, elevation_deg: tuple[float, float], generat
 
 def targets_for(kind: str, views: int, model: Path | None, prompt: str, pixel_steps: int, seed: int,
                 selection_up: tuple[float, float] | None = None):
-    """(Spot's views, the targets, the cameras), each view (N, 4, 32, 32)."""
+    """(Spot's views, the targets, the cameras, (the prior, the held share of each pixel) or None
+    for the concept), each view (N, 4, 32, 32)."""
     before = spot_head()
     scenes = [(before.vertices.numpy(), before.faces.numpy()), spot_with_horn()]
     generator = torch.Generator().manual_seed(seed)
@@ -127,10 +159,11 @@ def targets_for(kind: str, views: int, model: Path | None, prompt: str, pixel_st
         cameras = selection_up_cameras(views, selection_up, generator)
         spot, horn = (views_of(points, triangles, cameras) for points, triangles in scenes)
     if kind == "concept":
-        return spot, horn, cameras
+        return spot, horn, cameras, None
     prior = load_diffusion_model(model, "cpu", LOW_RES_SDF)
     held = kept_share(before, cameras)
-    return spot, pixel_sds(prior, prompt, spot, cameras, held, pixel_steps, PIXEL_GUIDANCE_SCALE, PIXEL_MAX_STEP, seed), cameras
+    answers = pixel_sds(prior, prompt, spot, cameras, held, pixel_steps, PIXEL_GUIDANCE_SCALE, PIXEL_MAX_STEP, seed)
+    return spot, answers, cameras, (prior, held)
 
 
 @torch.no_grad()
@@ -142,20 +175,21 @@ def views_of(points, triangles, cameras: Cameras) -> torch.Tensor:
     return normal_images(renders, cameras, IMAGE_SIZE)
 
 
-def fit(targets: torch.Tensor, cameras: Cameras, iterations: int, seed: int):
+def fit(targets: torch.Tensor, cameras: Cameras, iterations: int, seed: int, renewal: Renewal | None = None):
     """(head_change figures, the fitted mesh's pictures through `cameras`, the fitted mesh (Spot's
-    local space)) of the demo's head edit fitted to `targets`, region-framed, draft settings."""
+    local space), the targets at the end) of the demo's head edit fitted to `targets` (renewed by
+    `renewal` when given), region-framed, draft settings."""
     config = build_config(None, seed=seed, device="cpu", iterations=iterations, resolution=DEMO_RESOLUTION,
                           quality_gate=False, preset="draft")
     config = apply_overrides(config, {"region": {"framing": "region"}})
-    guidance = ViewTargets(targets)
+    guidance = ViewTargets(targets.clone(), renewal)
     with tempfile.TemporaryDirectory() as folder:
         stage, prim, _ = build_demo_stage(Path(folder))
         edit_input = read_edit_input(stage, prim)
     result = run(edit_input, guidance, config, camera_fn=cycled(cameras, guidance, config.render.batch))
     mesh = result.mesh
     vertices = mesh.vertices.detach()
-    return head_change(vertices.numpy(), mesh.faces.numpy()), views_of(vertices, mesh.faces, cameras), mesh
+    return head_change(vertices.numpy(), mesh.faces.numpy()), views_of(vertices, mesh.faces, cameras), mesh, guidance.targets
 
 
 def main(argv=None) -> int:
@@ -169,19 +203,31 @@ def main(argv=None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--selection-up", type=float, nargs=2, metavar=("LOW", "HIGH"),
                         help="an orbit stood on the selection's mean normal, at these elevations (degrees)")
-    parser.add_argument("--out", type=Path, required=True, help="picture: Spot's views, the targets, the fitted mesh")
+    parser.add_argument("--out", type=Path, required=True,
+                        help="picture: Spot's views, the targets (first and, renewed, last), the fitted mesh")
     parser.add_argument("--mesh", type=Path, help="also write the fitted mesh here (OBJ, Spot's local space)")
+    parser.add_argument("--renew-every", type=int, metavar="N",
+                        help="renew a view's target from its current picture every N iterations (--targets prior)")
+    parser.add_argument("--renew-steps", type=int, default=100, help="pixel SDS steps of a renewal")
     args = parser.parse_args(argv)
     if args.targets == "prior" and args.model is None:
         parser.error("--targets prior needs --model")
-    spot, targets, cameras = targets_for(args.targets, args.views, args.model, args.prompt, args.pixel_steps, args.seed,
-                                          None if args.selection_up is None else tuple(args.selection_up))
-    figures, fitted, mesh = fit(targets, cameras, args.iterations, args.seed)
+    if args.renew_every is not None and args.targets != "prior":
+        parser.error("--renew-every needs --targets prior")
+    spot, targets, cameras, prior = targets_for(args.targets, args.views, args.model, args.prompt, args.pixel_steps,
+                                                args.seed, None if args.selection_up is None else tuple(args.selection_up))
+    renewal = None
+    if args.renew_every is not None:
+        model, held = prior
+        renewal = Renewal(model, args.prompt, held, args.renew_every, args.renew_steps, args.seed)
+    figures, fitted, mesh, renewed = fit(targets, cameras, args.iterations, args.seed, renewal)
     if args.mesh is not None:
         trimesh.Trimesh(mesh.vertices.detach().numpy(), mesh.faces.numpy(), process=False).export(str(args.mesh))
     shown = min(args.views, 12)
-    write_png(args.out, picture([spot[:shown], targets[:shown], fitted[:shown]], CELL))
-    print(json.dumps({"targets": args.targets, "views": args.views, "selection_up": args.selection_up, **figures}))
+    rows = [spot, targets] + ([renewed] if renewal is not None else []) + [fitted]
+    write_png(args.out, picture([row[:shown] for row in rows], CELL))
+    print(json.dumps({"targets": args.targets, "views": args.views, "selection_up": args.selection_up,
+                      "renew_every": args.renew_every, **figures}))
     return 0
 
 

@@ -168,6 +168,27 @@ def test_view_targets_pull_only_free_pixels_toward_their_own_camera_target():
     assert float(guidance.loss(renders, shown, 0).loss.detach()) == 0.0
 
 
+def test_a_renewal_renews_only_the_views_shown_and_only_when_due():
+    from magicclay.render.camera import orbit_cameras
+
+    fit_views = _fit_views()
+    cameras = orbit_cameras(torch.tensor([10.0, 20.0, 30.0]), torch.tensor([0.0, 90.0, 180.0]), 2.5, torch.tensor([0.8] * 3))
+    generator = torch.Generator().manual_seed(0)
+    renders = {"normal": torch.nn.functional.normalize(torch.randn(2, 32, 32, 3, generator=generator), dim=-1),
+               "opacity": torch.rand(2, 32, 32, 1, generator=generator)}
+    model = load_diffusion_model(bundled_prior(), "cpu", LOW_RES_SDF)
+    renewal = fit_views.Renewal(model, "a horn on top", torch.zeros(3, 1, 32, 32), every=10, steps=1, seed=0)
+    start = torch.rand(3, 4, 32, 32, generator=generator) * 2 - 1
+    guidance = fit_views.ViewTargets(start.clone(), renewal)
+    shown = fit_views.cycled(cameras, guidance, 2)(1, generator)  # views 2 and 0
+    guidance.loss(renders, shown, 5)
+    assert torch.equal(guidance.targets, start)  # not due before 10 iterations
+    guidance.loss(renders, shown, 10)
+    assert guidance.renewed.tolist() == [10, 0, 10]
+    assert torch.equal(guidance.targets[1], start[1])
+    assert not torch.equal(guidance.targets[0], start[0]) and not torch.equal(guidance.targets[2], start[2])
+
+
 def test_fit_views_fits_the_head_edit_to_the_concept_views(tmp_path):
     out = tmp_path / "fit.png"
     done = subprocess.run([sys.executable, str(PRIOR_SCRIPTS / "fit_views.py"), "--targets", "concept", "--views", "2",
