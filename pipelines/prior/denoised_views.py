@@ -28,6 +28,7 @@ from train import IMAGE_SIZE, RENDER_RESOLUTION, region_frame, region_views
 
 from magicclay.demo import bundled_spot, head_faces, spot_with_horn
 from magicclay.guidance.score_distillation import LOW_RES_SDF, SDSGuidance, embed_prompt, load_diffusion_model, sds_config
+from magicclay.hybrid.losses import downsample
 from magicclay.hybrid.renders import kept_pixels
 from magicclay.mesh.surface import SurfaceMesh, frozen_from_selection
 from magicclay.preview import write_png
@@ -65,7 +66,7 @@ def kept_share(before: SurfaceMesh, cameras: Cameras) -> torch.Tensor:
     _, frame = region_frame(before)
     renders = render_mesh(frame.normalization.to_frame(before.vertices), before.faces, cameras, RENDER_RESOLUTION)
     kept = kept_pixels(renders, before.fully_frozen_faces())
-    return torch.nn.functional.adaptive_avg_pool2d(kept[:, None].float(), IMAGE_SIZE)
+    return downsample(kept[..., None].float(), IMAGE_SIZE).permute(0, 3, 1, 2)
 
 
 def pixel_sds(model, prompt: str, views: torch.Tensor, cameras: Cameras, held: torch.Tensor, steps: int,

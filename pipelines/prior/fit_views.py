@@ -31,16 +31,16 @@ import trimesh
 
 from denoised_views import kept_share, pixel_sds, spot_head
 from samples import picture
-from train import IMAGE_SIZE, RENDER_RESOLUTION, region_frame, region_views
+from train import IMAGE_SIZE, framed_views, region_frame, region_views
 
 from magicclay.demo import DEMO_RESOLUTION, build_demo_stage, head_change, spot_with_horn
 from magicclay.guidance.protocol import GUIDANCE_MASK, GuidanceOutput
 from magicclay.guidance.score_distillation import LOW_RES_SDF, load_diffusion_model, normal_images, sds_target_loss
-from magicclay.hybrid.config import apply_overrides, build_config
+from magicclay.hybrid.config import CameraConfig, apply_overrides, build_config
+from magicclay.hybrid.losses import downsample
 from magicclay.hybrid.loop import run
 from magicclay.preview import write_png
 from magicclay.render.camera import CameraRanges, Cameras, orbit_cameras, sample_cameras
-from magicclay.render.mesh_renderer import render_mesh
 from magicclay.usd.read import read_edit_input
 
 CELL = 64
@@ -85,8 +85,7 @@ class ViewTargets:
             self._renew(x0.detach(), cameras, step)
         gradient = x0.detach() - self.targets[self.index].to(x0)
         if GUIDANCE_MASK in renders:
-            mask = renders[GUIDANCE_MASK].permute(0, 3, 1, 2)
-            gradient = gradient * torch.nn.functional.adaptive_avg_pool2d(mask.to(gradient), IMAGE_SIZE)
+            gradient = gradient * downsample(renders[GUIDANCE_MASK].to(gradient), IMAGE_SIZE).permute(0, 3, 1, 2)
         loss = sds_target_loss(x0, gradient)
         return GuidanceOutput(loss=loss, terms={"view_targets": float(loss.detach())})
 
@@ -131,11 +130,11 @@ def rotation_taking_y_to(axis: torch.Tensor) -> torch.Tensor:
     return torch.eye(3) + cross + cross @ cross / (1.0 + cosine)
 
 
-def selection_up_cameras(views: int, elevation_deg: tuple[float, float], generator: torch.Generator) -> Cameras:
-    """`views` cameras of the region-framed edit's distances and fovs (a share of them zoomed out
-    to the context, as its cone's are), on an orbit stood on the selection's mean normal."""
-    config, frame = region_frame(spot_head(), views)
-    c = config.cameras
+def selection_up_cameras(frame, c: CameraConfig, views: int, elevation_deg: tuple[float, float],
+                         generator: torch.Generator) -> Cameras:
+    """`views` cameras at the distances and fovs of the rig `c` (a share of them zoomed out to the
+    context, as its cone's are), on an orbit stood on the selection's mean normal in the edit
+    frame `frame`."""
     orbit = sample_cameras(views, generator, CameraRanges(distance=c.distance, fov_y_deg=c.fov_deg, elevation_deg=elevation_deg))
     wide = torch.rand(views, generator=generator) < c.wide_fraction
     orbit = orbit_cameras(orbit.elevation, orbit.azimuth, torch.where(wide, orbit.distance * c.wide_zoom, orbit.distance), orbit.fov_y)
@@ -156,23 +155,15 @@ def targets_for(kind: str, views: int, model: Path | None, prompt: str, pixel_st
     if selection_up is None:
         (spot, horn), cameras = region_views(before, scenes, views, generator)
     else:
-        cameras = selection_up_cameras(views, selection_up, generator)
-        spot, horn = (views_of(points, triangles, cameras) for points, triangles in scenes)
+        config, frame = region_frame(before)
+        cameras = selection_up_cameras(frame, config.cameras, views, selection_up, generator)
+        spot, horn = framed_views(frame, scenes, cameras)
     if kind == "concept":
         return spot, horn, cameras, None
     prior = load_diffusion_model(model, "cpu", LOW_RES_SDF)
     held = kept_share(before, cameras)
     answers = pixel_sds(prior, prompt, spot, cameras, held, pixel_steps, PIXEL_GUIDANCE_SCALE, PIXEL_MAX_STEP, seed)
     return spot, answers, cameras, (prior, held)
-
-
-@torch.no_grad()
-def views_of(points, triangles, cameras: Cameras) -> torch.Tensor:
-    """(N, 4, 32, 32): the prior's pictures of a mesh (Spot's local space) in the edit's frame."""
-    _, frame = region_frame(spot_head())
-    vertices = frame.normalization.to_frame(torch.as_tensor(points, dtype=torch.float32))
-    renders = render_mesh(vertices, torch.as_tensor(triangles, dtype=torch.long), cameras, RENDER_RESOLUTION)
-    return normal_images(renders, cameras, IMAGE_SIZE)
 
 
 def fit(targets: torch.Tensor, cameras: Cameras, iterations: int, seed: int, renewal: Renewal | None = None):
@@ -189,7 +180,9 @@ def fit(targets: torch.Tensor, cameras: Cameras, iterations: int, seed: int, ren
     result = run(edit_input, guidance, config, camera_fn=cycled(cameras, guidance, config.render.batch))
     mesh = result.mesh
     vertices = mesh.vertices.detach()
-    return head_change(vertices.numpy(), mesh.faces.numpy()), views_of(vertices, mesh.faces, cameras), mesh, guidance.targets
+    _, frame = region_frame(spot_head())
+    (pictures,) = framed_views(frame, [(vertices, mesh.faces)], cameras)
+    return head_change(vertices.numpy(), mesh.faces.numpy()), pictures, mesh, guidance.targets
 
 
 def main(argv=None) -> int:

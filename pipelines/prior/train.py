@@ -118,13 +118,19 @@ def region_views(before: SurfaceMesh, scenes, views: int, generator: torch.Gener
     edit of `before`'s selection uses, in that edit's frame."""
     config, frame = region_frame(before, views)
     cameras = camera_rig(config, frame, "Y")(0, generator)
+    return framed_views(frame, scenes, cameras), cameras
+
+
+@torch.no_grad()
+def framed_views(frame, scenes, cameras) -> list[torch.Tensor]:
+    """[(views, 4, IMAGE_SIZE, IMAGE_SIZE) per scene]: each scene ((N, 3) points, (F, 3)
+    triangles, input coordinates) through `cameras` in the edit frame `frame`."""
     images = []
-    with torch.no_grad():
-        for points, triangles in scenes:
-            vertices = frame.normalization.to_frame(torch.as_tensor(points, dtype=torch.float32))
-            renders = render_mesh(vertices, torch.as_tensor(triangles, dtype=torch.long), cameras, RENDER_RESOLUTION)
-            images.append(normal_images(renders, cameras, IMAGE_SIZE))
-    return images, cameras
+    for points, triangles in scenes:
+        vertices = frame.normalization.to_frame(torch.as_tensor(points, dtype=torch.float32))
+        renders = render_mesh(vertices, torch.as_tensor(triangles, dtype=torch.long), cameras, RENDER_RESOLUTION)
+        images.append(normal_images(renders, cameras, IMAGE_SIZE))
+    return images
 
 
 def build_tokenizer(words: list[str]):

@@ -205,8 +205,8 @@ def test_fit_views_fits_the_head_edit_to_the_concept_views(tmp_path):
 
 def test_selection_up_cameras_put_the_selection_normal_up_in_every_view():
     fit_views = _fit_views()
-    cameras = fit_views.selection_up_cameras(8, (-10.0, 20.0), torch.Generator().manual_seed(0))
-    _, frame = fit_views.region_frame(fit_views.spot_head())
+    config, frame = fit_views.region_frame(fit_views.spot_head())
+    cameras = fit_views.selection_up_cameras(frame, config.cameras, 8, (-10.0, 20.0), torch.Generator().manual_seed(0))
     in_view = cameras.world_to_cam[:, :3, :3] @ frame.axis.float()
     assert float(in_view[:, 0].abs().max()) < 1e-5 and bool((in_view[:, 1] > 0.9).all())
     # The eyes still look at the frame's centre from the distances of the edit's rig.
