@@ -244,6 +244,9 @@ def _author_skin(prim: Usd.Prim, context: _TransferContext) -> None:
     for primvar, values in ((binding.GetJointIndicesPrimvar(), Vt.IntArray.FromNumpy(indices.ravel())),
                             (binding.GetJointWeightsPrimvar(), Vt.FloatArray.FromNumpy(weights.ravel()))):
         primvar.Set(values)
+        if primvar.IsIndexed():
+            # The values are the flattened influences: a weaker layer's indices would scramble them.
+            primvar.BlockIndices()
         if skin.constant:
             primvar.SetInterpolation(UsdGeom.Tokens.vertex)
 

@@ -109,6 +109,27 @@ def rigid_stage(folder):
     return path, prim
 
 
+def indexed_skin_stage(folder):
+    """A grid bound to a two-joint skeleton by indexed vertex jointIndices / jointWeights (one
+    influence): the points of its left half on joint 0, the others on joint 1, each value stored once."""
+    path, prim, asset = _grid_under_skel_root(folder, "Limb")
+    skeleton = UsdSkel.Skeleton.Define(asset, "/Limb/Skel")
+    skeleton.CreateJointsAttr(["root", "root/tip"])
+    skeleton.CreateBindTransformsAttr(Vt.Matrix4dArray([Gf.Matrix4d(1.0)] * 2))
+    skeleton.CreateRestTransformsAttr(Vt.Matrix4dArray([Gf.Matrix4d(1.0)] * 2))
+    binding = UsdSkel.BindingAPI.Apply(asset.GetPrimAtPath(prim))
+    binding.CreateSkeletonRel().AddTarget(skeleton.GetPath())
+    side = (np.arange(BLEND_GRID**2) % BLEND_GRID >= BLEND_GRID // 2).astype(int).tolist()
+    joints = binding.CreateJointIndicesPrimvar(constant=False, elementSize=1)
+    joints.Set(Vt.IntArray([0, 1]))
+    joints.SetIndices(Vt.IntArray(side))
+    weights = binding.CreateJointWeightsPrimvar(constant=False, elementSize=1)
+    weights.Set(Vt.FloatArray([1.0]))
+    weights.SetIndices(Vt.IntArray([0] * BLEND_GRID**2))
+    asset.GetRootLayer().Save()
+    return path, prim
+
+
 def blend_shape_stage(folder):
     """A triangulated grid under a SkelRoot with one sparse BlendShape child of the mesh."""
     path, prim, asset = _grid_under_skel_root(folder, "Face")

@@ -20,7 +20,8 @@ from magicclay.usd.shading import frozen_texture
 from magicclay.usd.skin import skinned_points
 from magicclay.usd.validate import check_mesh, validation_errors
 from tests.conftest import shared_data
-from tests.usd.helpers import BLEND_SELECTED_FACES, CESIUM_MAN, blend_shape_stage, quad_stage, rigid_stage, spot_stage, split_selected
+from tests.usd.helpers import (BLEND_SELECTED_FACES, CESIUM_MAN, blend_shape_stage, indexed_skin_stage, quad_stage, rigid_stage,
+                               spot_stage, split_selected)
 
 TILE_RESOLUTION = 256
 SMALL_TILE = 64
@@ -337,6 +338,23 @@ def test_rigid_binding_stays_constant_through_a_split(tmp_path):
     points = np.asarray(UsdGeom.Mesh(stage.GetPrimAtPath(prim)).GetPointsAttr().Get())
     assert len(points) == len(edit_input.points) + len(BLEND_SELECTED_FACES)
     np.testing.assert_allclose(skinned_points(stage, prim, [0.0])[0], points, atol=1e-6)
+    assert check_mesh(stage, prim) == []
+
+
+def test_indexed_influences_are_flattened_with_their_indices_blocked(tmp_path):
+    """The edit authors the influences flattened: the input's indices must not apply to them."""
+    stage_path, prim = indexed_skin_stage(tmp_path)
+    edit_input = read_edit_input(stage_path, prim, require_selection=False)
+    edit_input.selected_faces[:] = False
+    edit_input.selected_faces[BLEND_SELECTED_FACES] = True
+    source = Usd.Stage.Open(str(stage_path))
+    before = np.asarray(UsdSkel.BindingAPI(source.GetPrimAtPath(prim)).GetJointIndicesPrimvar().ComputeFlattened())
+    committed = commit_edit(stage_path, edit_input, split_selected(edit_input.surface_mesh(), edit_input.selected_triangles), {}, "split")
+    stage = Usd.Stage.Open(str(committed.root_path))
+    binding = UsdSkel.BindingAPI(stage.GetPrimAtPath(prim))
+    after = np.asarray(binding.GetJointIndicesPrimvar().ComputeFlattened())
+    assert set(before.tolist()) == {0, 1} and np.array_equal(after[: len(before)], before)
+    assert np.asarray(binding.GetJointWeightsPrimvar().ComputeFlattened()).tolist() == [1.0] * len(after)
     assert check_mesh(stage, prim) == []
 
 
