@@ -38,11 +38,12 @@ from magicclay.usd.shading import (
     existing_tiles,
     find_diffuse_texture,
     other_textures,
+    udim_offset,
 )
 from magicclay.usd.transfer import OutputLayout
 
 COLOR_MODES = ("texture", "displaycolor")
-# Tile 1002 is tile 1001 shifted one unit along u.
+# The first edit's tile: tile 1001 shifted one unit along u.
 UDIM_NEW = 1002
 DEFAULT_RESOLUTION = 1024
 # Untextured inputs: the kept faces address a block this many texels wide of this linear grey
@@ -309,7 +310,7 @@ def extended_texcoords(primvar: PrimvarData, edit_input: EditInput, layout: Outp
     indices = np.empty(len(layout.corner_source), dtype=np.int64)
     indices[kept] = ids[layout.corner_source[kept]]
     indices[~kept] = len(primvar.values) + charts.indices.ravel()
-    shifted = charts.values + np.array([float(new_tile - UDIM_ORIGINAL), 0.0], dtype=np.float32)
+    shifted = charts.values + np.array(udim_offset(new_tile), dtype=np.float32)
     values = np.concatenate([primvar.values, shifted.astype(primvar.values.dtype)])
     return PrimvarData(primvar.name, primvar.type_name, UsdGeom.Tokens.faceVarying, 1, values, indices)
 
@@ -384,7 +385,7 @@ def bake_textured(stage: Usd.Stage, edit_input: EditInput, layout: OutputLayout,
     if outside:
         result.warnings.append(f"{outside} kept corners of {binding.primvar} lie outside [0,1]²; under UDIM they sample no tile")
     result.warnings += [
-        f"{path} also reads {binding.primvar}; its lookups on the new faces (tile {UDIM_NEW}) are not baked"
+        f"{path} also reads {binding.primvar}; its lookups on the new faces (tile {new_tile}) are not baked"
         for path in other_textures(stage, edit_input.material_binding, binding)
     ]
     if appearance.colors == "displaycolor":

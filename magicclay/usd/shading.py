@@ -17,6 +17,8 @@ from magicclay.usd.read import EditInput
 UDIM_PATTERN = "<UDIM>"
 UDIM_ORIGINAL = 1001
 UDIM_DIGITS = 4
+# UDIM tiles run ten to a row along u, then up a row in v: 1001 + u + 10 v.
+UDIM_ROW = 10
 
 
 @dataclass
@@ -86,6 +88,12 @@ def corner_value_ids(primvar: PrimvarData, edit_input: EditInput) -> np.ndarray:
         return primvar.indices if primvar.indices is not None else np.arange(len(edit_input.indices))
     per_point = primvar.indices if primvar.indices is not None else np.arange(len(edit_input.points))
     return per_point[edit_input.indices]
+
+
+def udim_offset(tile: int) -> tuple[int, int]:
+    """(u, v): where UDIM tile `tile` lies, in whole units from tile 1001's [0, 1]²."""
+    v, u = divmod(tile - UDIM_ORIGINAL, UDIM_ROW)
+    return u, v
 
 
 def existing_tiles(stage: Usd.Stage, binding: TextureBinding) -> dict[int, str]:

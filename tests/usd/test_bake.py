@@ -358,6 +358,12 @@ def test_indexed_influences_are_flattened_with_their_indices_blocked(tmp_path):
     assert check_mesh(stage, prim) == []
 
 
+def test_udim_tiles_run_ten_to_a_row():
+    from magicclay.usd.shading import udim_offset
+
+    assert [udim_offset(t) for t in (1001, 1002, 1010, 1011, 1022)] == [(0, 0), (1, 0), (9, 0), (0, 1), (1, 2)]
+
+
 def test_texel_density_of_a_unit_square():
     # A unit square mapped onto a whole 512² texture: 512² texels per unit area.
     square = np.array([[[0, 0, 0], [1, 0, 0], [1, 1, 0]], [[0, 0, 0], [1, 1, 0], [0, 1, 0]]], dtype=np.float32)
