@@ -23,6 +23,7 @@ from magicclay.usd.history import (
     save_edit,
     utc_now,
 )
+from magicclay.usd.primvars import STATIC_TIME
 from magicclay.usd.read import EditInput
 from magicclay.usd.stage import open_stage
 from magicclay.usd.transfer import layout_output
@@ -103,6 +104,6 @@ def frozen_points_change(stage: Usd.Stage, edit_input: EditInput) -> float:
     """max |Δ| over the input's frozen points between `stage` and the input: 0.0 for any edit.
     Measured on the composed stage that is saved (the edit layer is binary usdc: floats
     round-trip exactly)."""
-    points = np.asarray(UsdGeom.Mesh(stage.GetPrimAtPath(edit_input.prim_path)).GetPointsAttr().Get(), dtype=np.float64)
+    points = np.asarray(UsdGeom.Mesh(stage.GetPrimAtPath(edit_input.prim_path)).GetPointsAttr().Get(STATIC_TIME), dtype=np.float64)
     frozen = edit_input.frozen_welded()[edit_input.point_to_welded]
     return float(np.abs(points[: len(frozen)][frozen] - edit_input.points[frozen].astype(np.float64)).max(initial=0.0))

@@ -17,6 +17,9 @@ INTERPOLATIONS = (
 
 # numpy dtype kinds we can interpolate or copy element-wise through an edit.
 TRANSFERABLE_KINDS = "fiub"
+# Where the mesh is read: exporters may write a static mesh as one time sample, which a read at
+# the default time misses; the earliest time reads that sample, and the default where there is none.
+STATIC_TIME = Usd.TimeCode.EarliestTime()
 
 
 @dataclass(frozen=True)
@@ -85,7 +88,7 @@ class PrimvarData:
                 problems.append(f"{self.name}: indices span [{low}, {high}] but there are {self.values.shape[0]} values")
         return problems
 
-def read_primvar(primvar: UsdGeom.Primvar, time=Usd.TimeCode.Default()) -> PrimvarData:
+def read_primvar(primvar: UsdGeom.Primvar, time=STATIC_TIME) -> PrimvarData:
     """Snapshot one primvar's values and indices at `time`."""
     value = primvar.Get(time)
     values = np.asarray(value) if value is not None and primvar.GetTypeName().isArray else np.asarray([value], dtype=object)

@@ -12,7 +12,7 @@ from pxr import Gf, Usd, UsdGeom, UsdShade, UsdSkel
 from magicclay.errors import InputError
 from magicclay.mesh import SurfaceMesh
 from magicclay.mesh.weld import weld
-from magicclay.usd.primvars import MeshSizes, PrimvarData, read_primvars
+from magicclay.usd.primvars import STATIC_TIME, MeshSizes, PrimvarData, read_primvars
 from magicclay.usd.selection import read_selection
 from magicclay.usd.skin import SkinBinding, read_skin
 from magicclay.usd.stage import find_mesh, open_stage
@@ -155,9 +155,9 @@ def read_edit_input(stage_or_path, prim_path: str | None = None, selection: str 
     stage = stage_or_path if isinstance(stage_or_path, Usd.Stage) else open_stage(stage_or_path)
     mesh = find_mesh(stage, prim_path)
     where = str(mesh.GetPath())
-    points = np.asarray(mesh.GetPointsAttr().Get() or [], dtype=np.float32)
-    counts = np.asarray(mesh.GetFaceVertexCountsAttr().Get() or [], dtype=np.int64)
-    indices = np.asarray(mesh.GetFaceVertexIndicesAttr().Get() or [], dtype=np.int64)
+    points = np.asarray(mesh.GetPointsAttr().Get(STATIC_TIME) or [], dtype=np.float32)
+    counts = np.asarray(mesh.GetFaceVertexCountsAttr().Get(STATIC_TIME) or [], dtype=np.int64)
+    indices = np.asarray(mesh.GetFaceVertexIndicesAttr().Get(STATIC_TIME) or [], dtype=np.int64)
     _check_topology(where, points, counts, indices)
     triangles, tri_face, tri_corner = triangulate(counts, indices)
     welded_points, _, point_to_welded = weld(torch.from_numpy(points.copy()), torch.from_numpy(triangles))
@@ -167,7 +167,7 @@ def read_edit_input(stage_or_path, prim_path: str | None = None, selection: str 
         else np.ones(counts.size, dtype=bool)
     )
     normals_attr = mesh.GetNormalsAttr()
-    normals = normals_attr.Get()
+    normals = normals_attr.Get(STATIC_TIME)
     edit_input = EditInput(
         stage_path=Path(stage.GetRootLayer().realPath or stage.GetRootLayer().identifier),
         prim_path=where,
@@ -189,7 +189,7 @@ def read_edit_input(stage_or_path, prim_path: str | None = None, selection: str 
         blend_shapes=_read_blend_shapes(mesh, len(points)),
         subsets=_read_subsets(mesh),
         material_binding=_material_binding(mesh),
-        local_to_world=UsdGeom.Xformable(mesh).ComputeLocalToWorldTransform(Usd.TimeCode.Default()),
+        local_to_world=UsdGeom.Xformable(mesh).ComputeLocalToWorldTransform(STATIC_TIME),
     )
     if with_texture:
         from magicclay.usd.shading import frozen_texture  # shading reads the EditInput defined here
@@ -253,7 +253,7 @@ def _read_subsets(mesh: UsdGeom.Mesh) -> list[SubsetData]:
             name=s.GetPrim().GetName(),
             element_type=str(s.GetElementTypeAttr().Get()),
             family=str(s.GetFamilyNameAttr().Get() or ""),
-            indices=np.asarray(s.GetIndicesAttr().Get() or [], dtype=np.int64),
+            indices=np.asarray(s.GetIndicesAttr().Get(STATIC_TIME) or [], dtype=np.int64),
         )
         for s in UsdGeom.Subset.GetAllGeomSubsets(mesh)
     ]
@@ -267,8 +267,8 @@ def _read_blend_shapes(mesh: UsdGeom.Mesh, num_points: int) -> list[BlendShapeDa
         shape = UsdSkel.BlendShape(mesh.GetPrim().GetStage().GetPrimAtPath(target))
         if not shape:
             raise InputError(f"{mesh.GetPath()}: skel:blendShapeTargets points at {target}, which is not a BlendShape")
-        offsets = np.asarray(shape.GetOffsetsAttr().Get() or [], dtype=np.float32).reshape(-1, 3)
-        point_indices = shape.GetPointIndicesAttr().Get()
+        offsets = np.asarray(shape.GetOffsetsAttr().Get(STATIC_TIME) or [], dtype=np.float32).reshape(-1, 3)
+        point_indices = shape.GetPointIndicesAttr().Get(STATIC_TIME)
         dense = np.zeros((num_points, 3), dtype=np.float32)
         rows = np.asarray(point_indices, dtype=np.int64) if point_indices else np.arange(len(offsets))
         if len(rows) != len(offsets) or (rows.size and rows.max() >= num_points):

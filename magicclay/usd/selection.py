@@ -8,6 +8,7 @@ import numpy as np
 from pxr import Usd, UsdGeom, Vt
 
 from magicclay.errors import InputError
+from magicclay.usd.primvars import STATIC_TIME
 
 SELECTION_FAMILY = "magicclay:selection"
 SELECTION_NAME = "magicclay_selection"
@@ -64,7 +65,7 @@ def read_selection(mesh: UsdGeom.Mesh, name: str | None, counts: np.ndarray, ind
 
 def _subset_faces(subset: UsdGeom.Subset, counts: np.ndarray, indices: np.ndarray, num_points: int) -> np.ndarray:
     element = subset.GetElementTypeAttr().Get()
-    members = np.asarray(subset.GetIndicesAttr().Get() or [], dtype=np.int64)
+    members = np.asarray(subset.GetIndicesAttr().Get(STATIC_TIME) or [], dtype=np.int64)
     limit = counts.size if element == UsdGeom.Tokens.face else num_points
     if members.size and (members.min() < 0 or members.max() >= limit):
         raise InputError(f"{subset.GetPath()}: index {members.max()} out of range for {limit} {element}s")
@@ -83,7 +84,7 @@ def _faces_from_primvar(mesh: UsdGeom.Mesh, name: str, counts, indices, num_poin
         raise InputError(f"{mesh.GetPath()}: --selection {name!r} is neither a GeomSubset nor a primvar of this mesh")
     if primvar.GetInterpolation() not in (UsdGeom.Tokens.vertex, UsdGeom.Tokens.varying):
         raise InputError(f"{primvar.GetAttr().GetPath()}: a selection mask must have vertex interpolation")
-    values = np.asarray(primvar.ComputeFlattened(), dtype=np.float64).reshape(num_points, -1)[:, 0]
+    values = np.asarray(primvar.ComputeFlattened(STATIC_TIME), dtype=np.float64).reshape(num_points, -1)[:, 0]
     selected = faces_from_points(values > MASK_THRESHOLD, counts, indices)
     if not selected.any():
         raise InputError(f"{primvar.GetAttr().GetPath()}: the mask selects no whole face")

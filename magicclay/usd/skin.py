@@ -8,6 +8,7 @@ import numpy as np
 from pxr import Gf, Usd, UsdGeom, UsdSkel
 
 from magicclay.errors import InputError
+from magicclay.usd.primvars import STATIC_TIME
 
 JOINT_INDICES = "skel:jointIndices"
 JOINT_WEIGHTS = "skel:jointWeights"
@@ -40,8 +41,8 @@ def read_skin(mesh: UsdGeom.Mesh, num_points: int) -> SkinBinding | None:
     if not (indices_pv and indices_pv.HasValue() and weights_pv and weights_pv.HasValue()):
         return None
     k = indices_pv.GetElementSize()
-    indices = np.asarray(indices_pv.ComputeFlattened(), dtype=np.int64)
-    weights = np.asarray(weights_pv.ComputeFlattened(), dtype=np.float32)
+    indices = np.asarray(indices_pv.ComputeFlattened(STATIC_TIME), dtype=np.int64)
+    weights = np.asarray(weights_pv.ComputeFlattened(STATIC_TIME), dtype=np.float32)
     where = f"{prim.GetPath()}"
     constant = indices_pv.GetInterpolation() == UsdGeom.Tokens.constant
     if constant:

@@ -7,32 +7,32 @@ import contextlib
 import numpy as np
 from pxr import Tf, Usd, UsdGeom, UsdSkel, UsdUtils, UsdValidation
 
-from magicclay.usd.primvars import MeshSizes, read_primvar
+from magicclay.usd.primvars import STATIC_TIME, MeshSizes, read_primvar
 from magicclay.usd.skin import skinned_points
 
 
 def mesh_sizes(mesh: UsdGeom.Mesh) -> MeshSizes:
-    counts = mesh.GetFaceVertexCountsAttr().Get() or []
-    return MeshSizes(points=len(mesh.GetPointsAttr().Get() or []), faces=len(counts), face_vertices=int(np.sum(counts)))
+    counts = mesh.GetFaceVertexCountsAttr().Get(STATIC_TIME) or []
+    return MeshSizes(points=len(mesh.GetPointsAttr().Get(STATIC_TIME) or []), faces=len(counts), face_vertices=int(np.sum(counts)))
 
 
 def primvar_problems(mesh: UsdGeom.Mesh) -> list[str]:
     """Every composed primvar (and `normals`, and subsets) whose size disagrees with the topology."""
     sizes = mesh_sizes(mesh)
     problems = []
-    indices = np.asarray(mesh.GetFaceVertexIndicesAttr().Get() or [], dtype=np.int64)
+    indices = np.asarray(mesh.GetFaceVertexIndicesAttr().Get(STATIC_TIME) or [], dtype=np.int64)
     if indices.size and (indices.min() < 0 or indices.max() >= sizes.points):
         problems.append(f"{mesh.GetPath()}: faceVertexIndices reach {indices.max()} but there are {sizes.points} points")
     for primvar in UsdGeom.PrimvarsAPI(mesh.GetPrim()).GetPrimvarsWithValues():
         problems += [f"{mesh.GetPath()}: {p}" for p in read_primvar(primvar).check(sizes)]
-    normals = mesh.GetNormalsAttr().Get()
+    normals = mesh.GetNormalsAttr().Get(STATIC_TIME)
     if normals is not None:
         expected = sizes.expected(mesh.GetNormalsInterpolation())
         if len(normals) != expected:
             problems.append(f"{mesh.GetPath()}: normals has {len(normals)} values, needs {expected}")
     for subset in UsdGeom.Subset.GetAllGeomSubsets(mesh):
         limit = sizes.faces if subset.GetElementTypeAttr().Get() == UsdGeom.Tokens.face else sizes.points
-        indices = np.asarray(subset.GetIndicesAttr().Get() or [], dtype=np.int64)
+        indices = np.asarray(subset.GetIndicesAttr().Get(STATIC_TIME) or [], dtype=np.int64)
         if indices.size and (indices.min() < 0 or indices.max() >= limit):
             problems.append(f"{subset.GetPath()}: indices reach {indices.max()} of {limit} elements")
     return problems

@@ -21,11 +21,11 @@ def _select_first_faces(edit_input, count=40):
     edit_input.selected_faces[:count] = True
 
 
-def _composed_values(stage: Usd.Stage, prim_path: str) -> dict:
+def _composed_values(stage: Usd.Stage, prim_path: str, time=Usd.TimeCode.Default()) -> dict:
     prim = stage.GetPrimAtPath(prim_path)
     names = [n for n in GEOMETRY if prim.GetAttribute(n).HasValue()]
     names += [a.GetName() for a in prim.GetAttributes() if a.GetName().startswith("primvars:") and a.HasValue()]
-    return {name: np.asarray(prim.GetAttribute(name).Get()) for name in names}
+    return {name: np.asarray(prim.GetAttribute(name).Get(time)) for name in names}
 
 
 def _assert_same(before: dict, after: dict) -> None:
@@ -55,6 +55,25 @@ def test_unchanged_spot_round_trips_in_place(tmp_path):
     committed = commit_edit(stage_path, edit_input, edit_input.surface_mesh(), {"guidance": "none"}, "roundtrip")
     assert committed.root_path == stage_path
     _assert_same(before, _composed_values(Usd.Stage.Open(str(stage_path)), prim))
+
+
+def test_a_static_mesh_written_as_one_time_sample_round_trips(tmp_path):
+    """Some exporters write a static mesh as one time sample: its points, topology and UVs are
+    read there, not at the default time, which has none of them."""
+    stage_path, prim = spot_stage(tmp_path)
+    asset = Usd.Stage.Open(str(stage_path.with_name("spot.asset.usdc")))
+    for attribute in asset.GetPrimAtPath(prim).GetAttributes():
+        if attribute.HasAuthoredValue():
+            value = attribute.Get()
+            attribute.Clear()
+            attribute.Set(value, 1.0)
+    asset.GetRootLayer().Save()
+    before = _composed_values(Usd.Stage.Open(str(stage_path)), prim, Usd.TimeCode.EarliestTime())
+    assert "primvars:st" in before and asset.GetPrimAtPath(prim).GetAttribute("points").GetNumTimeSamples() == 1
+    edit_input = read_edit_input(stage_path, prim, require_selection=False)
+    _select_first_faces(edit_input)
+    commit_edit(stage_path, edit_input, edit_input.surface_mesh(), {"guidance": "none"}, "roundtrip")
+    _assert_same(before, _composed_values(Usd.Stage.Open(str(stage_path)), prim, Usd.TimeCode.EarliestTime()))
 
 
 def test_cesium_man_welds_seams_with_exact_map_back():
