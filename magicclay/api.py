@@ -26,8 +26,8 @@ from magicclay.guidance.recipes import as_recipe, describe_built
 from magicclay.hybrid.config import EditConfig
 from magicclay.hybrid.events import EventSink
 from magicclay.hybrid.region import plan_edit
-from magicclay.usd.atomic import stage_lock, stage_lock_path, write_bytes
-from magicclay.usd.history import check_root_can_take_history, default_shot, history_folder
+from magicclay.usd.atomic import check_writable_folder, move_into, stage_lock, stage_lock_path, temporary_folder, write_bytes
+from magicclay.usd.history import check_history_outputs, check_layer_suffix, check_root_can_take_history, default_shot, history_folder
 from magicclay.usd.read import EditInput, check_not_animated, read_edit_input
 from magicclay.usd.stage import find_mesh, open_stage
 from pxr import Usd
@@ -48,6 +48,10 @@ class BakeOptions:
     texture_resolution: int | None = None
     colors: str = "texture"
     texture_transfer: bool = True
+
+    def __post_init__(self):
+        if self.texture_resolution is not None and self.texture_resolution < 1:
+            raise InputError(f"--texture-resolution {self.texture_resolution}: must be at least 1")
 
 
 @dataclass
@@ -133,6 +137,9 @@ def edit(
         check_root_can_take_history(stage, prim_path, output)
     job = _Job(recipe, config, stage_path, output or (shot[0] if shot is not None else stage_path), output, selection,
                list(events), cancel, resume, label, bake or BakeOptions(), Path(preview) if preview is not None else None)
+    check_history_outputs(job.root_path, job.output)
+    if job.preview is not None:
+        check_writable_folder(job.preview, "--preview")
     with stage_lock(job.root_path):
         if shot is not None:  # an earlier edit made the shot root, or one that held the lock just did
             stage, job.output = (open_stage(shot[0]), None) if shot[0].exists() else (stage, shot[0])
@@ -167,14 +174,16 @@ def generate(
     points = recipe.target_points(None)
     bounds = (points.min(axis=0), points.max(axis=0)) if points is not None else None
     output = Path(output)
+    check_layer_suffix(output)
+    check_writable_folder(output.parent, "--output")
     before = set(output.parent.iterdir()) if output.parent.is_dir() else set()
-    stage_path, prim = build_primitive_stage(output, primitive, bounds)
     try:
+        stage_path, prim = build_primitive_stage(output, primitive, bounds)
         return edit(stage_path, recipe, prim=prim, config=config, events=events, cancel=cancel, resume=resume,
                     label=label or f"generate-{primitive}", bake=bake, preview=preview)
     except Interrupted:
         raise
-    except BaseException:
+    except Exception:  # a second signal's KeyboardInterrupt keeps them too, as an interruption does
         _remove_generated(output, before)
         raise
 
@@ -255,9 +264,13 @@ def _run_job(job: _Job, stage: Usd.Stage, edit_input: EditInput) -> EditReport:
                             transfer_from=texture if bake.texture_transfer else None)
     quality = measure_quality(result.mesh, edit_input.surface_mesh()).to_dict()
     counts = _counts(edit_input, result.mesh)
-    committed = commit_edit(stage, edit_input, result.mesh, {**provenance, **counts},
-                            job.label or _default_label(recipe), output=job.output,
-                            appearance=appearance, quality=quality, gate=config.quality.failures)
+    with temporary_folder(job.preview) as staged:
+        # Rendered before the root layer is written, moved in once it is: it is touched last.
+        previews = _previews(staged, edit_input, result, plan, texture) if staged is not None else []
+        committed = commit_edit(stage, edit_input, result.mesh, {**provenance, **counts},
+                                job.label or _default_label(recipe), output=job.output,
+                                appearance=appearance, quality=quality, gate=config.quality.failures)
+        previews = [move_into(path, job.preview) for path in previews]
     checkpoint.unlink(missing_ok=True)
     report = EditReport(
         edit_id=committed.edit_id,
@@ -283,8 +296,7 @@ def _run_job(job: _Job, stage: Usd.Stage, edit_input: EditInput) -> EditReport:
         stage=job.stage_path,
         **counts,
     )
-    if job.preview is not None:
-        report.previews = _previews(job.preview, edit_input, result, plan, texture)
+    report.previews = previews
     return report
 
 

@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Callable
 
 from magicclay import __version__
-from magicclay.errors import EXIT_INTERRUPTED, EXIT_OK, InputError, MagicClayError, QualityGateError
+from magicclay.errors import EXIT_BUG, EXIT_INTERRUPTED, EXIT_OK, InputError, MagicClayError, QualityGateError
 from magicclay.threads import set_openmp_waiting, set_threads
 
 CANCEL_SIGNALS = (signal.SIGINT, signal.SIGTERM)
@@ -304,14 +304,15 @@ def _reported(args, stage: Path, call: Callable[..., object]):
     from magicclay.api import write_report
 
     started = time.monotonic()
+    _check_report_files(args)
     try:
         recipe, options = _recipe(args), _edit_call(args)
         with cancel_on_signals() as cancel:
             report = call(recipe, cancel=cancel, **options).to_dict()
-    except MagicClayError as exc:
+    except Exception as exc:
         if args.json is not None:
             failed = {"tool_version": __version__, "stage": str(stage), "seed": args.seed, "error": str(exc),
-                      "exit_code": exc.exit_code, "seconds": round(time.monotonic() - started, 3)}
+                      "exit_code": getattr(exc, "exit_code", EXIT_BUG), "seconds": round(time.monotonic() - started, 3)}
             if isinstance(exc, QualityGateError):
                 failed["quality"] = exc.figures
             write_report(args.json, failed)
@@ -319,6 +320,20 @@ def _reported(args, stage: Path, call: Callable[..., object]):
     if args.json is not None:
         write_report(args.json, report)
     return report
+
+
+def _check_report_files(args) -> None:
+    """--json and --log must be files in writable folders before any work: the report of a
+    failure goes to --json too, and the log is appended to from the first iteration."""
+    from magicclay.usd.atomic import check_writable_file, check_writable_folder
+
+    for option, path in (("--json", args.json), ("--log", args.log)):
+        if path is None:
+            continue
+        if path.is_dir():
+            raise InputError(f"{option} {path}: is a folder, not a file")
+        check_writable_folder(path.parent, option)
+        check_writable_file(path, option)
 
 
 def _run_edit(args) -> int:

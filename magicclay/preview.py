@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import math
 from pathlib import Path
 from typing import Callable
@@ -13,6 +14,7 @@ from magicclay.hybrid.events import LossHistory
 from magicclay.hybrid.loop import KeptTexture
 from magicclay.hybrid.normalize import Normalization
 from magicclay.mesh import SurfaceMesh
+from magicclay.usd.atomic import write_bytes
 from magicclay.mesh.geometry import face_areas
 from magicclay.render.camera import cameras_along, cone_directions, orbit_cameras
 from magicclay.render.mesh_renderer import render_mesh
@@ -121,9 +123,10 @@ def loss_plot(history: LossHistory, path: Path) -> None:
     faces_axis.set_ylabel("faces")
     faces_axis.set_xlabel("iteration")
     figure.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    figure.savefig(path, dpi=100)
+    encoded = io.BytesIO()
+    figure.savefig(encoded, dpi=100, format="png")
     plt.close(figure)
+    write_bytes(path, encoded.getvalue())
 
 
 def write_previews(folder: Path, before: SurfaceMesh, after: SurfaceMesh, history: LossHistory, up_axis: str,

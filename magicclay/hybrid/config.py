@@ -65,6 +65,12 @@ class RenderConfig:
     batch: int = 2  # cameras per iteration (4 needs ~56 GB on a GPU)
     colors_per_face: int = 3  # MeshColors sub-triangles per face edge
 
+    def check(self, where: str) -> None:
+        for name in ("mesh_resolution", "sdf_resolution", "volume_samples", "batch", "colors_per_face"):
+            low = MIN_RENDER_RESOLUTION if name.endswith("resolution") else 1
+            if getattr(self, name) < low:
+                raise InputError(f"{where}: render.{name} must be at least {low}")
+
 
 @dataclass
 class CameraConfig:
@@ -82,6 +88,8 @@ class CameraConfig:
 
 
 FRAMINGS = ("auto", "region", "object")
+# Renders smaller than this have no room for a silhouette; 0 would divide by zero.
+MIN_RENDER_RESOLUTION = 8
 
 
 @dataclass
@@ -331,6 +339,7 @@ def load_config(path: Path | None, preset: str | None = None, **overrides: Any) 
         config = apply_overrides(config, data, where=str(path))
     config = apply_overrides(config, {k: v for k, v in overrides.items() if v is not None}, where="options")
     config.region.check(str(path) if path is not None else "options")
+    config.render.check(str(path) if path is not None else "options")
     return config
 
 
@@ -344,6 +353,8 @@ def build_config(config_file: Path | None = None, seed: int = 0, device: str = "
     if iterations is not None:
         nested["schedule"] = {"iterations": iterations}
     if resolution is not None:
+        if resolution < MIN_RENDER_RESOLUTION:
+            raise InputError(f"--resolution {resolution}: must be at least {MIN_RENDER_RESOLUTION}")
         nested["render"] = {"mesh_resolution": resolution, "sdf_resolution": min(resolution, config.render.sdf_resolution)}
     if not quality_gate:
         nested["quality"] = {"gate": False}

@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import fcntl
 import os
+import shutil
 import tempfile
 from pathlib import Path
 
@@ -14,6 +15,7 @@ from magicclay.errors import InputError
 
 
 _DEFAULT_FILE_MODE = 0o666
+WRITE_BITS = 0o222
 
 
 def _current_umask() -> int:
@@ -31,6 +33,12 @@ def check_writable_folder(folder: Path, option: str = "output") -> None:
         raise InputError(f"{folder}: {option} folder is not writable")
 
 
+def check_writable_file(path: Path, what: str, remedy: str = "") -> None:
+    """Fail when `path` exists read-only: by its mode too, which a rename over it would bypass (and root's access ignores)."""
+    if path.exists() and not (os.access(path, os.W_OK) and path.stat().st_mode & WRITE_BITS):
+        raise InputError(f"{path}: {what} is read-only{remedy}")
+
+
 @contextlib.contextmanager
 def temporary_path(final: Path):
     """A temporary path beside `final` (same suffix, same filesystem); removed unless renamed."""
@@ -45,18 +53,47 @@ def temporary_path(final: Path):
         temp.unlink(missing_ok=True)
 
 
+@contextlib.contextmanager
+def temporary_folder(final: Path | None):
+    """A temporary folder beside the folder `final`, removed with whatever is left in it (None for None)."""
+    if final is None:
+        yield None
+        return
+    final.parent.mkdir(parents=True, exist_ok=True)
+    temp = Path(tempfile.mkdtemp(prefix=f".{final.name}.", dir=final.parent))
+    try:
+        yield temp
+    finally:
+        shutil.rmtree(temp, ignore_errors=True)
+
+
+def move_into(path: Path, folder: Path) -> Path:
+    """`path` renamed into `folder` (made if missing), over a file of its name there; its new path."""
+    folder.mkdir(parents=True, exist_ok=True)
+    final = folder / path.name
+    _replace(path, final)
+    return final
+
+
 def export_layer(layer: Sdf.Layer, final: Path, comment: str = "") -> None:
-    """Write `layer` to `final` through a temporary file and a rename."""
+    """Write `layer` to `final` through a temporary file and a rename (keeping the mode of a file it replaces)."""
     with temporary_path(final) as temp:
         if not layer.Export(str(temp), comment=comment):
             raise OSError(f"{final}: could not write layer")
-        os.replace(temp, final)
+        _replace(temp, final)
+
+
+def _replace(temp: Path, final: Path) -> None:
+    """Rename `temp` over `final`; a file replaced keeps its permissions (a rename needs only the folder's)."""
+    if final.exists():
+        temp.chmod(final.stat().st_mode & 0o7777)
+    os.replace(temp, final)
 
 
 def write_bytes(final: Path, data: bytes) -> None:
     with temporary_path(final) as temp:
         temp.write_bytes(data)
-        os.replace(temp, final)
+        _replace(temp, final)
 
 
 def stage_lock_path(root_layer_path: Path) -> Path:

@@ -21,7 +21,8 @@ from pxr import Sdf, Usd, UsdGeom
 
 import magicclay
 from magicclay.errors import InputError
-from magicclay.usd.atomic import check_writable_folder, export_layer
+from magicclay.usd.atomic import check_writable_file, check_writable_folder, export_layer
+from magicclay.usd.stage import open_layer
 
 HISTORY_KEY = "magicclay"
 EDIT_LAYER_PATTERN = re.compile(r"edit-(\d{4})-[a-z0-9-]*\.usd[ac]?$")
@@ -66,7 +67,7 @@ def list_edits(root_layer: Sdf.Layer, muted: set[str] | None = None) -> list[Edi
         if not match:
             continue
         resolved = root_layer.ComputeAbsolutePath(sublayer)
-        layer = Sdf.Layer.FindOrOpen(resolved)
+        layer = open_layer(resolved)
         provenance = json.loads(layer.customLayerData.get(HISTORY_KEY, "{}")) if layer else {}
         records.append(
             EditRecord(
@@ -137,6 +138,23 @@ def check_root_can_take_history(stage: Usd.Stage, prim_path: str, output: Path |
     check_writable_folder(root_path.parent, "stage")
 
 
+def check_history_outputs(root_path: Path, output: Path | None) -> None:
+    """Fail before any work where the edit could not be written: an `output` that is not a
+    layer or not in a writable folder, a history folder that cannot take files, a root layer
+    that is read-only."""
+    if output is not None:
+        check_layer_suffix(output)
+        check_writable_folder(output.parent, "--output")
+    else:
+        check_writable_file(root_path, "the root layer", "; pass --output SHOT.usda")
+    check_writable_folder(history_folder(root_path), "history")
+
+
+def check_layer_suffix(path: Path, option: str = "--output") -> None:
+    if path.suffix not in WRITABLE_ROOT_SUFFIXES:
+        raise InputError(f"{option} {path}: must end in .usda, .usdc or .usd")
+
+
 def _root_refusal(stage: Usd.Stage, prim_path: str) -> str | None:
     """Why the stage's root layer cannot take edit sublayers, or None."""
     root = stage.GetRootLayer()
@@ -160,7 +178,7 @@ def default_shot(stage: Usd.Stage, prim_path: str) -> tuple[Path, str] | None:
     root = Path(stage.GetRootLayer().realPath)
     shot = root.with_name(f"{root.stem}{SHOT_SUFFIX}")
     if shot.exists():
-        layer = Sdf.Layer.FindOrOpen(str(shot))
+        layer = open_layer(shot)
         listed = [Path(os.path.normpath(shot.parent / path)) for path in (layer.subLayerPaths if layer else [])]
         if root not in listed:
             raise InputError(f"{root}: {reason}, and {shot} exists but does not sublayer it; pass --output SHOT.usda")
@@ -197,8 +215,7 @@ def save_edit(
 
 
 def _new_shot_layer(stage: Usd.Stage, output: Path, first_sublayer: str) -> Sdf.Layer:
-    if output.suffix not in WRITABLE_ROOT_SUFFIXES:
-        raise InputError(f"--output {output}: must end in .usda, .usdc or .usd")
+    check_layer_suffix(output)
     source = stage.GetRootLayer()
     layer = Sdf.Layer.CreateAnonymous(output.name)
     copy_stage_metadata(stage, layer)

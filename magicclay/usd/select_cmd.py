@@ -10,11 +10,11 @@ import numpy as np
 from pxr import Sdf, Usd
 
 from magicclay.errors import InputError
-from magicclay.usd.atomic import check_writable_folder, export_layer
-from magicclay.usd.history import has_opinions_on, history_folder
+from magicclay.usd.atomic import check_writable_file, check_writable_folder, export_layer
+from magicclay.usd.history import check_layer_suffix, has_opinions_on, history_folder
 from magicclay.usd.read import read_edit_input
 from magicclay.usd.selection import author_selection, faces_from_points
-from magicclay.usd.stage import open_stage
+from magicclay.usd.stage import open_layer, open_stage
 
 SELECTION_LAYER_PATTERN = re.compile(r"selection-(\d{4})\.usda$")
 
@@ -41,8 +41,10 @@ def select_faces(stage_path: Path, prim_path: str | None, faces: np.ndarray | No
     root = stage.GetRootLayer()
     root_path = Path(root.realPath)
     check_writable_folder(root_path.parent, "stage")
+    check_writable_file(root_path, "the root layer")
     if layer_path is not None:
         check_writable_folder(layer_path.parent, "--layer")
+        check_writable_file(layer_path, "--layer")
         target, new_sublayer = _open_or_create(layer_path), layer_path
     elif (spec := root.GetPrimAtPath(edit_input.prim_path)) and has_opinions_on(spec):
         target, new_sublayer = root, None
@@ -74,7 +76,10 @@ def _next_selection_layer(root_path: Path) -> Path:
 
 
 def _open_or_create(path: Path) -> Sdf.Layer:
-    layer = Sdf.Layer.FindOrOpen(str(path)) if path.exists() else Sdf.Layer.CreateAnonymous(path.name)
+    check_layer_suffix(path, "--layer")
+    if not path.exists():
+        return Sdf.Layer.CreateAnonymous(path.name)
+    layer = open_layer(path)
     if layer is None:
         raise InputError(f"--layer {path}: not a USD layer")
     return layer

@@ -138,7 +138,12 @@ def frozen_texture(stage: Usd.Stage, edit_input: EditInput) -> FrozenTexture | N
     source = existing_tiles(stage, binding).get(UDIM_ORIGINAL) if is_udim else binding.resolved_file
     if source is None:
         return None
-    texels = linear_texels(*stored_texels(asset_bytes(source), Path(binding.authored_file).suffix, binding.source_color_space))
+    if not source:
+        raise InputError(f"{binding.shader_path}: texture {binding.authored_file} does not resolve to a file")
+    try:
+        texels = linear_texels(*stored_texels(asset_bytes(source), Path(binding.authored_file).suffix, binding.source_color_space))
+    except OSError:
+        raise InputError(f"{binding.shader_path}: texture {source}: OpenImageIO cannot read it") from None
     usable = ((uv >= 0.0) & (uv <= 1.0)).all(axis=(1, 2)) if is_udim else np.ones(len(uv), dtype=bool)
     # read_texels puts v = 0 in row 0; the renderer's images have row 0 at the top.
     return FrozenTexture(uv=uv, image=np.ascontiguousarray(texels[::-1, :, :3], dtype=np.float32), usable=usable)

@@ -27,6 +27,14 @@ def open_stage(path: str | Path) -> Usd.Stage:
     return stage
 
 
+def open_layer(path: str | Path) -> Sdf.Layer | None:
+    """The layer at `path`, or None where there is none or usd-core cannot read it."""
+    try:
+        return Sdf.Layer.FindOrOpen(str(path))
+    except Tf.ErrorException:
+        return None
+
+
 def list_meshes(stage: Usd.Stage) -> list[Usd.Prim]:
     """Every active, non-instance-proxy mesh prim."""
     return [prim for prim in stage.Traverse() if prim.IsA(UsdGeom.Mesh)]

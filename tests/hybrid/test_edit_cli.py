@@ -148,3 +148,73 @@ def test_generate_from_a_sphere(tmp_path, tiny_toml, demo_stage):
     mesh = UsdGeom.Mesh(stage.GetPrimAtPath("/Generated/Mesh"))
     assert len(mesh.GetPointsAttr().Get()) > 0 and check_mesh(stage, "/Generated/Mesh") == []
     assert main(["generate", "--reference", str(target), "--output", str(out)]) == 2
+
+
+@pytest.mark.parametrize("flags, expected", [
+    (lambda t: ["--preview", str(t / "a-file")], "--preview folder is not writable"),
+    (lambda t: ["--json", str(t / "a-folder")], "--json"),
+    (lambda t: ["--log", str(t / "no" / "such" / "a-file") + "/x"], None),
+    (lambda t: ["--output", str(t / "out" / "shot.txt")], "must end in .usda, .usdc or .usd"),
+    (lambda t: ["--resolution", "0"], "--resolution 0: must be at least 8"),
+    (lambda t: ["--texture-resolution", "0"], "--texture-resolution 0: must be at least 1"),
+], ids=["preview-is-a-file", "json-is-a-folder", "log-in-a-file", "output-suffix", "resolution", "texture-resolution"])
+def test_unwritable_outputs_and_bad_sizes_fail_before_any_work(tmp_path, tiny_toml, demo_stage, capsys, flags, expected):
+    """Checked up front: found only when writing, they failed after the root layer had taken the edit."""
+    stage, _, target = demo_stage
+    (tmp_path / "a-file").write_text("")
+    (tmp_path / "a-folder").mkdir()
+    (tmp_path / "no").write_text("")
+    before = sorted((str(p), p.stat().st_mtime_ns) for p in tmp_path.rglob("*"))
+    assert main(["edit", str(stage), "--reference", str(target), "--config", str(tiny_toml), *flags(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and (expected is None or expected in err), err
+    assert sorted((str(p), p.stat().st_mtime_ns) for p in tmp_path.rglob("*")) == before
+
+
+def test_a_read_only_root_layer_is_refused_not_replaced(tmp_path, tiny_toml, demo_stage, capsys):
+    stage, _, target = demo_stage
+    stage.chmod(0o444)
+    before = sorted((str(p), p.stat().st_mtime_ns) for p in tmp_path.rglob("*"))
+    assert main(["edit", str(stage), "--reference", str(target), "--config", str(tiny_toml)]) == 2
+    assert "the root layer is read-only; pass --output SHOT.usda" in capsys.readouterr().err
+    assert main(["select", str(stage), "--faces", "0-3"]) == 2
+    assert sorted((str(p), p.stat().st_mtime_ns) for p in tmp_path.rglob("*")) == before
+    assert stage.stat().st_mode & 0o777 == 0o444
+
+
+def test_a_missing_texture_is_named(tmp_path, tiny_toml, demo_stage, capsys):
+    stage, _, target = demo_stage
+    (texture,) = stage.parent.glob("*.png")
+    texture.unlink()
+    assert main(["edit", str(stage), "--reference", str(target), "--config", str(tiny_toml)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and f"{texture.name} does not resolve to a file" in err, err
+    texture.write_bytes(b"not an image")
+    assert main(["edit", str(stage), "--reference", str(target), "--config", str(tiny_toml)]) == 2
+    assert f"{texture.name}: OpenImageIO cannot read it" in capsys.readouterr().err
+
+
+def test_generate_refuses_a_bad_output_before_writing(tmp_path, tiny_toml, demo_stage, capsys):
+    _, _, target = demo_stage
+    out = tmp_path / "gen"
+    out.mkdir()
+    assert main(["generate", "--output", str(out / "g.txt"), "--reference", str(target), "--config", str(tiny_toml)]) == 2
+    assert "must end in .usda, .usdc or .usd" in capsys.readouterr().err
+    assert list(out.iterdir()) == []
+
+
+
+def test_previews_that_cannot_be_written_leave_the_root_layer_alone(tmp_path, tiny_toml, demo_stage, monkeypatch):
+    """The previews are rendered before the root layer is written: it is touched last."""
+    import magicclay.preview
+    from magicclay.usd.history import list_edits
+
+    def fail(*args, **kwargs):
+        raise OSError("disk full")
+
+    stage, _, target = demo_stage
+    monkeypatch.setattr(magicclay.preview, "write_previews", fail)
+    with pytest.raises(OSError, match="disk full"):
+        main(["edit", str(stage), "--reference", str(target), "--config", str(tiny_toml), "--preview", str(tmp_path / "previews")])
+    assert list_edits(Usd.Stage.Open(str(stage)).GetRootLayer()) == []
+    assert not (tmp_path / "previews").exists() and not list(tmp_path.glob(".previews.*"))

@@ -132,3 +132,10 @@ def test_a_single_time_sample_is_a_static_mesh(tmp_path):
     points.Set(points.Get(), 2.0)
     with pytest.raises(InputError, match="points has 2 time samples"):
         check_not_animated(stage, prim)
+
+
+def test_a_selection_layer_that_is_not_usd(tmp_path, capsys):
+    stage_path, _ = spot_stage(tmp_path)
+    (tmp_path / "junk.usda").write_text("this is not usd\n")
+    _run_bad(capsys, tmp_path, ["select", str(stage_path), "--faces", "1-3", "--layer", str(tmp_path / "junk.usda")], "not a USD layer")
+    _run_bad(capsys, tmp_path, ["select", str(stage_path), "--faces", "1-3", "--layer", str(tmp_path / "sel.txt")], "must end in .usda")

@@ -62,3 +62,19 @@ def test_two_edits_history_revert_and_mute(tmp_path, capsys):
     assert not first.layer_path.exists()
     third = _edit(stage_path, prim, "again", 3)
     assert third.number == 3, "a reverted number is never reused"
+
+
+def test_an_unreadable_edit_layer_can_still_be_listed_and_reverted(tmp_path, capsys):
+    """revert is how a broken history is mended, so a corrupt edit layer must not stop it."""
+    from pxr import Sdf
+
+    stage_path, _ = spot_stage(tmp_path)
+    root = Sdf.Layer.FindOrOpen(str(stage_path))
+    root.subLayerPaths.insert(0, "spot.magicclay/edit-0001-broken.usdc")
+    root.Save()
+    (tmp_path / "spot.magicclay").mkdir()
+    (tmp_path / "spot.magicclay" / "edit-0001-broken.usdc").write_text("not a layer")
+    assert main(["history", str(stage_path)]) == 0
+    assert "edit-0001-broken" in capsys.readouterr().out
+    assert main(["revert", str(stage_path), "--last"]) == 0
+    assert list_edits(Usd.Stage.Open(str(stage_path)).GetRootLayer()) == []
