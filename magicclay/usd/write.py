@@ -122,11 +122,25 @@ class _TransferContext:
 
     def transfer(self, primvar: PrimvarData) -> PrimvarData:
         if primvar.interpolation in POINT_INTERPOLATIONS:
-            new_values = self.column(PRIMVAR_PREFIX + primvar.name) if len(self.new_points) else None
+            new_values = None
+            if len(self.new_points):
+                new_values = (self.column(PRIMVAR_PREFIX + primvar.name) if primvar.values.dtype.kind == "f"
+                              else self._nearest_point_values(primvar))
             return _move_elements(primvar, self.layout.point_source, new_values)
         if primvar.interpolation == UsdGeom.Tokens.faceVarying:
             return _move_elements(primvar, self.corner_source, self._interpolated_corners(primvar))
         return _move_elements(primvar, self.layout.face_source, None)
+
+    def _nearest_point_values(self, primvar: PrimvarData) -> np.ndarray:
+        """Each new point's value of a non-float per-point primvar (ids, flags): the value of its
+        parent triangle's point nearest to it, as integer corner data takes; an average of ids
+        would be a different id."""
+        per_point = flattened(primvar).reshape(len(self.edit_input.points), -1)
+        parent_points = self.edit_input.indices[self.edit_input.tri_corner[self.layout.new_parent_triangle]]
+        nearest = np.take_along_axis(parent_points, np.argmax(self.corner_weights, axis=-1), axis=1)
+        source = np.full(len(self.layout.points), -1, dtype=np.int64)
+        source[self.layout.new_triangles.ravel()] = nearest.ravel()
+        return per_point[source[self.new_points]]
 
     def _interpolated_corners(self, primvar: PrimvarData) -> np.ndarray:
         if not len(self.layout.new_triangles):

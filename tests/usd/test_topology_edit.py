@@ -82,6 +82,32 @@ def test_quads_outside_selection_stay_quads(tmp_path):
     assert check_mesh(stage, prim) == []
 
 
+def test_new_points_take_a_parent_point_s_id_not_an_average(tmp_path):
+    """An integer per-point primvar holds identities: a new point takes its nearest parent's."""
+    from pxr import Sdf
+
+    stage_path, prim = quad_stage(tmp_path)
+    asset = Usd.Stage.Open(str(stage_path.with_name("grid.asset.usdc")))
+    ids = UsdGeom.PrimvarsAPI(asset.GetPrimAtPath(prim)).CreatePrimvar("partId", Sdf.ValueTypeNames.IntArray, UsdGeom.Tokens.vertex)
+    ids.Set(list(range(0, 7 * 25, 7)))
+    asset.GetRootLayer().Save()
+    edit_input = read_edit_input(stage_path, prim, require_selection=False)
+    edit_input.selected_faces[:] = False
+    edit_input.selected_faces[[5, 6]] = True
+    committed = commit_edit(stage_path, edit_input, split_selected(edit_input.surface_mesh(), edit_input.selected_triangles), {}, "split")
+    stage = Usd.Stage.Open(str(committed.root_path))
+    mesh = UsdGeom.Mesh(stage.GetPrimAtPath(prim))
+    written = np.asarray(UsdGeom.PrimvarsAPI(mesh).GetPrimvar("partId").Get())
+    counts, indices = np.asarray(mesh.GetFaceVertexCountsAttr().Get()), np.asarray(mesh.GetFaceVertexIndicesAttr().Get())
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    triangles = np.stack([indices[starts[counts == 3] + k] for k in range(3)], axis=1)
+    assert len(written) == 25 + 4 and list(written[:25]) == list(range(0, 7 * 25, 7))
+    for point in range(25, len(written)):
+        around = set(triangles[(triangles == point).any(axis=1)].ravel().tolist()) - {point}
+        assert written[point] in {7 * p for p in around}, "the id of a point of its parent triangle"
+    assert check_mesh(stage, prim) == []
+
+
 def test_triangle_ids_agree_with_and_without_flat_keys(monkeypatch):
     """Both ways of matching triangles (flat int64 keys, sorted rows for huge meshes) pair the
     same triangles: equal corners in the same cyclic order, in either list."""
