@@ -48,7 +48,9 @@ class EditInput:
 
     points (N, 3) float32 in the mesh's local space; counts (P,), indices (C,) as authored.
     triangles (T, 3) index points; tri_face (T,) is each triangle's polygon; tri_corner (T, 3)
-    each corner's position in the face-vertex list (for faceVarying data).
+    each corner's position in the face-vertex list (for faceVarying data). The triangles wind
+    right-handed (counter-clockwise seen from outside) whatever the mesh's `orientation`:
+    `left_handed` says the authored polygons wind the other way.
     point_to_welded (N,) maps points to welded vertices (W), first occurrence first.
     texture: the bound diffuse texture (`magicclay.usd.shading.FrozenTexture`) when it was
     read (`read_edit_input(with_texture=True)`) and the input has one.
@@ -77,6 +79,7 @@ class EditInput:
     local_to_world: Gf.Matrix4d
     extra: dict = field(default_factory=dict)
     texture: object | None = None
+    left_handed: bool = False
 
     @property
     def sizes(self) -> MeshSizes:
@@ -137,6 +140,10 @@ def flattened(primvar: PrimvarData) -> np.ndarray:
     return primvar.values[primvar.indices] if primvar.indices is not None else primvar.values
 
 
+# A triangle's corners in the other winding, its first corner first.
+OTHER_WINDING = [0, 2, 1]
+
+
 def triangulate(counts: np.ndarray, indices: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Fan-triangulate polygons: (triangles (T,3) point ids, tri_face (T,), tri_corner (T,3) face-vertex ids)."""
     starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
@@ -160,6 +167,10 @@ def read_edit_input(stage_or_path, prim_path: str | None = None, selection: str 
     indices = np.asarray(mesh.GetFaceVertexIndicesAttr().Get(STATIC_TIME) or [], dtype=np.int64)
     _check_topology(where, points, counts, indices)
     triangles, tri_face, tri_corner = triangulate(counts, indices)
+    left_handed = mesh.GetOrientationAttr().Get() == UsdGeom.Tokens.leftHanded
+    if left_handed:
+        tri_corner = tri_corner[:, OTHER_WINDING]
+        triangles = indices[tri_corner]
     welded_points, _, point_to_welded = weld(torch.from_numpy(points.copy()), torch.from_numpy(triangles))
     selected = (
         read_selection(mesh, selection, counts, indices, len(points))
@@ -190,6 +201,7 @@ def read_edit_input(stage_or_path, prim_path: str | None = None, selection: str 
         subsets=_read_subsets(mesh),
         material_binding=_material_binding(mesh),
         local_to_world=UsdGeom.Xformable(mesh).ComputeLocalToWorldTransform(STATIC_TIME),
+        left_handed=left_handed,
     )
     if with_texture:
         from magicclay.usd.shading import frozen_texture  # shading reads the EditInput defined here

@@ -15,7 +15,7 @@ import torch
 from magicclay.errors import OptimizationError
 from magicclay.mesh import SurfaceMesh
 from magicclay.mesh.geometry import vertex_normals as mesh_vertex_normals
-from magicclay.usd.read import SOURCE_INDEX, SOURCE_TRIANGLE, EditInput, first_points, triangulate
+from magicclay.usd.read import OTHER_WINDING, SOURCE_INDEX, SOURCE_TRIANGLE, EditInput, first_points, triangulate
 
 # Triangles of fewer points than this get one int64 key (its cube stays below 2**63).
 MAX_FLAT_KEY_POINTS = 2_097_151
@@ -74,6 +74,8 @@ def layout_output(edit_input: EditInput, mesh: SurfaceMesh) -> OutputLayout:
     order = np.argsort(edit_input.tri_face[parent], kind="stable")
     new_faces, parent = faces[~is_kept_triangle][order], parent[order]
     new_triangles = _corner_points(edit_input, new_faces, source, parent, vertex_point)
+    if edit_input.left_handed:  # authored in the mesh's own winding, as its kept polygons are
+        new_triangles = new_triangles[:, OTHER_WINDING]
     new_source = edit_input.tri_face[parent]
     item_order = np.argsort(np.concatenate([kept_faces, new_source]), kind="stable")
     kept_corner = corners_of_faces(edit_input, kept_faces)
@@ -220,8 +222,11 @@ def parent_barycentrics(edit_input: EditInput, layout: OutputLayout) -> np.ndarr
     return weights
 
 
-def vertex_normals(points: np.ndarray, counts: np.ndarray, indices: np.ndarray) -> np.ndarray:
-    """(N, 3) area-weighted normals of polygons (fan-triangulated), unit length, zero where unused."""
+def vertex_normals(points: np.ndarray, counts: np.ndarray, indices: np.ndarray, left_handed: bool = False) -> np.ndarray:
+    """(N, 3) area-weighted outward normals of polygons (fan-triangulated) wound as `left_handed`
+    says, unit length, zero where unused."""
     triangles, _, _ = triangulate(counts, indices)
+    if left_handed:
+        triangles = triangles[:, OTHER_WINDING]
     normals = mesh_vertex_normals(torch.from_numpy(points.astype(np.float64)), torch.from_numpy(triangles))
     return normals.numpy().astype(np.float32)

@@ -205,7 +205,7 @@ def _block(target: UsdGeom.Primvar, summary: WriteSummary, message: str) -> None
 def _author_normals(usd_mesh: UsdGeom.Mesh, context: _TransferContext, summary: WriteSummary) -> None:
     """Normals keep their input values on frozen elements and are recomputed everywhere else."""
     layout, edit_input = context.layout, context.edit_input
-    fresh = vertex_normals(layout.points, layout.counts, layout.indices)
+    fresh = vertex_normals(layout.points, layout.counts, layout.indices, edit_input.left_handed)
     frozen_points = np.zeros(len(layout.points), dtype=bool)
     frozen_input = edit_input.frozen_welded()[edit_input.point_to_welded]
     frozen_points[: len(frozen_input)] = frozen_input & (layout.point_source[: len(frozen_input)] >= 0)

@@ -108,6 +108,37 @@ def test_new_points_take_a_parent_point_s_id_not_an_average(tmp_path):
     assert check_mesh(stage, prim) == []
 
 
+def test_a_left_handed_mesh_keeps_its_winding_and_its_outward_normals(tmp_path):
+    """orientation = leftHanded: the polygons wind clockwise seen from outside. The edit works on
+    outward triangles and writes its new ones in the mesh's own winding."""
+    from pxr import Vt
+
+    stage_path, prim = quad_stage(tmp_path)
+    asset = Usd.Stage.Open(str(stage_path.with_name("grid.asset.usdc")))
+    grid = UsdGeom.Mesh(asset.GetPrimAtPath(prim))
+    quads = np.asarray(grid.GetFaceVertexIndicesAttr().Get()).reshape(-1, 4)
+    grid.GetFaceVertexIndicesAttr().Set(Vt.IntArray(quads[:, ::-1].ravel().tolist()))
+    grid.CreateOrientationAttr(UsdGeom.Tokens.leftHanded)
+    grid.CreateNormalsAttr(Vt.Vec3fArray([(0.0, 0.0, 1.0)] * 25))
+    grid.SetNormalsInterpolation(UsdGeom.Tokens.vertex)
+    asset.GetRootLayer().Save()
+    edit_input = read_edit_input(stage_path, prim, require_selection=False)
+    corners = edit_input.points[edit_input.triangles]
+    assert (np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])[:, 2] > 0).all(), "outward triangles"
+    edit_input.selected_faces[:] = False
+    edit_input.selected_faces[[5, 6]] = True
+    committed = commit_edit(stage_path, edit_input, split_selected(edit_input.surface_mesh(), edit_input.selected_triangles, offset=0.0), {}, "split")
+    stage = Usd.Stage.Open(str(committed.root_path))
+    mesh = UsdGeom.Mesh(stage.GetPrimAtPath(prim))
+    points, normals = np.asarray(mesh.GetPointsAttr().Get()), np.asarray(mesh.GetNormalsAttr().Get())
+    counts, indices = np.asarray(mesh.GetFaceVertexCountsAttr().Get()), np.asarray(mesh.GetFaceVertexIndicesAttr().Get())
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    new = points[np.stack([indices[starts[counts == 3] + k] for k in range(3)], axis=1)]
+    assert (np.cross(new[:, 1] - new[:, 0], new[:, 2] - new[:, 0])[:, 2] < 0).all(), "new triangles wind as the kept quads do"
+    np.testing.assert_allclose(normals[25:], [[0.0, 0.0, 1.0]] * 4, atol=1e-6)
+    assert check_mesh(stage, prim) == []
+
+
 def test_triangle_ids_agree_with_and_without_flat_keys(monkeypatch):
     """Both ways of matching triangles (flat int64 keys, sorted rows for huge meshes) pair the
     same triangles: equal corners in the same cyclic order, in either list."""
