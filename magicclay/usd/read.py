@@ -23,6 +23,7 @@ SOURCE_TRIANGLE = "source_triangle"
 SKIN_WEIGHTS = "skin_weights"
 PRIMVAR_PREFIX = "primvar:"
 BLENDSHAPE_PREFIX = "blendshape:"
+INBETWEEN_SEPARATOR = "#"
 # Target shapes `read_reference_mesh` reads with trimesh rather than USD.
 MESH_SUFFIXES = (".obj", ".ply", ".stl", ".off", ".glb", ".gltf")
 
@@ -37,9 +38,18 @@ class SubsetData:
 
 @dataclass
 class BlendShapeData:
+    """A BlendShape's offsets, dense (N, 3) over the mesh's points (zero where it does not move
+    a point), and its inbetweens' (name -> dense (N, 3)), which share its pointIndices."""
+
     path: str
-    offsets: np.ndarray  # (N, 3) dense over the mesh's points, zero where the shape does not move a point
-    normal_offsets: np.ndarray | None
+    offsets: np.ndarray
+    inbetweens: dict[str, np.ndarray] = field(default_factory=dict)
+
+    def columns(self) -> dict[str, np.ndarray]:
+        """Attribute column name -> dense offsets, the shape's and each inbetween's."""
+        columns = {BLENDSHAPE_PREFIX + self.path: self.offsets}
+        columns.update({f"{BLENDSHAPE_PREFIX}{self.path}{INBETWEEN_SEPARATOR}{name}": offsets for name, offsets in self.inbetweens.items()})
+        return columns
 
 
 @dataclass
@@ -106,7 +116,8 @@ class EditInput:
         if self.skin is not None:
             vertex_attrs[SKIN_WEIGHTS] = torch.from_numpy(self.skin.dense[first_point])
         for shape in self.blend_shapes:
-            vertex_attrs[BLENDSHAPE_PREFIX + shape.path] = torch.from_numpy(shape.offsets[first_point].astype(np.float32))
+            for name, offsets in shape.columns().items():
+                vertex_attrs[name] = torch.from_numpy(offsets[first_point].astype(np.float32))
         mesh = SurfaceMesh(
             vertices=torch.from_numpy(self.welded_points.copy()),
             faces=torch.from_numpy(self.point_to_welded[self.triangles]),
@@ -281,13 +292,23 @@ def _read_blend_shapes(mesh: UsdGeom.Mesh, num_points: int) -> list[BlendShapeDa
             raise InputError(f"{mesh.GetPath()}: skel:blendShapeTargets points at {target}, which is not a BlendShape")
         offsets = np.asarray(shape.GetOffsetsAttr().Get(STATIC_TIME) or [], dtype=np.float32).reshape(-1, 3)
         point_indices = shape.GetPointIndicesAttr().Get(STATIC_TIME)
-        dense = np.zeros((num_points, 3), dtype=np.float32)
         rows = np.asarray(point_indices, dtype=np.int64) if point_indices else np.arange(len(offsets))
-        if len(rows) != len(offsets) or (rows.size and rows.max() >= num_points):
-            raise InputError(f"{target}: offsets and pointIndices disagree with the mesh's {num_points} points")
-        dense[rows] = offsets
-        shapes.append(BlendShapeData(path=str(target), offsets=dense, normal_offsets=None))
+        if rows.size and rows.max() >= num_points:
+            raise InputError(f"{target}: pointIndices reach past the mesh's {num_points} points")
+        inbetweens = {inbetween.GetAttr().GetBaseName(): _dense_offsets(f"{target} {inbetween.GetAttr().GetName()}", inbetween.GetOffsets(), rows, num_points)
+                      for inbetween in shape.GetInbetweens()}
+        shapes.append(BlendShapeData(str(target), _dense_offsets(str(target), offsets, rows, num_points), inbetweens))
     return shapes
+
+
+def _dense_offsets(where: str, offsets, rows: np.ndarray, num_points: int) -> np.ndarray:
+    """(num_points, 3) of sparse `offsets` over the points `rows`."""
+    offsets = np.asarray(offsets if offsets is not None else [], dtype=np.float32).reshape(-1, 3)
+    if len(rows) != len(offsets):
+        raise InputError(f"{where}: {len(offsets)} offsets for {len(rows)} points (pointIndices)")
+    dense = np.zeros((num_points, 3), dtype=np.float32)
+    dense[rows] = offsets
+    return dense
 
 
 def _material_binding(mesh: UsdGeom.Mesh) -> str | None:

@@ -21,7 +21,7 @@ from magicclay.mesh import SurfaceMesh
 from magicclay.mesh.attributes import resparsify_weights
 from magicclay.usd.bake import BakeResult
 from magicclay.usd.primvars import PrimvarData, vt_array, vt_int_array
-from magicclay.usd.read import BLENDSHAPE_PREFIX, PRIMVAR_PREFIX, SKIN_WEIGHTS, EditInput, flattened
+from magicclay.usd.read import BLENDSHAPE_PREFIX, INBETWEEN_SEPARATOR, PRIMVAR_PREFIX, SKIN_WEIGHTS, EditInput, flattened
 from magicclay.usd.skin import JOINT_INDICES, JOINT_WEIGHTS
 from magicclay.usd.transfer import OutputLayout, layout_output, parent_barycentrics, vertex_normals
 
@@ -266,20 +266,30 @@ def _author_skin(prim: Usd.Prim, context: _TransferContext) -> None:
 
 
 def _author_blend_shapes(stage: Usd.Stage, context: _TransferContext, summary: WriteSummary) -> None:
+    """Each shape's offsets and its inbetweens' over the output points, sparse over the points
+    any of them moves: the inbetweens share the shape's pointIndices."""
     layout = context.layout
     kept = layout.point_source >= 0
     for shape in context.edit_input.blend_shapes:
-        dense = np.zeros((len(layout.points), 3), dtype=np.float32)
-        dense[kept] = shape.offsets[layout.point_source[kept]]
-        if len(context.new_points):
-            dense[~kept] = context.column(BLENDSHAPE_PREFIX + shape.path)
-        moved = np.flatnonzero(np.abs(dense).max(axis=1) > 0)
+        dense = {}
+        for name, offsets in shape.columns().items():
+            dense[name] = np.zeros((len(layout.points), 3), dtype=np.float32)
+            dense[name][kept] = offsets[layout.point_source[kept]]
+            if len(context.new_points):
+                dense[name][~kept] = context.column(name)
+        moved = np.flatnonzero(np.any([np.abs(d).max(axis=1) > 0 for d in dense.values()], axis=0))
         blend = UsdSkel.BlendShape(stage.GetPrimAtPath(shape.path))
-        blend.GetOffsetsAttr().Set(Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(dense[moved])))
+        blend.GetOffsetsAttr().Set(Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(dense[BLENDSHAPE_PREFIX + shape.path][moved])))
         blend.GetPointIndicesAttr().Set(vt_int_array(moved))
-        if blend.GetNormalOffsetsAttr().HasAuthoredValue():
-            blend.GetNormalOffsetsAttr().Block()
-            summary.warnings.append(f"{shape.path}: normalOffsets blocked (recomputed by the renderer)")
+        normal_offsets = [blend.GetNormalOffsetsAttr()]
+        for inbetween in blend.GetInbetweens():
+            name = f"{BLENDSHAPE_PREFIX}{shape.path}{INBETWEEN_SEPARATOR}{inbetween.GetAttr().GetBaseName()}"
+            inbetween.SetOffsets(Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(dense[name][moved])))
+            normal_offsets.append(inbetween.GetNormalOffsetsAttr())
+        for attribute in normal_offsets:
+            if attribute and attribute.HasAuthoredValue():
+                attribute.Block()
+                summary.warnings.append(f"{attribute.GetPath()}: blocked (recomputed by the renderer)")
         summary.transferred.append(shape.path)
 
 

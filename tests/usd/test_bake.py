@@ -20,7 +20,7 @@ from magicclay.usd.shading import frozen_texture
 from magicclay.usd.skin import skinned_points
 from magicclay.usd.validate import check_mesh, validation_errors
 from tests.conftest import shared_data
-from tests.usd.helpers import (BLEND_SELECTED_FACES, CESIUM_MAN, blend_shape_stage, indexed_skin_stage, quad_stage, rigid_stage,
+from tests.usd.helpers import (BLEND_MOVED_POINTS, BLEND_SELECTED_FACES, CESIUM_MAN, blend_shape_stage, indexed_skin_stage, quad_stage, rigid_stage,
                                spot_stage, split_selected)
 
 TILE_RESOLUTION = 256
@@ -320,6 +320,26 @@ def test_blend_shape_follows_the_split(tmp_path):
     new = np.arange(len(before), num_points)
     assert len(new) == len(BLEND_SELECTED_FACES) and np.abs(parents_sum[new]).max() > 0
     np.testing.assert_allclose(after[new], parents_sum[new] / 6.0, atol=1e-6)
+    assert check_mesh(stage, prim) == []
+
+
+def test_inbetweens_follow_their_shape_s_points(tmp_path):
+    """Inbetween offsets run over the shape's pointIndices: re-sparsified with them, and new points get theirs."""
+    stage_path, prim, shape_path = blend_shape_stage(tmp_path)
+    asset = Usd.Stage.Open(str(stage_path.with_name("face.asset.usdc")))
+    shape = UsdSkel.BlendShape(asset.GetPrimAtPath(shape_path))
+    shape.CreateInbetween("half").SetOffsets(Vt.Vec3fArray.FromNumpy(0.5 * np.asarray(shape.GetOffsetsAttr().Get())))
+    asset.GetRootLayer().Save()
+    edit_input = read_edit_input(stage_path, prim, require_selection=False)
+    edit_input.selected_faces[:] = False
+    edit_input.selected_faces[BLEND_SELECTED_FACES] = True
+    committed = commit_edit(stage_path, edit_input, split_selected(edit_input.surface_mesh(), edit_input.selected_triangles), {}, "split")
+    stage = Usd.Stage.Open(str(committed.root_path))
+    shape = UsdSkel.BlendShape(stage.GetPrimAtPath(shape_path))
+    point_indices = np.asarray(shape.GetPointIndicesAttr().Get())
+    half = np.asarray(shape.GetInbetween("half").GetOffsets())
+    assert len(half) == len(point_indices) > len(BLEND_MOVED_POINTS), "the new points move too"
+    np.testing.assert_allclose(half, 0.5 * np.asarray(shape.GetOffsetsAttr().Get()), atol=1e-6)
     assert check_mesh(stage, prim) == []
 
 
