@@ -17,7 +17,7 @@ import re
 from dataclasses import dataclass
 from pathlib import Path
 
-from pxr import Sdf, Usd, UsdGeom
+from pxr import Sdf, Usd, UsdGeom, UsdShade, UsdSkel
 
 import magicclay
 from magicclay.errors import InputError
@@ -161,10 +161,20 @@ def _root_refusal(stage: Usd.Stage, prim_path: str) -> str | None:
     suffix = Path(root.realPath or root.identifier).suffix
     if suffix not in WRITABLE_ROOT_SUFFIXES:
         return f"a {suffix} root layer cannot take edit sublayers"
-    spec = root.GetPrimAtPath(prim_path)
-    if spec and has_opinions_on(spec):
-        return f"the root layer itself defines {prim_path}; edits are sublayers and would lose to it"
+    for path in edited_prims(stage, prim_path):
+        spec = root.GetPrimAtPath(path)
+        if spec and has_opinions_on(spec):
+            return f"the root layer itself defines {path}; edits are sublayers and would lose to it"
     return None
+
+
+def edited_prims(stage: Usd.Stage, prim_path: str) -> list[str]:
+    """The prims an edit of the mesh `prim_path` may author: the mesh (its subsets under it), its
+    bound material (the texture's file and the new faces' bindings) and its blend shapes."""
+    prim = stage.GetPrimAtPath(prim_path)
+    material, _ = UsdShade.MaterialBindingAPI(prim).ComputeBoundMaterial()
+    shapes = UsdSkel.BindingAPI(prim).GetBlendShapeTargetsRel()
+    return [prim_path, *([str(material.GetPath())] if material else []), *(str(p) for p in (shapes.GetTargets() if shapes else []))]
 
 
 def default_shot(stage: Usd.Stage, prim_path: str) -> tuple[Path, str] | None:

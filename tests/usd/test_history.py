@@ -78,3 +78,19 @@ def test_an_unreadable_edit_layer_can_still_be_listed_and_reverted(tmp_path, cap
     assert "edit-0001-broken" in capsys.readouterr().out
     assert main(["revert", str(stage_path), "--last"]) == 0
     assert list_edits(Usd.Stage.Open(str(stage_path)).GetRootLayer()) == []
+
+
+def test_a_root_layer_that_overrides_the_material_sends_the_edit_to_a_shot(tmp_path):
+    """The edit retargets the bound texture: under a root layer that holds its own opinion on the
+    material the edit would lose there once saved, so it goes to a shot over the stage."""
+    from pxr import Sdf
+
+    from magicclay.usd.history import default_shot
+
+    stage_path, prim = spot_stage(tmp_path)
+    assert default_shot(Usd.Stage.Open(str(stage_path)), prim) is None
+    stage = Usd.Stage.Open(str(stage_path))
+    stage.GetPrimAtPath("/Spot/Materials/Surface/DiffuseTexture").GetAttribute("inputs:file").Set(Sdf.AssetPath("./lookdev.png"))
+    stage.GetRootLayer().Save()
+    shot, reason = default_shot(Usd.Stage.Open(str(stage_path)), prim)
+    assert shot == stage_path.with_name("spot.shot.usda") and "/Spot/Materials/Surface" in reason
