@@ -234,10 +234,26 @@ def read_reference_mesh(path: Path, edit_input: EditInput | None) -> tuple[np.nd
             raise InputError(f"--reference {path}: cannot read mesh ({exc})") from None
         return np.asarray(mesh.vertices, dtype=np.float32), np.asarray(mesh.faces, dtype=np.int64)
     target = read_edit_input(path, None, require_selection=False)
-    to_local = target.local_to_world * (edit_input.local_to_world.GetInverse() if edit_input is not None else 1.0)
+    to_local = target.local_to_world
+    if edit_input is not None:
+        to_local = to_local * world_to_world(target, edit_input) * edit_input.local_to_world.GetInverse()
     homogeneous = np.concatenate([target.welded_points.astype(np.float64), np.ones((len(target.welded_points), 1))], axis=1)
     placed = homogeneous @ np.asarray(to_local)
     return placed[:, :3].astype(np.float32), target.point_to_welded[target.triangles]
+
+
+# Row vectors: a Z-up world turned a quarter about X has its up along +Y, and back.
+UP_AXIS_TURN_DEG = {("Z", "Y"): -90.0, ("Y", "Z"): 90.0}
+
+
+def world_to_world(source: EditInput, destination: EditInput) -> Gf.Matrix4d:
+    """The matrix taking `source`'s stage world into `destination`'s: its units scaled to
+    theirs (metersPerUnit), its up axis turned onto theirs."""
+    matrix = Gf.Matrix4d(1.0).SetScale(source.meters_per_unit / destination.meters_per_unit)
+    turn = UP_AXIS_TURN_DEG.get((source.up_axis, destination.up_axis))
+    if turn is not None:
+        matrix = Gf.Matrix4d(1.0).SetRotate(Gf.Rotation(Gf.Vec3d(1.0, 0.0, 0.0), turn)) * matrix
+    return matrix
 
 
 def check_not_animated(stage: Usd.Stage, prim_path: str) -> None:

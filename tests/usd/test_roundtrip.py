@@ -80,3 +80,21 @@ def test_cesium_man_welds_seams_with_exact_map_back():
     edit_input = read_edit_input(shared_data(*CESIUM_MAN), require_selection=False)
     assert len(edit_input.points) == 3273 and len(edit_input.welded_points) == 2338
     assert edit_input.welded_points[edit_input.point_to_welded].tobytes() == edit_input.points.tobytes()
+
+
+def test_a_usd_reference_is_placed_in_the_edited_stage_s_units_and_up_axis(tmp_path):
+    """A reference authored in centimetres with Z up, for a stage in metres with Y up."""
+    from pxr import UsdGeom
+
+    from magicclay.usd.assets import build_stage
+    from magicclay.usd.read import read_reference_mesh
+
+    stage_path, prim = spot_stage(tmp_path)
+    quad = np.array([[0, 0, 0], [100, 0, 0], [100, 0, 100], [0, 0, 100]], dtype=np.float32)
+    reference, _ = build_stage(tmp_path / "ref" / "quad.usda", quad, np.array([[0, 1, 2], [0, 2, 3]]), up_axis=UsdGeom.Tokens.z)
+    shot = Usd.Stage.Open(str(reference))
+    UsdGeom.SetStageMetersPerUnit(shot, UsdGeom.LinearUnits.centimeters)
+    shot.GetRootLayer().Save()
+    points, _ = read_reference_mesh(reference, read_edit_input(stage_path, prim, require_selection=False))
+    np.testing.assert_allclose(points.max(axis=0), [1.0, 1.0, 0.0], atol=1e-6)
+    np.testing.assert_allclose(points.min(axis=0), [0.0, 0.0, 0.0], atol=1e-6)
