@@ -323,7 +323,7 @@ def _previews(folder: Path, edit_input: EditInput, result, plan, texture) -> lis
 
     region = (plan.frame.normalization, plan.frame.axis.cpu()) if plan.frame.axis is not None else None
     return write_previews(folder, edit_input.surface_mesh(), mesh_to_device(result.mesh, "cpu"), result.history,
-                          edit_input.up_axis, appearance=result.appearance, texture=texture, region=region)
+                          edit_input.local_up_axis, appearance=result.appearance, texture=texture, region=region)
 
 
 def _counts(edit_input: EditInput, mesh) -> dict:

@@ -124,7 +124,7 @@ def run(
     sinks = list(events)
     if plan is None:
         plan = plan_edit(edit_input.surface_mesh(device), config)
-    up_axis = getattr(edit_input, "up_axis", "Y")
+    up_axis = getattr(edit_input, "local_up_axis", None) or getattr(edit_input, "up_axis", "Y")
     if camera_fn is None:
         camera_fn = camera_rig(config, plan.frame, up_axis)
     context = plan.context

@@ -98,3 +98,21 @@ def test_a_usd_reference_is_placed_in_the_edited_stage_s_units_and_up_axis(tmp_p
     points, _ = read_reference_mesh(reference, read_edit_input(stage_path, prim, require_selection=False))
     np.testing.assert_allclose(points.max(axis=0), [1.0, 1.0, 0.0], atol=1e-6)
     np.testing.assert_allclose(points.min(axis=0), [0.0, 0.0, 0.0], atol=1e-6)
+
+
+def test_cameras_stand_on_the_local_axis_the_transform_turns_up():
+    """A Z-up asset turned a quarter about X into a Y-up shot is Z up in its own points."""
+    from pxr import Gf
+
+    from magicclay.usd.read import EditInput
+
+    def local_up(stage_up, matrix):
+        edit_input = EditInput.__new__(EditInput)
+        edit_input.up_axis, edit_input.local_to_world = stage_up, matrix
+        return edit_input.local_up_axis
+
+    quarter = Gf.Matrix4d().SetRotate(Gf.Rotation(Gf.Vec3d(1, 0, 0), -90))
+    assert local_up("Y", Gf.Matrix4d(1.0)) == "Y" and local_up("Z", Gf.Matrix4d(1.0)) == "Z"
+    assert local_up("Y", quarter) == "Z" and local_up("Z", quarter.GetInverse()) == "Y"
+    assert local_up("Y", Gf.Matrix4d().SetRotate(Gf.Rotation(Gf.Vec3d(0, 1, 0), 40)) * Gf.Matrix4d().SetScale(3.0)) == "Y"
+    assert local_up("Y", Gf.Matrix4d().SetRotate(Gf.Rotation(Gf.Vec3d(0, 0, 1), 90))) == "Y", "X up: the stage's"
