@@ -9,6 +9,7 @@ import argparse
 import contextlib
 import json
 import logging
+import os
 import re
 import signal
 import sys
@@ -182,14 +183,17 @@ def _add_collect(sub) -> None:
 
 
 def _run_collect(args) -> int:
+    from magicclay.usd.atomic import temporary_path
     from magicclay.usd.variants import (VARIANT_SET, collect_candidates, contact_sheet_path, find_candidates, rank_by_quality,
                                         write_contact_sheet)
 
     candidates, skipped = find_candidates(args.candidates)
     candidates = rank_by_quality(candidates)
     sheet = contact_sheet_path(args.output)
-    result = collect_candidates(args.output, candidates, args.prim, notes={"contact_sheet": sheet.name, "skipped": skipped})
-    warnings = skipped + write_contact_sheet(sheet, candidates)
+    with temporary_path(sheet) as staged:  # drawn before the stage is written, moved in after it
+        warnings = skipped + write_contact_sheet(staged, candidates)
+        result = collect_candidates(args.output, candidates, args.prim, notes={"contact_sheet": sheet.name, "skipped": skipped})
+        os.replace(staged, sheet)
     for warning in warnings:
         print(f"magicclay-usd collect: warning: {warning}", file=sys.stderr)
     print(f"wrote {result.stage_path}: {result.model_path} variant set {VARIANT_SET} = {', '.join(result.variants)}; contact sheet {sheet}")
