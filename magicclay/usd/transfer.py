@@ -222,6 +222,15 @@ def parent_barycentrics(edit_input: EditInput, layout: OutputLayout) -> np.ndarr
     return weights
 
 
+def face_normals(points: np.ndarray, counts: np.ndarray, indices: np.ndarray, left_handed: bool = False) -> np.ndarray:
+    """(P, 3) outward unit normals of polygons wound as `left_handed` says (their fan triangles' area-weighted)."""
+    triangles, tri_face, _ = triangulate(counts, indices)
+    corners = points[triangles[:, OTHER_WINDING] if left_handed else triangles].astype(np.float64)
+    summed = np.zeros((len(counts), 3))
+    np.add.at(summed, tri_face, np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]))
+    return (summed / np.maximum(np.linalg.norm(summed, axis=1, keepdims=True), np.finfo(np.float64).tiny)).astype(np.float32)
+
+
 def vertex_normals(points: np.ndarray, counts: np.ndarray, indices: np.ndarray, left_handed: bool = False) -> np.ndarray:
     """(N, 3) area-weighted outward normals of polygons (fan-triangulated) wound as `left_handed`
     says, unit length, zero where unused."""

@@ -23,7 +23,7 @@ from magicclay.usd.bake import BakeResult
 from magicclay.usd.primvars import PrimvarData, vt_array, vt_int_array
 from magicclay.usd.read import BLENDSHAPE_PREFIX, INBETWEEN_SEPARATOR, PRIMVAR_PREFIX, SKIN_WEIGHTS, EditInput, flattened
 from magicclay.usd.skin import JOINT_INDICES, JOINT_WEIGHTS
-from magicclay.usd.transfer import OutputLayout, layout_output, parent_barycentrics, vertex_normals
+from magicclay.usd.transfer import OutputLayout, face_normals, layout_output, parent_barycentrics, vertex_normals
 
 NORMALS = "normals"
 POINT_INTERPOLATIONS = (UsdGeom.Tokens.vertex, UsdGeom.Tokens.varying)
@@ -223,6 +223,10 @@ def _author_normals(usd_mesh: UsdGeom.Mesh, context: _TransferContext, summary: 
             out = fresh[layout.indices]
             kept = context.corner_source >= 0
             out[kept] = values.reshape(-1, 3)[context.corner_source[kept]]
+        elif interpolation == UsdGeom.Tokens.uniform:
+            out = face_normals(layout.points, layout.counts, layout.indices, edit_input.left_handed)
+            kept = context.corner_source[np.cumsum(layout.counts) - layout.counts] >= 0
+            out[kept] = values.reshape(-1, 3)[layout.face_source[kept]]
         else:
             summary.warnings.append(f"normals with {interpolation} interpolation are kept as authored")
             continue

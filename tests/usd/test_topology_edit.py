@@ -139,6 +139,29 @@ def test_a_left_handed_mesh_keeps_its_winding_and_its_outward_normals(tmp_path):
     assert check_mesh(stage, prim) == []
 
 
+def test_uniform_normals_are_kept_on_kept_faces_and_made_for_new_ones(tmp_path):
+    from pxr import Vt
+
+    stage_path, prim = quad_stage(tmp_path)
+    asset = Usd.Stage.Open(str(stage_path.with_name("grid.asset.usdc")))
+    grid = UsdGeom.Mesh(asset.GetPrimAtPath(prim))
+    authored = np.tile([[0.0, 0.6, 0.8]], (16, 1)).astype(np.float32)  # tilted, to tell kept from made
+    grid.CreateNormalsAttr(Vt.Vec3fArray.FromNumpy(authored))
+    grid.SetNormalsInterpolation(UsdGeom.Tokens.uniform)
+    asset.GetRootLayer().Save()
+    edit_input = read_edit_input(stage_path, prim, require_selection=False)
+    edit_input.selected_faces[:] = False
+    edit_input.selected_faces[[5, 6]] = True
+    committed = commit_edit(stage_path, edit_input, split_selected(edit_input.surface_mesh(), edit_input.selected_triangles, offset=0.0), {}, "split")
+    stage = Usd.Stage.Open(str(committed.root_path))
+    mesh = UsdGeom.Mesh(stage.GetPrimAtPath(prim))
+    counts, normals = np.asarray(mesh.GetFaceVertexCountsAttr().Get()), np.asarray(mesh.GetNormalsAttr().Get())
+    assert len(normals) == len(counts) == 14 + 12
+    np.testing.assert_array_equal(normals[counts == 4], authored[:14])
+    np.testing.assert_allclose(normals[counts == 3], [[0.0, 0.0, 1.0]] * 12, atol=1e-6)
+    assert check_mesh(stage, prim) == []
+
+
 def test_triangle_ids_agree_with_and_without_flat_keys(monkeypatch):
     """Both ways of matching triangles (flat int64 keys, sorted rows for huge meshes) pair the
     same triangles: equal corners in the same cyclic order, in either list."""
