@@ -13,6 +13,7 @@ import torch
 
 from magicclay.errors import InputError
 from magicclay.mesh import SurfaceMesh
+from magicclay.usd.atomic import temporary_path
 
 # 2: the guidance's own state (an SDS generator) is saved too. 3: the NeuS variance has its own
 # optimizer group (`sdf_optim.variance_lr`).
@@ -53,10 +54,9 @@ def save_checkpoint(path: Path, state, config, guidances=()) -> None:
         "history": state.history.state_dict(),
         "guidance": [guidance.state_dict() for guidance in guidances],
     }
-    path.parent.mkdir(parents=True, exist_ok=True)
-    temp = path.with_name(f".{path.name}.partial")
-    torch.save(payload, temp)
-    os.replace(temp, path)
+    with temporary_path(path) as temp:  # removed if a second signal stops the save
+        torch.save(payload, temp)
+        os.replace(temp, path)
 
 
 def load_checkpoint(path: Path, state, config, guidances=()) -> None:
