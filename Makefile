@@ -6,6 +6,9 @@ TORCH_SPEC ?= torch==2.13.0
 # from a venv of its own (tests/interop, pipelines/blender/probe.py).
 BLENDER_SPEC ?= bpy==5.0.1
 BLENDER_VENV ?= .venv-blender
+# bpy 5.0 is built for Python 3.11 only, whichever Python runs the rest; without one the
+# Blender interop tests skip.
+BLENDER_PYTHON ?= $(shell command -v python3.11 2>/dev/null)
 # Intra-op threads for the demo: on a shared 2-core machine one thread is several times faster
 # than two (docs/benchmarks.md); raise it on a dedicated many-core box.
 THREADS ?= 1
@@ -29,10 +32,14 @@ $(STAMP): pyproject.toml Makefile
 	touch $(STAMP)
 
 $(BLENDER_STAMP): Makefile
-	$(PYTHON) -m venv $(BLENDER_VENV)
-	$(BLENDER_VENV)/bin/python -m pip install --quiet --upgrade pip
-	$(BLENDER_VENV)/bin/python -m pip install --quiet "$(BLENDER_SPEC)"
-	touch $(BLENDER_STAMP)
+	@if [ -z "$(BLENDER_PYTHON)" ]; then \
+		echo "no python3.11 for $(BLENDER_SPEC): the Blender interop tests will skip"; \
+	else \
+		$(BLENDER_PYTHON) -m venv $(BLENDER_VENV) && \
+		$(BLENDER_VENV)/bin/python -m pip install --quiet --upgrade pip && \
+		$(BLENDER_VENV)/bin/python -m pip install --quiet "$(BLENDER_SPEC)" && \
+		touch $(BLENDER_STAMP); \
+	fi
 
 demo: $(STAMP)
 	OMP_NUM_THREADS=$(THREADS) $(VENV)/bin/magicclay-usd demo --out magicclay-demo

@@ -16,6 +16,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterable
 
+import numpy as np
 import torch
 
 import magicclay.usd  # noqa: F401  (registers the schema before pxr's registry loads)
@@ -337,9 +338,13 @@ def _counts(edit_input: EditInput, mesh) -> dict:
 
 
 def _run_key(edit_input: EditInput, selection: str | None, recipe: GuidanceRecipe, config: EditConfig) -> str:
-    """Checkpoints belong to one exact run: same prim, selection, guidance and settings."""
+    """Checkpoints belong to one exact run: the same mesh (by content, wherever the stage lies),
+    prim, selection, guidance and settings."""
+    mesh = hashlib.sha256()
+    for array in (edit_input.points, edit_input.counts, edit_input.indices, edit_input.selected_faces):
+        mesh.update(np.ascontiguousarray(array).tobytes())
     key = json.dumps([edit_input.prim_path, selection, recipe.name, recipe.describe(), config.to_dict(),
-                      int(edit_input.selected_faces.sum())], sort_keys=True, default=str)
+                      mesh.hexdigest()], sort_keys=True, default=str)
     return hashlib.sha256(key.encode()).hexdigest()[:16]
 
 

@@ -313,10 +313,11 @@ def _reported(args, stage: Path, call: Callable[..., object]):
         recipe, options = _recipe(args), _edit_call(args)
         with cancel_on_signals() as cancel:
             report = call(recipe, cancel=cancel, **options).to_dict()
-    except Exception as exc:
+    except (Exception, KeyboardInterrupt) as exc:  # a second signal's KeyboardInterrupt is an interruption
         if args.json is not None:
-            failed = {"tool_version": __version__, "stage": str(stage), "seed": args.seed, "error": str(exc),
-                      "exit_code": getattr(exc, "exit_code", EXIT_BUG), "seconds": round(time.monotonic() - started, 3)}
+            code = EXIT_INTERRUPTED if isinstance(exc, KeyboardInterrupt) else getattr(exc, "exit_code", EXIT_BUG)
+            failed = {"tool_version": __version__, "stage": str(stage), "seed": args.seed, "error": str(exc) or type(exc).__name__,
+                      "exit_code": code, "seconds": round(time.monotonic() - started, 3)}
             if isinstance(exc, QualityGateError):
                 failed["quality"] = exc.figures
             write_report(args.json, failed)

@@ -77,6 +77,14 @@ parameterDefinitions:
       control: LINE_EDIT
       label: Guidance options
       groupLabel: Guidance
+  - name: Preset
+    type: STRING
+    default: ""
+    allowedValues: ["", draft, final]
+    description: 'A named schedule under Config, Iterations and Resolution (docs/cli.md): draft is 200 iterations at 64² with a CPU-sized field; final, the default when empty, the paper''s 10,000 at 512².'
+    userInterface:
+      control: DROPDOWN_LIST
+      groupLabel: Optimization
   - name: Iterations
     type: INT
     default: 0
@@ -153,7 +161,7 @@ steps:
             set -euo pipefail
             exe=$1 stage=$2 prim=$3 selection=$4 prompt=$5 model=$6 reference=$7
             iterations=$8 resolution=$9 config=${10} seed=${11} device=${12} out=${13}
-            guidance=${14} guidance_options=${15}
+            guidance=${14} guidance_options=${15} preset=${16}
             candidates="$out/candidates"
             args=(edit "$stage" --seed "$seed" --device "$device" --output "$candidates/seed-$seed.usda"
                   --json "$candidates/seed-$seed.json" --preview "$candidates/seed-$seed/")
@@ -169,6 +177,8 @@ steps:
               done
             elif [[ -n $guidance_options ]]; then
               echo "magicclay wedge: GuidanceOptions needs Guidance" >&2; exit 2
+            elif [[ -n $model && -z $prompt ]]; then
+              echo "magicclay wedge: ModelDir needs Prompt" >&2; exit 2
             elif [[ -n $prompt && -n $reference ]]; then
               echo "magicclay wedge: set Prompt or ReferencePath, not both" >&2; exit 2
             elif [[ -n $prompt && -n $model ]]; then
@@ -182,6 +192,7 @@ steps:
             fi
             [[ -n $prim ]] && args+=(--prim "$prim")
             [[ -n $selection ]] && args+=(--selection "$selection")
+            [[ -n $preset ]] && args+=(--preset "$preset")
             (( iterations > 0 )) && args+=(--iterations "$iterations")
             (( resolution > 0 )) && args+=(--resolution "$resolution")
             [[ -n $config ]] && args+=(--config "$config")
@@ -210,6 +221,7 @@ steps:
             - "{{Param.OutputDir}}"
             - "{{Param.Guidance}}"
             - "{{Param.GuidanceOptions}}"
+            - "{{Param.Preset}}"
           # SIGTERM first: magicclay-usd checkpoints and exits 4, and the retry resumes.
           cancelation:
             mode: NOTIFY_THEN_TERMINATE

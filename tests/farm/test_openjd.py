@@ -67,7 +67,7 @@ def test_job_parameters_become_exact_arguments(tmp_path):
     prompt = tricky_prompt(tmp_path)
     params = job_params(
         StagePath=tmp_path / "shot.usda", Prim="/Spot/Mesh", Selection="head", Prompt=prompt,
-        ModelDir=tmp_path / "model", Iterations=7, Resolution=64, Config=tmp_path / "fast.toml", Seeds="2,5", Device="cpu",
+        ModelDir=tmp_path / "model", Preset="draft", Iterations=7, Resolution=64, Config=tmp_path / "fast.toml", Seeds="2,5", Device="cpu",
         OutputDir=out, MagicClayUsd=script,
     )
     result = openjd("run", str(TEMPLATE), *params)
@@ -82,7 +82,7 @@ def test_job_parameters_become_exact_arguments(tmp_path):
             "edit", str(tmp_path / "shot.usda"), "--seed", str(seed), "--device", "cpu",
             "--output", f"{out}/candidates/seed-{seed}.usda", "--json", f"{out}/candidates/seed-{seed}.json",
             "--preview", f"{out}/candidates/seed-{seed}/", "--prompt", prompt, "--model", str(tmp_path / "model"),
-            "--prim", "/Spot/Mesh", "--selection", "head", "--iterations", "7", "--resolution", "64",
+            "--prim", "/Spot/Mesh", "--selection", "head", "--preset", "draft", "--iterations", "7", "--resolution", "64",
             "--config", str(tmp_path / "fast.toml"), "--resume",
         ]
 
@@ -97,7 +97,7 @@ def test_defaults_leave_optional_options_to_the_tool(tmp_path):
     first = next(c for c in calls if c[0] == "edit")
     assert first[first.index("--device") + 1] == "auto"
     assert first[-3:] == ["--reference", str(tmp_path / "target.usda"), "--resume"]
-    assert not {"--prim", "--selection", "--iterations", "--resolution", "--config", "--prompt", "--model"} & set(first)
+    assert not {"--prim", "--selection", "--preset", "--iterations", "--resolution", "--config", "--prompt", "--model"} & set(first)
     assert calls[-1] == ["collect", f"{out}/collected.usda", "--candidates", f"{out}/candidates"]
 
 
@@ -130,6 +130,7 @@ def test_a_prompt_without_a_model_folder_takes_the_bundled_prior(tmp_path):
         ({"Guidance": "studio-clay", "ReferencePath": "/tmp/target.usda"}, "Guidance takes no ModelDir or ReferencePath"),
         ({"GuidanceOptions": "strength=2"}, "GuidanceOptions needs Guidance"),
         ({"Prompt": "horns", "ReferencePath": "/tmp/target.usda"}, "set Prompt or ReferencePath, not both"),
+        ({"ModelDir": "/tmp/model", "ReferencePath": "/tmp/target.usda"}, "ModelDir needs Prompt"),
     ],
 )
 def test_unusable_guidance_fails_before_any_edit(tmp_path, guidance, message):
