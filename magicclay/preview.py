@@ -14,7 +14,6 @@ from magicclay.hybrid.events import LossHistory
 from magicclay.hybrid.loop import KeptTexture
 from magicclay.hybrid.normalize import Normalization
 from magicclay.mesh import SurfaceMesh
-from magicclay.usd.atomic import write_bytes
 from magicclay.mesh.geometry import face_areas
 from magicclay.render.camera import cameras_along, cone_directions, orbit_cameras
 from magicclay.render.mesh_renderer import render_mesh
@@ -110,6 +109,8 @@ def loss_plot(history: LossHistory, path: Path) -> None:
 
     matplotlib.use("Agg")
     from matplotlib import pyplot as plt
+
+    from magicclay.usd.atomic import write_bytes
 
     figure, (losses_axis, faces_axis) = plt.subplots(2, 1, figsize=(8, 6), sharex=True, height_ratios=(3, 1))
     for name, values in history.terms.items():

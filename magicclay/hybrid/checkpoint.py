@@ -7,13 +7,13 @@ weights_only=True, so a checkpoint cannot run code.
 from __future__ import annotations
 
 import os
+import tempfile
 from pathlib import Path
 
 import torch
 
 from magicclay.errors import InputError
 from magicclay.mesh import SurfaceMesh
-from magicclay.usd.atomic import temporary_path
 
 # 2: the guidance's own state (an SDS generator) is saved too. 3: the NeuS variance has its own
 # optimizer group (`sdf_optim.variance_lr`).
@@ -54,9 +54,14 @@ def save_checkpoint(path: Path, state, config, guidances=()) -> None:
         "history": state.history.state_dict(),
         "guidance": [guidance.state_dict() for guidance in guidances],
     }
-    with temporary_path(path) as temp:  # removed if a second signal stops the save
+    path.parent.mkdir(parents=True, exist_ok=True)
+    handle, temp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    os.close(handle)
+    try:  # a second signal that stops the save leaves no partial file behind
         torch.save(payload, temp)
         os.replace(temp, path)
+    finally:
+        Path(temp).unlink(missing_ok=True)
 
 
 def load_checkpoint(path: Path, state, config, guidances=()) -> None:
