@@ -11,6 +11,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 from pxr import Usd
 
@@ -163,3 +164,24 @@ def test_importing_magicclay_stays_light():
     result = _child("-c", "import sys, magicclay; assert magicclay.__version__; "
                           "print(sorted(m for m in ('torch', 'pxr', 'magicclay.api') if m in sys.modules))")
     assert result.returncode == 0 and result.stdout.strip() == "[]", result.stderr[-2000:]
+
+
+def test_a_checkpoint_belongs_to_one_mesh_wherever_its_stage_lies(tmp_path):
+    """The run key holds the mesh's content: another mesh with the same settings must not resume
+    this one's checkpoint, and the same stage copied elsewhere (a farm's job attachments) may."""
+    import shutil
+
+    from magicclay.api import _run_key
+    from magicclay.usd.read import read_edit_input
+    from tests.usd.helpers import spot_stage
+
+    stage_path, prim = spot_stage(tmp_path / "a")
+    shutil.copytree(tmp_path / "a", tmp_path / "b")
+    from magicclay.demo import write_target
+
+    recipe, config = reference(write_target(tmp_path / "target.obj")), tiny_config()
+    keys = [_run_key(read_edit_input(folder / stage_path.name, prim, require_selection=False), None, recipe, config)
+            for folder in (tmp_path / "a", tmp_path / "b")]
+    moved = read_edit_input(stage_path, prim, require_selection=False)
+    moved.points = moved.points + np.float32(1.0)
+    assert keys[0] == keys[1] != _run_key(moved, None, recipe, config)
