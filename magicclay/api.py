@@ -139,8 +139,9 @@ def edit(
     job = _Job(recipe, config, stage_path, output or (shot[0] if shot is not None else stage_path), output, selection,
                list(events), cancel, resume, label, bake or BakeOptions(), Path(preview) if preview is not None else None)
     check_history_outputs(job.root_path, job.output)
-    if job.preview is not None:
+    if job.preview is not None:  # the previews are staged beside it, in its parent
         check_writable_folder(job.preview, "--preview")
+        check_writable_folder(job.preview.parent, "--preview")
     with stage_lock(job.root_path):
         if shot is not None:  # an earlier edit made the shot root, or one that held the lock just did
             stage, job.output = (open_stage(shot[0]), None) if shot[0].exists() else (stage, shot[0])

@@ -308,8 +308,9 @@ def _reported(args, stage: Path, call: Callable[..., object]):
     from magicclay.api import write_report
 
     started = time.monotonic()
-    _check_report_files(args)
+    _check_report_file("--json", args.json)  # the failure report goes there: it must be writable first
     try:
+        _check_report_file("--log", args.log)
         recipe, options = _recipe(args), _edit_call(args)
         with cancel_on_signals() as cancel:
             report = call(recipe, cancel=cancel, **options).to_dict()
@@ -327,18 +328,17 @@ def _reported(args, stage: Path, call: Callable[..., object]):
     return report
 
 
-def _check_report_files(args) -> None:
-    """--json and --log must be files in writable folders before any work: the report of a
-    failure goes to --json too, and the log is appended to from the first iteration."""
+def _check_report_file(option: str, path: Path | None) -> None:
+    """`path` (--json, --log) must be a file in a writable folder before any work: the log is
+    appended to from the first iteration, the report written at the end."""
     from magicclay.usd.atomic import check_writable_file, check_writable_folder
 
-    for option, path in (("--json", args.json), ("--log", args.log)):
-        if path is None:
-            continue
-        if path.is_dir():
-            raise InputError(f"{option} {path}: is a folder, not a file")
-        check_writable_folder(path.parent, option)
-        check_writable_file(path, option)
+    if path is None:
+        return
+    if path.is_dir():
+        raise InputError(f"{option} {path}: is a folder, not a file")
+    check_writable_folder(path.parent, option)
+    check_writable_file(path, option)
 
 
 def _run_edit(args) -> int:

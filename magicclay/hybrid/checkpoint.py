@@ -7,7 +7,7 @@ weights_only=True, so a checkpoint cannot run code.
 from __future__ import annotations
 
 import os
-import tempfile
+import secrets
 from pathlib import Path
 
 import torch
@@ -55,8 +55,9 @@ def save_checkpoint(path: Path, state, config, guidances=()) -> None:
         "guidance": [guidance.state_dict() for guidance in guidances],
     }
     path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    os.close(handle)
+    # A name of its own opened as any file is (the umask's mode: mkstemp's 0600 would hide it
+    # from a farm's other users, who resume it).
+    temp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}")
     try:  # a second signal that stops the save leaves no partial file behind
         torch.save(payload, temp)
         os.replace(temp, path)

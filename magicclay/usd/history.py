@@ -145,6 +145,7 @@ def check_history_outputs(root_path: Path, output: Path | None) -> None:
     if output is not None:
         check_layer_suffix(output)
         check_writable_folder(output.parent, "--output")
+        check_writable_file(output, "--output")
     else:
         check_writable_file(root_path, "the root layer", "; pass --output SHOT.usda")
     check_writable_folder(history_folder(root_path), "history")
@@ -170,11 +171,16 @@ def _root_refusal(stage: Usd.Stage, prim_path: str) -> str | None:
 
 def edited_prims(stage: Usd.Stage, prim_path: str) -> list[str]:
     """The prims an edit of the mesh `prim_path` may author: the mesh (its subsets under it), its
-    bound material (the texture's file and the new faces' bindings) and its blend shapes."""
+    bound material and the texture shader the bake retargets (which may lie outside it), and
+    its blend shapes."""
+    from magicclay.usd.shading import find_diffuse_texture
+
     prim = stage.GetPrimAtPath(prim_path)
     material, _ = UsdShade.MaterialBindingAPI(prim).ComputeBoundMaterial()
+    texture = find_diffuse_texture(stage, str(material.GetPath())) if material else None
     shapes = UsdSkel.BindingAPI(prim).GetBlendShapeTargetsRel()
-    return [prim_path, *([str(material.GetPath())] if material else []), *(str(p) for p in (shapes.GetTargets() if shapes else []))]
+    return [prim_path, *([str(material.GetPath())] if material else []), *([texture.shader_path] if texture else []),
+            *(str(p) for p in (shapes.GetTargets() if shapes else []))]
 
 
 def default_shot(stage: Usd.Stage, prim_path: str) -> tuple[Path, str] | None:

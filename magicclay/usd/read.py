@@ -321,8 +321,9 @@ def _read_blend_shapes(mesh: UsdGeom.Mesh, num_points: int) -> list[BlendShapeDa
         rows = np.asarray(point_indices, dtype=np.int64) if point_indices else np.arange(len(offsets))
         if rows.size and rows.max() >= num_points:
             raise InputError(f"{target}: pointIndices reach past the mesh's {num_points} points")
-        inbetweens = {inbetween.GetAttr().GetBaseName(): _dense_offsets(f"{target} {inbetween.GetAttr().GetName()}", inbetween.GetOffsets(), rows, num_points)
-                      for inbetween in shape.GetInbetweens()}
+        inbetweens = {inbetween.GetAttr().GetBaseName(): _dense_offsets(str(inbetween.GetAttr().GetPath()),
+                                                                         inbetween.GetAttr().Get(STATIC_TIME), rows, num_points)
+                      for inbetween in shape.GetInbetweens() if inbetween.GetAttr().HasValue()}
         shapes.append(BlendShapeData(str(target), _dense_offsets(str(target), offsets, rows, num_points), inbetweens))
     return shapes
 

@@ -286,8 +286,9 @@ def _author_blend_shapes(stage: Usd.Stage, context: _TransferContext, summary: W
         blend.GetOffsetsAttr().Set(Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(dense[BLENDSHAPE_PREFIX + shape.path][moved])))
         blend.GetPointIndicesAttr().Set(vt_int_array(moved))
         normal_offsets = [blend.GetNormalOffsetsAttr()]
-        for inbetween in blend.GetInbetweens():
-            name = f"{BLENDSHAPE_PREFIX}{shape.path}{INBETWEEN_SEPARATOR}{inbetween.GetAttr().GetBaseName()}"
+        for inbetween_name in shape.inbetweens:
+            inbetween = blend.GetInbetween(inbetween_name)
+            name = f"{BLENDSHAPE_PREFIX}{shape.path}{INBETWEEN_SEPARATOR}{inbetween_name}"
             inbetween.SetOffsets(Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(dense[name][moved])))
             normal_offsets.append(inbetween.GetNormalOffsetsAttr())
         for attribute in normal_offsets:

@@ -155,15 +155,19 @@ def test_generate_from_a_sphere(tmp_path, tiny_toml, demo_stage):
     (lambda t: ["--json", str(t / "a-folder")], "--json"),
     (lambda t: ["--log", str(t / "no" / "such" / "a-file") + "/x"], None),
     (lambda t: ["--output", str(t / "out" / "shot.txt")], "must end in .usda, .usdc or .usd"),
+    (lambda t: ["--output", str(t / "read-only.usda")], "--output is read-only"),
     (lambda t: ["--resolution", "0"], "--resolution 0: must be at least 8"),
     (lambda t: ["--texture-resolution", "0"], "--texture-resolution 0: must be at least 1"),
-], ids=["preview-is-a-file", "json-is-a-folder", "log-in-a-file", "output-suffix", "resolution", "texture-resolution"])
+], ids=["preview-is-a-file", "json-is-a-folder", "log-in-a-file", "output-suffix", "output-read-only", "resolution",
+        "texture-resolution"])
 def test_unwritable_outputs_and_bad_sizes_fail_before_any_work(tmp_path, tiny_toml, demo_stage, capsys, flags, expected):
     """Checked up front: found only when writing, they failed after the root layer had taken the edit."""
     stage, _, target = demo_stage
     (tmp_path / "a-file").write_text("")
     (tmp_path / "a-folder").mkdir()
     (tmp_path / "no").write_text("")
+    (tmp_path / "read-only.usda").write_text("#usda 1.0\n")
+    (tmp_path / "read-only.usda").chmod(0o444)
     before = sorted((str(p), p.stat().st_mtime_ns) for p in tmp_path.rglob("*"))
     assert main(["edit", str(stage), "--reference", str(target), "--config", str(tiny_toml), *flags(tmp_path)]) == 2
     err = capsys.readouterr().err.strip()

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 import signal
 
 import pytest
@@ -183,6 +185,10 @@ def test_interrupt_then_resume_matches_uninterrupted(tmp_path):
     with pytest.raises(Interrupted) as stopped:
         run(cap_input(), _reference_guidance(), config, [at], checkpoint_path=checkpoint, cancel=at.cancel)
     assert stopped.value.checkpoint == checkpoint and checkpoint.exists()
+    umask = os.umask(0)
+    os.umask(umask)
+    assert checkpoint.stat().st_mode & 0o777 == 0o666 & ~umask, "readable by the farm's other users, who resume it"
+    assert [p.name for p in tmp_path.iterdir()] == ["run.pt"], "no temporary file left"
     resumed = run(cap_input(), _reference_guidance(), config, checkpoint_path=checkpoint, resume=True)
     assert torch.equal(resumed.mesh.vertices, straight.mesh.vertices)
     assert torch.equal(resumed.mesh.faces, straight.mesh.faces)
