@@ -70,6 +70,19 @@ def split_selected(mesh: SurfaceMesh, selected_triangles: np.ndarray, offset: fl
     )
 
 
+def commit_split(stage_path: Path, prim: str, faces, offset: float = SPLIT_OFFSET):
+    """(the stage's edit input with only `faces` selected, the edit committed in place that
+    splits each of their triangles 1->3, `split_selected`)."""
+    from magicclay.usd.commit import commit_edit
+    from magicclay.usd.read import read_edit_input
+
+    edit_input = read_edit_input(stage_path, prim, require_selection=False)
+    edit_input.selected_faces[:] = False
+    edit_input.selected_faces[faces] = True
+    edited = split_selected(edit_input.surface_mesh(), edit_input.selected_triangles, offset)
+    return edit_input, commit_edit(stage_path, edit_input, edited, {}, "split")
+
+
 def folder_digest(folder: Path) -> dict[str, str]:
     """Path -> sha256 of every file below `folder` (to prove a failed command changed nothing)."""
     return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(folder.rglob("*")) if p.is_file()}

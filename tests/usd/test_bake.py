@@ -20,8 +20,8 @@ from magicclay.usd.shading import frozen_texture
 from magicclay.usd.skin import skinned_points
 from magicclay.usd.validate import check_mesh, validation_errors
 from tests.conftest import shared_data
-from tests.usd.helpers import (BLEND_MOVED_POINTS, BLEND_SELECTED_FACES, CESIUM_MAN, blend_shape_stage, indexed_skin_stage, quad_stage, rigid_stage,
-                               spot_stage, split_selected)
+from tests.usd.helpers import (BLEND_MOVED_POINTS, BLEND_SELECTED_FACES, CESIUM_MAN, blend_shape_stage, commit_split, indexed_skin_stage,
+                               quad_stage, rigid_stage, spot_stage, split_selected)
 
 TILE_RESOLUTION = 256
 SMALL_TILE = 64
@@ -297,11 +297,9 @@ def dense_offsets(stage: Usd.Stage, shape_path: str, num_points: int) -> np.ndar
 
 def test_blend_shape_follows_the_split(tmp_path):
     stage_path, prim, shape_path = blend_shape_stage(tmp_path)
-    edit_input = read_edit_input(stage_path, prim, require_selection=False)
-    edit_input.selected_faces[:] = False
-    edit_input.selected_faces[BLEND_SELECTED_FACES] = True
-    before = dense_offsets(Usd.Stage.Open(str(stage_path)), shape_path, len(edit_input.points))
-    committed = commit_edit(stage_path, edit_input, split_selected(edit_input.surface_mesh(), edit_input.selected_triangles), {}, "split")
+    source = Usd.Stage.Open(str(stage_path))
+    before = dense_offsets(source, shape_path, len(UsdGeom.Mesh(source.GetPrimAtPath(prim)).GetPointsAttr().Get()))
+    edit_input, committed = commit_split(stage_path, prim, BLEND_SELECTED_FACES)
     stage = Usd.Stage.Open(str(committed.root_path))
     mesh = UsdGeom.Mesh(stage.GetPrimAtPath(prim))
     num_points = len(mesh.GetPointsAttr().Get())
@@ -330,10 +328,7 @@ def test_inbetweens_follow_their_shape_s_points(tmp_path):
     shape = UsdSkel.BlendShape(asset.GetPrimAtPath(shape_path))
     shape.CreateInbetween("half").SetOffsets(Vt.Vec3fArray.FromNumpy(0.5 * np.asarray(shape.GetOffsetsAttr().Get())))
     asset.GetRootLayer().Save()
-    edit_input = read_edit_input(stage_path, prim, require_selection=False)
-    edit_input.selected_faces[:] = False
-    edit_input.selected_faces[BLEND_SELECTED_FACES] = True
-    committed = commit_edit(stage_path, edit_input, split_selected(edit_input.surface_mesh(), edit_input.selected_triangles), {}, "split")
+    edit_input, committed = commit_split(stage_path, prim, BLEND_SELECTED_FACES)
     stage = Usd.Stage.Open(str(committed.root_path))
     shape = UsdSkel.BlendShape(stage.GetPrimAtPath(shape_path))
     point_indices = np.asarray(shape.GetPointIndicesAttr().Get())
@@ -346,10 +341,7 @@ def test_inbetweens_follow_their_shape_s_points(tmp_path):
 def test_rigid_binding_stays_constant_through_a_split(tmp_path):
     """Constant joint influences (every point on one joint) cover the new points too."""
     stage_path, prim = rigid_stage(tmp_path)
-    edit_input = read_edit_input(stage_path, prim, require_selection=False)
-    edit_input.selected_faces[:] = False
-    edit_input.selected_faces[BLEND_SELECTED_FACES] = True
-    committed = commit_edit(stage_path, edit_input, split_selected(edit_input.surface_mesh(), edit_input.selected_triangles), {}, "split")
+    edit_input, committed = commit_split(stage_path, prim, BLEND_SELECTED_FACES)
     stage = Usd.Stage.Open(str(committed.root_path))
     binding = UsdSkel.BindingAPI(stage.GetPrimAtPath(prim))
     for primvar in (binding.GetJointIndicesPrimvar(), binding.GetJointWeightsPrimvar()):
@@ -364,12 +356,9 @@ def test_rigid_binding_stays_constant_through_a_split(tmp_path):
 def test_indexed_influences_are_flattened_with_their_indices_blocked(tmp_path):
     """The edit authors the influences flattened: the input's indices must not apply to them."""
     stage_path, prim = indexed_skin_stage(tmp_path)
-    edit_input = read_edit_input(stage_path, prim, require_selection=False)
-    edit_input.selected_faces[:] = False
-    edit_input.selected_faces[BLEND_SELECTED_FACES] = True
     source = Usd.Stage.Open(str(stage_path))
     before = np.asarray(UsdSkel.BindingAPI(source.GetPrimAtPath(prim)).GetJointIndicesPrimvar().ComputeFlattened())
-    committed = commit_edit(stage_path, edit_input, split_selected(edit_input.surface_mesh(), edit_input.selected_triangles), {}, "split")
+    edit_input, committed = commit_split(stage_path, prim, BLEND_SELECTED_FACES)
     stage = Usd.Stage.Open(str(committed.root_path))
     binding = UsdSkel.BindingAPI(stage.GetPrimAtPath(prim))
     after = np.asarray(binding.GetJointIndicesPrimvar().ComputeFlattened())

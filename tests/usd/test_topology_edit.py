@@ -12,7 +12,7 @@ from magicclay.usd.selection import faces_in_sphere
 from magicclay.usd.skin import skinned_points
 from magicclay.usd.validate import check_mesh, validation_errors
 from tests.conftest import shared_data
-from tests.usd.helpers import CESIUM_MAN, quad_stage, split_selected
+from tests.usd.helpers import CESIUM_MAN, commit_split, quad_stage, split_selected
 
 SKIN_TIMES = (1.0, 24.0, 48.0)
 TORSO_CENTRE = np.array([0.0, 0.0, 1.0])
@@ -63,10 +63,7 @@ def test_split_edit_keeps_frozen_points_bit_identical(cesium_split):
 
 def test_quads_outside_selection_stay_quads(tmp_path):
     stage_path, prim = quad_stage(tmp_path)
-    edit_input = read_edit_input(stage_path, prim, require_selection=False)
-    edit_input.selected_faces[:] = False
-    edit_input.selected_faces[[5, 6]] = True
-    committed = commit_edit(stage_path, edit_input, split_selected(edit_input.surface_mesh(), edit_input.selected_triangles), {}, "split")
+    edit_input, committed = commit_split(stage_path, prim, [5, 6])
     stage = Usd.Stage.Open(str(committed.root_path))
     mesh = UsdGeom.Mesh(stage.GetPrimAtPath(prim))
     counts = np.asarray(mesh.GetFaceVertexCountsAttr().Get())
@@ -91,10 +88,7 @@ def test_new_points_take_a_parent_point_s_id_not_an_average(tmp_path):
     ids = UsdGeom.PrimvarsAPI(asset.GetPrimAtPath(prim)).CreatePrimvar("partId", Sdf.ValueTypeNames.IntArray, UsdGeom.Tokens.vertex)
     ids.Set(list(range(0, 7 * 25, 7)))
     asset.GetRootLayer().Save()
-    edit_input = read_edit_input(stage_path, prim, require_selection=False)
-    edit_input.selected_faces[:] = False
-    edit_input.selected_faces[[5, 6]] = True
-    committed = commit_edit(stage_path, edit_input, split_selected(edit_input.surface_mesh(), edit_input.selected_triangles), {}, "split")
+    edit_input, committed = commit_split(stage_path, prim, [5, 6])
     stage = Usd.Stage.Open(str(committed.root_path))
     mesh = UsdGeom.Mesh(stage.GetPrimAtPath(prim))
     written = np.asarray(UsdGeom.PrimvarsAPI(mesh).GetPrimvar("partId").Get())
@@ -122,12 +116,9 @@ def test_a_left_handed_mesh_keeps_its_winding_and_its_outward_normals(tmp_path):
     grid.CreateNormalsAttr(Vt.Vec3fArray([(0.0, 0.0, 1.0)] * 25))
     grid.SetNormalsInterpolation(UsdGeom.Tokens.vertex)
     asset.GetRootLayer().Save()
-    edit_input = read_edit_input(stage_path, prim, require_selection=False)
+    edit_input, committed = commit_split(stage_path, prim, [5, 6], offset=0.0)
     corners = edit_input.points[edit_input.triangles]
     assert (np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])[:, 2] > 0).all(), "outward triangles"
-    edit_input.selected_faces[:] = False
-    edit_input.selected_faces[[5, 6]] = True
-    committed = commit_edit(stage_path, edit_input, split_selected(edit_input.surface_mesh(), edit_input.selected_triangles, offset=0.0), {}, "split")
     stage = Usd.Stage.Open(str(committed.root_path))
     mesh = UsdGeom.Mesh(stage.GetPrimAtPath(prim))
     points, normals = np.asarray(mesh.GetPointsAttr().Get()), np.asarray(mesh.GetNormalsAttr().Get())
@@ -149,10 +140,7 @@ def test_uniform_normals_are_kept_on_kept_faces_and_made_for_new_ones(tmp_path):
     grid.CreateNormalsAttr(Vt.Vec3fArray.FromNumpy(authored))
     grid.SetNormalsInterpolation(UsdGeom.Tokens.uniform)
     asset.GetRootLayer().Save()
-    edit_input = read_edit_input(stage_path, prim, require_selection=False)
-    edit_input.selected_faces[:] = False
-    edit_input.selected_faces[[5, 6]] = True
-    committed = commit_edit(stage_path, edit_input, split_selected(edit_input.surface_mesh(), edit_input.selected_triangles, offset=0.0), {}, "split")
+    edit_input, committed = commit_split(stage_path, prim, [5, 6], offset=0.0)
     stage = Usd.Stage.Open(str(committed.root_path))
     mesh = UsdGeom.Mesh(stage.GetPrimAtPath(prim))
     counts, normals = np.asarray(mesh.GetFaceVertexCountsAttr().Get()), np.asarray(mesh.GetNormalsAttr().Get())
