@@ -62,7 +62,7 @@ def save_checkpoint(path: Path, state, config, guidances=()) -> None:
         torch.save(payload, temp)
         os.replace(temp, path)
     finally:
-        Path(temp).unlink(missing_ok=True)
+        temp.unlink(missing_ok=True)
 
 
 def load_checkpoint(path: Path, state, config, guidances=()) -> None:

@@ -45,11 +45,13 @@ class BlendShapeData:
     offsets: np.ndarray
     inbetweens: dict[str, np.ndarray] = field(default_factory=dict)
 
+    def column(self, inbetween: str | None = None) -> str:
+        """The attribute column of the shape's offsets, or of its inbetween `inbetween`'s."""
+        return BLENDSHAPE_PREFIX + self.path + ("" if inbetween is None else INBETWEEN_SEPARATOR + inbetween)
+
     def columns(self) -> dict[str, np.ndarray]:
         """Attribute column name -> dense offsets, the shape's and each inbetween's."""
-        columns = {BLENDSHAPE_PREFIX + self.path: self.offsets}
-        columns.update({f"{BLENDSHAPE_PREFIX}{self.path}{INBETWEEN_SEPARATOR}{name}": offsets for name, offsets in self.inbetweens.items()})
-        return columns
+        return {self.column(): self.offsets, **{self.column(name): offsets for name, offsets in self.inbetweens.items()}}
 
 
 @dataclass

@@ -14,6 +14,7 @@ import torch
 
 from magicclay.errors import OptimizationError
 from magicclay.mesh import SurfaceMesh
+from magicclay.mesh.geometry import face_area_normals, normalize
 from magicclay.mesh.geometry import vertex_normals as mesh_vertex_normals
 from magicclay.usd.read import OTHER_WINDING, SOURCE_INDEX, SOURCE_TRIANGLE, EditInput, first_points, triangulate
 
@@ -222,20 +223,21 @@ def parent_barycentrics(edit_input: EditInput, layout: OutputLayout) -> np.ndarr
     return weights
 
 
+def _outward_triangles(counts: np.ndarray, indices: np.ndarray, left_handed: bool) -> tuple[torch.Tensor, torch.Tensor]:
+    """(the polygons' fan triangles (T, 3) wound counter-clockwise seen from outside, each one's polygon (T,))."""
+    triangles, tri_face, _ = triangulate(counts, indices)
+    return torch.from_numpy(triangles[:, OTHER_WINDING] if left_handed else triangles), torch.from_numpy(tri_face)
+
+
 def face_normals(points: np.ndarray, counts: np.ndarray, indices: np.ndarray, left_handed: bool = False) -> np.ndarray:
     """(P, 3) outward unit normals of polygons wound as `left_handed` says (their fan triangles' area-weighted)."""
-    triangles, tri_face, _ = triangulate(counts, indices)
-    corners = points[triangles[:, OTHER_WINDING] if left_handed else triangles].astype(np.float64)
-    summed = np.zeros((len(counts), 3))
-    np.add.at(summed, tri_face, np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]))
-    return (summed / np.maximum(np.linalg.norm(summed, axis=1, keepdims=True), np.finfo(np.float64).tiny)).astype(np.float32)
+    triangles, tri_face = _outward_triangles(counts, indices, left_handed)
+    weighted = face_area_normals(torch.from_numpy(points.astype(np.float64)), triangles)
+    return normalize(torch.zeros((len(counts), 3), dtype=weighted.dtype).index_add(0, tri_face, weighted)).numpy().astype(np.float32)
 
 
 def vertex_normals(points: np.ndarray, counts: np.ndarray, indices: np.ndarray, left_handed: bool = False) -> np.ndarray:
     """(N, 3) area-weighted outward normals of polygons (fan-triangulated) wound as `left_handed`
     says, unit length, zero where unused."""
-    triangles, _, _ = triangulate(counts, indices)
-    if left_handed:
-        triangles = triangles[:, OTHER_WINDING]
-    normals = mesh_vertex_normals(torch.from_numpy(points.astype(np.float64)), torch.from_numpy(triangles))
-    return normals.numpy().astype(np.float32)
+    triangles, _ = _outward_triangles(counts, indices, left_handed)
+    return mesh_vertex_normals(torch.from_numpy(points.astype(np.float64)), triangles).numpy().astype(np.float32)

@@ -21,7 +21,7 @@ from magicclay.mesh import SurfaceMesh
 from magicclay.mesh.attributes import resparsify_weights
 from magicclay.usd.bake import BakeResult
 from magicclay.usd.primvars import PrimvarData, vt_array, vt_int_array
-from magicclay.usd.read import BLENDSHAPE_PREFIX, INBETWEEN_SEPARATOR, PRIMVAR_PREFIX, SKIN_WEIGHTS, EditInput, flattened
+from magicclay.usd.read import PRIMVAR_PREFIX, SKIN_WEIGHTS, EditInput, flattened
 from magicclay.usd.skin import JOINT_INDICES, JOINT_WEIGHTS
 from magicclay.usd.transfer import OutputLayout, face_normals, layout_output, parent_barycentrics, vertex_normals
 
@@ -283,13 +283,12 @@ def _author_blend_shapes(stage: Usd.Stage, context: _TransferContext, summary: W
                 dense[name][~kept] = context.column(name)
         moved = np.flatnonzero(np.any([np.abs(d).max(axis=1) > 0 for d in dense.values()], axis=0))
         blend = UsdSkel.BlendShape(stage.GetPrimAtPath(shape.path))
-        blend.GetOffsetsAttr().Set(Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(dense[BLENDSHAPE_PREFIX + shape.path][moved])))
+        blend.GetOffsetsAttr().Set(Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(dense[shape.column()][moved])))
         blend.GetPointIndicesAttr().Set(vt_int_array(moved))
         normal_offsets = [blend.GetNormalOffsetsAttr()]
-        for inbetween_name in shape.inbetweens:
-            inbetween = blend.GetInbetween(inbetween_name)
-            name = f"{BLENDSHAPE_PREFIX}{shape.path}{INBETWEEN_SEPARATOR}{inbetween_name}"
-            inbetween.SetOffsets(Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(dense[name][moved])))
+        for name in shape.inbetweens:
+            inbetween = blend.GetInbetween(name)
+            inbetween.SetOffsets(Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(dense[shape.column(name)][moved])))
             normal_offsets.append(inbetween.GetNormalOffsetsAttr())
         for attribute in normal_offsets:
             if attribute and attribute.HasAuthoredValue():
