@@ -146,7 +146,9 @@ def edit(
         if shot is not None:  # an earlier edit made the shot root, or one that held the lock just did
             stage, job.output = (open_stage(shot[0]), None) if shot[0].exists() else (stage, shot[0])
         stage.Reload()  # an edit that held the lock may have stacked a layer meanwhile
-        report = _run_job(job, stage, read_edit_input(stage, prim_path, selection, with_texture=True))
+        edit_input = read_edit_input(stage, prim_path, selection, with_texture=True, levels=config.subdivision.levels,
+                                     limit=config.subdivision.limit)
+        report = _run_job(job, stage, edit_input)
     report.seconds = round(time.monotonic() - started, 3)
     write_report(report.layer.with_suffix(".json"), report.to_dict())  # beside the layer, for usdview
     return report
@@ -265,11 +267,12 @@ def _run_job(job: _Job, stage: Usd.Stage, edit_input: EditInput) -> EditReport:
                             texture_resolution=bake.texture_resolution, colors=bake.colors,
                             transfer_from=texture if bake.texture_transfer else None)
     quality = measure_quality(result.mesh, edit_input.surface_mesh()).to_dict()
-    counts = _counts(edit_input, result.mesh)
+    written = result.cage if result.cage is not None else result.mesh  # a cage's polygons, not its limit surface
+    counts = _counts(edit_input, written)
     with temporary_folder(job.preview) as staged:
         # Rendered before the root layer is written, moved in once it is: it is touched last.
         previews = _previews(staged, edit_input, result, plan, texture) if staged is not None else []
-        committed = commit_edit(stage, edit_input, result.mesh, {**provenance, **counts},
+        committed = commit_edit(stage, edit_input, written, {**provenance, **counts},
                                 job.label or _default_label(recipe), output=job.output,
                                 appearance=appearance, quality=quality, gate=config.quality.failures)
         previews = [move_into(path, job.preview) for path in previews]
@@ -306,8 +309,9 @@ def plan_and_guidance(edit_input: EditInput, recipe: GuidanceRecipe, config: Edi
     """(the edit's plan, framed with the recipe's target shape where it has one and in the
     recipe's own `framing` where it names one; the loop's guidance built for that plan)."""
     target = recipe.target_points(edit_input)
+    cage = edit_input.subdivision_cage(device)
     plan = plan_edit(edit_input.surface_mesh(device), config, None if target is None else torch.from_numpy(target).to(device),
-                     getattr(recipe, "framing", None))
+                     getattr(recipe, "framing", None), None if cage is None else torch.from_numpy(cage.moving()).to(device))
     return plan, recipe.build(GuidanceSetup(plan, device, config, edit_input))
 
 

@@ -47,6 +47,7 @@ def save_checkpoint(path: Path, state, config, guidances=()) -> None:
         "config": _plain(config.to_dict()),
         "iteration": state.iteration,
         "mesh": _mesh_state(state.mesh),
+        "cage": _mesh_state(state.cage.mesh) if state.cage is not None else {},
         "field": state.field.state_dict(),
         "optimizer": state.optimizer.state_dict(),
         "generator": state.generator.get_state(),
@@ -79,6 +80,10 @@ def load_checkpoint(path: Path, state, config, guidances=()) -> None:
     device = state.mesh.device
     state.iteration = payload["iteration"]
     state.mesh = _mesh_from(payload["mesh"], device)
+    if (state.cage is not None) != bool(payload["cage"]):
+        raise InputError(f"{path}: checkpoint is of another kind of mesh (a subdivision cage or not); rerun without --resume")
+    if state.cage is not None:
+        state.cage.mesh = _mesh_from(payload["cage"], device)
     state.field.load_state_dict(payload["field"])
     state.optimizer.load_state_dict(payload["optimizer"])
     state.generator.set_state(payload["generator"])

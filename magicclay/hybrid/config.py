@@ -189,6 +189,25 @@ class MeshOptimConfig:
     fold_cleanup_rounds: int = 10
 
 
+# Refinement levels of a subdivision surface's limit surface that an edit optimises and judges.
+MAX_SUBDIVISION_LEVELS = 4
+
+
+@dataclass
+class SubdivisionConfig:
+    """Subdivision surfaces (a mesh whose subdivisionScheme is not `none`): the edit moves the
+    cage's points and everything that looks at the surface (renders, losses, the SDF fit, the
+    freeze loss, reference targets, quality figures) sees the cage refined `levels` times, at its
+    limit positions when `limit` (what Blender's modifier and Storm show)."""
+
+    levels: int = 2
+    limit: bool = True
+
+    def check(self, where: str) -> None:
+        if not 1 <= self.levels <= MAX_SUBDIVISION_LEVELS:
+            raise InputError(f"{where}: subdivision.levels must be 1 to {MAX_SUBDIVISION_LEVELS}, got {self.levels}")
+
+
 @dataclass
 class QualityConfig:
     """The quality gate (on by default): an edit whose figures (magicclay.mesh.quality and the
@@ -248,6 +267,7 @@ class EditConfig:
     mesh_optim: MeshOptimConfig = field(default_factory=MeshOptimConfig)
     roar: RoarConfig = field(default_factory=RoarConfig)  # max_faces is set per run: input faces + extra_faces
     quality: QualityConfig = field(default_factory=QualityConfig)
+    subdivision: SubdivisionConfig = field(default_factory=SubdivisionConfig)
     # Score distillation (prompt guidance): the term on the low-resolution SDF render and the one
     # on the mesh-guided render; unused by reference guidance.
     sds_low: SDSConfig = LOW_RES_SDF
@@ -338,8 +358,8 @@ def load_config(path: Path | None, preset: str | None = None, **overrides: Any) 
             raise InputError(f"--config {path}: not valid TOML ({exc})") from None
         config = apply_overrides(config, data, where=str(path))
     config = apply_overrides(config, {k: v for k, v in overrides.items() if v is not None}, where="options")
-    config.region.check(str(path) if path is not None else "options")
-    config.render.check(str(path) if path is not None else "options")
+    for section in (config.region, config.render, config.subdivision):
+        section.check(str(path) if path is not None else "options")
     return config
 
 

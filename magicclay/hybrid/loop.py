@@ -22,6 +22,7 @@ from magicclay.field.hashgrid import HashGridConfig
 from magicclay.field.sdf import FieldConfig, ResidualWeight, SDFField, SDFNetwork, SDFOf
 from magicclay.guidance.protocol import GUIDANCE_MASK, Guidance, distinct_guidances
 from magicclay.hybrid import losses
+from magicclay.hybrid.cage import CageState, limit_surface
 from magicclay.hybrid.checkpoint import load_checkpoint, save_checkpoint
 from magicclay.hybrid.config import EditConfig
 from magicclay.hybrid.events import FIT_PHASE, EventSink, IterationEvent, LossHistory
@@ -51,12 +52,15 @@ SOFT_SELECTION_SAMPLES = 1 << 16
 
 @dataclass
 class EditResult:
-    """mesh: edited, input coordinates; appearance: points (N,3) local -> rgb (N,3) in [0,1]."""
+    """mesh: edited, input coordinates (a subdivision surface's: its limit surface, the whole of
+    it); appearance: points (N,3) local -> rgb (N,3) in [0,1]; cage: a subdivision surface's
+    edited cage (input coordinates, its polygons as authored), None for other meshes."""
 
     mesh: SurfaceMesh
     appearance: Callable[[torch.Tensor], torch.Tensor]
     history: LossHistory
     stats: dict = field(default_factory=dict)
+    cage: SurfaceMesh | None = None
 
 
 @dataclass
@@ -72,6 +76,8 @@ class _State:
     edges_of: torch.Tensor | None = None
     # The mesh step's factorised preconditioner, refactorised when the topology changes.
     system: SmoothingSystem | None = None
+    # A subdivision surface's cage: the mesh step moves it and `mesh` is its limit surface.
+    cage: CageState | None = None
 
     def mesh_edges(self) -> torch.Tensor:
         if self.edges_of is not self.mesh.faces:
@@ -122,8 +128,10 @@ def run(
     started = time.monotonic()
     device = resolve_device(config.device)
     sinks = list(events)
+    cage = edit_input.subdivision_cage(device) if hasattr(edit_input, "subdivision_cage") else None
     if plan is None:
-        plan = plan_edit(edit_input.surface_mesh(device), config)
+        moving = None if cage is None else torch.from_numpy(cage.moving()).to(device)
+        plan = plan_edit(edit_input.surface_mesh(device), config, moving=moving)
     up_axis = getattr(edit_input, "local_up_axis", None) or getattr(edit_input, "up_axis", "Y")
     if camera_fn is None:
         camera_fn = camera_rig(config, plan.frame, up_axis)
@@ -132,9 +140,10 @@ def run(
     guidances = distinct_guidances(guidance)  # each one's state goes into the checkpoint
     look = KeptTexture.of(texture, device)
     if resume and checkpoint_path is not None and checkpoint_path.exists():
-        state = _resume(checkpoint_path, plan, config, device, guidances)
+        state = _resume(checkpoint_path, plan, config, device, guidances, cage)
     else:
         state = _start(plan, config, device, sinks, cancel, look)
+        state.cage = None if cage is None else CageState.of(cage, plan.working, plan.frame.normalization)
     pool = freeze_pool(plan.working, config)
     roar = run_roar_config(config, plan.working)
     while state.iteration < config.schedule.iterations:
@@ -150,7 +159,7 @@ def run(
         if cancelled:
             where = f"checkpoint {checkpoint_path} (resume to continue)" if checkpoint_path is not None else "no checkpoint"
             raise Interrupted(f"interrupted at iteration {state.iteration}; {where}", checkpoint_path)
-    return _finish(state, plan, config, started, device)
+    return _finish(state, plan, config, started, device, cage)
 
 
 def _never() -> bool:
@@ -268,8 +277,9 @@ def fit_config(config: EditConfig) -> FitConfig:
     return FitConfig(field=field_config(config), steps=f.fit_steps, surface_batch=f.fit_batch, pool_batch=f.fit_batch, pool_size=f.fit_pool)
 
 
-def _resume(path: Path, plan: EditPlan, config: EditConfig, device, guidances: list[Guidance]) -> _State:
+def _resume(path: Path, plan: EditPlan, config: EditConfig, device, guidances: list[Guidance], cage) -> _State:
     state = _start_shell(plan, config, device)
+    state.cage = None if cage is None else CageState.of(cage, plan.working, plan.frame.normalization)
     load_checkpoint(path, state, config, guidances)
     return state
 
@@ -350,10 +360,16 @@ def _step(state: _State, guidance, config: EditConfig, pool: tuple[torch.Tensor,
     guided = guidance is not None and state.iteration > schedule.warmup_iterations
     cameras = camera_fn(state.iteration, state.generator)
     mesh_step = state.iteration - schedule.warmup_iterations
-    vertices = state.mesh.vertices.detach().requires_grad_(mesh_step > 0)
+    if state.cage is not None:
+        moved = state.cage.mesh.vertices.detach().requires_grad_(mesh_step > 0)
+        vertices = state.cage.surface(moved)
+        smoothed = (moved, state.cage.edges, ~state.cage.mesh.frozen)
+    else:
+        moved = vertices = state.mesh.vertices.detach().requires_grad_(mesh_step > 0)
+        smoothed = (vertices, state.mesh_edges(), ~state.mesh.frozen)
     texture = look.on(state.mesh) if look is not None else None
     renders = render_all(vertices, state.mesh.faces, state.field, cameras, config.render, texture, context)
-    terms = _loss_terms(state, renders, vertices, cameras, guidance if guided else None, config, pool)
+    terms = _loss_terms(state, renders, smoothed, cameras, guidance if guided else None, config, pool)
     total = sum(weight * value for weight, value in terms.values())
     if not torch.isfinite(total):
         raise OptimizationError(f"loss became {float(total)} at iteration {state.iteration}")
@@ -363,11 +379,15 @@ def _step(state: _State, guidance, config: EditConfig, pool: tuple[torch.Tensor,
     # The warm-up teaches the SDF the input mesh, which stays put: following the freshly fitted
     # SDF's small errors would move the whole region off the input and crease it along the
     # border before any guidance arrives (measured: an 18° seam ridge after 40 warm-up steps).
-    if mesh_step > 0:
+    if mesh_step > 0 and state.cage is not None:
+        state.cage.step(moved.grad, mesh_step, _mesh_adam(config, state.iteration))
+        with torch.no_grad():
+            state.mesh = state.mesh.with_vertices(state.cage.surface(state.cage.mesh.vertices))
+    elif mesh_step > 0:
         step_config = _mesh_adam(config, state.iteration)
         state.mesh = adam_step(state.mesh, vertices.grad, mesh_step, step_config, state.mesh_system(step_config))
         state.mesh, _ = cleanup_flipped_faces(state.mesh)
-    remeshed = guided and mesh_step % schedule.roar_every == 0
+    remeshed = guided and state.cage is None and mesh_step % schedule.roar_every == 0
     if remeshed:
         state.mesh, _ = roar_round(state.mesh, _sdf_fn(state.field), roar)
     return IterationEvent(
@@ -381,8 +401,9 @@ def _step(state: _State, guidance, config: EditConfig, pool: tuple[torch.Tensor,
     )
 
 
-def _loss_terms(state, renders: RenderSet, vertices, cameras, guidance, config: EditConfig, pool) -> dict:
-    """name -> (weight, value) for every active term."""
+def _loss_terms(state, renders: RenderSet, smoothed, cameras, guidance, config: EditConfig, pool) -> dict:
+    """name -> (weight, value) for every active term; `smoothed` is (vertices, edges, editable)
+    of the uniform Laplacian term: the mesh's, or a subdivision surface's cage's."""
     w = config.loss
     low = config.render.sdf_resolution
     mesh_low = {k: losses.downsample(v, low) for k, v in renders.mesh.items() if k in ("rgb", "normal", "opacity")}
@@ -397,7 +418,7 @@ def _loss_terms(state, renders: RenderSet, vertices, cameras, guidance, config: 
         "opacity_bce": (w.opacity_bce, losses.opacity_bce(sdf["opacity"])),
         "orientation": (w.normal_orientation, losses.normal_orientation(sdf["normal"], sdf["opacity"], renders.sdf_low_directions)),
         "eikonal": (w.eikonal, losses.eikonal(_eikonal_gradients(renders))),
-        "laplacian": (w.laplacian, losses.laplacian(vertices, state.mesh_edges(), ~state.mesh.frozen)),
+        "laplacian": (w.laplacian, losses.laplacian(*smoothed)),
     }
     points, weights = pool
     if len(points):
@@ -470,7 +491,31 @@ def run_roar_config(config: EditConfig, start: SurfaceMesh) -> RoarConfig:
                    max_edge_length=roar.max_edge_growth * median)
 
 
-def _finish(state: _State, plan: EditPlan, config: EditConfig, started: float, device) -> EditResult:
+def _finish(state: _State, plan: EditPlan, config: EditConfig, started: float, device, cage) -> EditResult:
+    if state.cage is not None:
+        edited = state.cage.finished(plan.frame.normalization, cage.mesh)
+        mesh = limit_surface(cage, edited, plan.original)
+    else:
+        edited, mesh = None, _finished_mesh(state, plan, config)
+    field_ = state.field
+    frame = plan.frame.normalization
+
+    def appearance(points: torch.Tensor) -> torch.Tensor:
+        with torch.no_grad():
+            return field_.rgb(frame.to_frame(points.to(device).float())).clamp(0.0, 1.0)
+
+    return EditResult(
+        mesh=mesh,
+        appearance=appearance,
+        history=state.history,
+        stats={"seconds": time.monotonic() - started, "device": str(device), "iterations": state.iteration,
+               "framing": "region" if plan.frame.cropped else "object", "working_faces": plan.working.num_faces},
+        cage=edited,
+    )
+
+
+def _finished_mesh(state: _State, plan: EditPlan, config: EditConfig) -> SurfaceMesh:
+    """The edited mesh in input coordinates, folds relaxed, whole (the crop merged back)."""
     mesh = strip_state(state.mesh)
     original, frame = plan.original, plan.frame.normalization
     source = mesh.vertex_attrs["source_index"]
@@ -483,16 +528,4 @@ def _finish(state: _State, plan: EditPlan, config: EditConfig, started: float, d
     cleaned = smooth_folds(mesh.vertices, mesh.faces, ~mesh.frozen & ~unmoved, config.mesh_optim.fold_cleanup_rounds)
     local = frame.to_local(cleaned)
     local[restore] = original.vertices[source[restore]]
-    field_ = state.field
-
-    def appearance(points: torch.Tensor) -> torch.Tensor:
-        with torch.no_grad():
-            return field_.rgb(frame.to_frame(points.to(device).float())).clamp(0.0, 1.0)
-
-    return EditResult(
-        mesh=plan.merged(replace(mesh, vertices=local)),
-        appearance=appearance,
-        history=state.history,
-        stats={"seconds": time.monotonic() - started, "device": str(device), "iterations": state.iteration,
-               "framing": "region" if plan.frame.cropped else "object", "working_faces": plan.working.num_faces},
-    )
+    return plan.merged(replace(mesh, vertices=local))

@@ -108,9 +108,10 @@ def grow_rings(faces: torch.Tensor, seeds: torch.Tensor, rings: int) -> torch.Te
     return reached
 
 
-def crop_mesh(mesh: SurfaceMesh, config: EditConfig) -> Crop:
-    """Split `mesh` (frame coordinates) into the working crop and the context."""
-    reach = grow_rings(mesh.faces, ~mesh.frozen, config.region.crop_rings)
+def crop_mesh(mesh: SurfaceMesh, config: EditConfig, moving: torch.Tensor | None = None) -> Crop:
+    """Split `mesh` (frame coordinates) into the working crop and the context: the faces within
+    `region.crop_rings` of the vertices that can move (`moving` (V,), by default the editable ones)."""
+    reach = grow_rings(mesh.faces, ~mesh.frozen if moving is None else moving, config.region.crop_rings)
     in_crop = reach[mesh.faces].all(dim=1)
     working = sub_mesh(mesh, in_crop)
     context = context_mesh(mesh.vertices, mesh.faces[~in_crop], config)
@@ -231,15 +232,17 @@ class EditPlan:
 
 
 def plan_edit(original: SurfaceMesh, config: EditConfig, target: torch.Tensor | None = None,
-              guidance_framing: str | None = None) -> EditPlan:
+              guidance_framing: str | None = None, moving: torch.Tensor | None = None) -> EditPlan:
     """The plan of an edit of `original` (input coordinates) toward a reference whose vertices
-    are `target` (N, 3), input coordinates, when there is one; `guidance_framing` as in frame_edit."""
+    are `target` (N, 3), input coordinates, when there is one; `guidance_framing` as in frame_edit.
+    `moving` (V,) bool marks the vertices that can move where that is more than the editable
+    ones (the limit surface of a subdivision cage moves where the cage's stencils reach)."""
     if not (~original.frozen).any():
         raise OptimizationError("the selection leaves no editable vertex (select a larger region)")
     frame = frame_edit(original, config, None if target is None else region_target(target, original), guidance_framing)
     framed = replace(original, vertices=frame.normalization.to_frame(original.vertices))
     if not frame.cropped:
         return EditPlan(original, frame, framed, None)
-    crop = crop_mesh(framed, config)
+    crop = crop_mesh(framed, config, moving)
     return EditPlan(original, frame, crop.working, crop)
 

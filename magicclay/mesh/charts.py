@@ -30,31 +30,60 @@ CREASE_ANGLE_DEG = 60.0
 MAX_SEAMS = 4
 
 
-def patch_charts(points: np.ndarray, triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def patch_charts(points: np.ndarray, triangles: np.ndarray, groups: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Charts of triangles (M, 3) int64 over points (N, 3): chart id (M,) int64 per triangle and
     uv (M, 3, 2) float64 per corner, each chart in its own (unscaled) plane coordinates. Corners
-    of one point in one chart share their uv except across a seam inside the chart."""
+    of one point in one chart share their uv except across a seam inside the chart. `groups`
+    (M,) keeps the triangles of one polygon together: no cut, seam or split runs between them."""
+    groups = np.arange(len(triangles)) if groups is None else np.asarray(groups)
     chart = np.full(len(triangles), -1, dtype=np.int64)
     uv = np.zeros((len(triangles), 3, 2))
-    pending = _components(triangles, np.arange(len(triangles)), _smooth_edges(points, triangles))
+    inner = _inner_edges(triangles, groups)
+    pending = _components(triangles, np.arange(len(triangles)), _smooth_edges(points, triangles) | inner)
     count = 0
     while pending:
         faces = pending.pop()
-        mapped = _seamed_map(points, triangles[faces]) if len(faces) else None
+        mapped = _seamed_map(points, triangles[faces], inner[faces]) if len(faces) else None
         if mapped is None and len(faces) > MIN_SPLIT_FACES:
-            halves = _split(points, triangles, faces)
+            halves = _split(points, triangles, faces, groups)
             if len(halves) > 1:
                 pending.extend(halves)
                 continue
         if mapped is None:
             mapped = _planar_map(points, triangles[faces])
-        if mapped is None:  # each triangle a chart of its own, laid flat
-            chart[faces], uv[faces] = count + np.arange(len(faces)), triangle_frames(points[triangles[faces]])
-            count += len(faces)
+        if mapped is None:  # each polygon a chart of its own, laid flat
+            _, local = np.unique(groups[faces], return_inverse=True)
+            chart[faces], uv[faces] = count + local.ravel(), _polygon_frames(points, triangles[faces], local.ravel())
+            count += int(local.max()) + 1
             continue
         chart[faces], uv[faces] = count, mapped
         count += 1
     return chart, uv
+
+
+def _inner_edges(triangles: np.ndarray, groups: np.ndarray) -> np.ndarray:
+    """(T, 3) bool: the edge (corner k to k + 1) is shared with a triangle of the same group."""
+    edge_id = _edge_ids(triangles).ravel()
+    owner = np.repeat(groups, 3)
+    order = np.lexsort((owner, edge_id))
+    same = np.zeros(len(edge_id), dtype=bool)
+    pair = (edge_id[order][1:] == edge_id[order][:-1]) & (owner[order][1:] == owner[order][:-1])
+    same[order[1:][pair]] = True
+    same[order[:-1][pair]] = True
+    return same.reshape(-1, 3)
+
+
+def _polygon_frames(points: np.ndarray, triangles: np.ndarray, local: np.ndarray) -> np.ndarray:
+    """(T, 3, 2) each group's triangles (`local` (T,) group ids) projected onto the group's plane,
+    or laid flat one by one where a group is a single triangle or folds over in its plane."""
+    uv = triangle_frames(points[triangles])
+    for group in np.unique(local):
+        members = np.flatnonzero(local == group)
+        if len(members) > 1:
+            flat = _planar_map(points, triangles[members])
+            if flat is not None:
+                uv[members] = flat
+    return uv
 
 
 def triangle_frames(corners: np.ndarray) -> np.ndarray:
@@ -130,26 +159,28 @@ def _is_disk(triangles: np.ndarray) -> bool:
     return len(np.unique(triangles)) - len(_unique_edges(triangles)[0]) + len(triangles) == 1
 
 
-def _seamed_map(points: np.ndarray, triangles: np.ndarray) -> np.ndarray | None:
+def _seamed_map(points: np.ndarray, triangles: np.ndarray, inner: np.ndarray) -> np.ndarray | None:
     """LSCM corner uv (T, 3, 2) of a disk patch, with up to MAX_SEAMS seams cut into it until its
-    map passes the distortion test; None where it does not."""
+    map passes the distortion test (never along an `inner` (T, 3) edge); None where it does not."""
     for seams in range(MAX_SEAMS + 1):
         corners, distortion = _mapped(points, triangles)
         if distortion <= MAX_AREA_DISTORTION:
             return corners
         if corners is None or seams == MAX_SEAMS:
             return None
-        seamed = _cut_seam(points, triangles, corners)
+        seamed = _cut_seam(points, triangles, corners, inner)
         if seamed is None:
             return None
         points, triangles = seamed
 
 
-def _cut_seam(points: np.ndarray, triangles: np.ndarray, corners: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
-    """The patch with a seam along the shortest edge path from its interior vertex that `corners`
-    squeeze most to its boundary: the points along it are doubled, one copy per side, so the
-    patch stays a disk. None where the patch has no interior vertex or no boundary (a closed
-    surface pinched at one vertex passes the Euler test of a disk)."""
+def _cut_seam(points: np.ndarray, triangles: np.ndarray, corners: np.ndarray,
+              inner: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """The patch with a seam along the shortest edge path, through no `inner` (T, 3) edge, from
+    its interior vertex that `corners` squeeze most to its boundary: the points along it are
+    doubled, one copy per side, so the patch stays a disk. None where the patch has no interior
+    vertex or no boundary (a closed surface pinched at one vertex passes the Euler test of a
+    disk), or no such path reaches the boundary."""
     used, local = np.unique(triangles, return_inverse=True)
     local = local.reshape(-1, 3)
     unique_edges, uses = _unique_edges(local)
@@ -162,14 +193,26 @@ def _cut_seam(points: np.ndarray, triangles: np.ndarray, corners: np.ndarray) ->
     np.minimum.at(squeeze, local.ravel(), np.repeat(scale, 3))
     squeeze[on_boundary] = np.inf
     source = int(np.argmin(squeeze))
+    inner_edges = np.sort(np.stack([local, np.roll(local, -1, axis=1)], axis=2)[inner], axis=1)
+    open_edge = ~_rows_in(unique_edges, inner_edges)
     length = np.linalg.norm(points[used[unique_edges[:, 0]]] - points[used[unique_edges[:, 1]]], axis=1)
-    graph = coo_matrix((length, (unique_edges[:, 0], unique_edges[:, 1])), shape=(len(used),) * 2).tocsr()
+    graph = coo_matrix((length[open_edge], (unique_edges[open_edge, 0], unique_edges[open_edge, 1])), shape=(len(used),) * 2).tocsr()
     distance, previous = dijkstra(graph, directed=False, indices=source, return_predecessors=True)
+    if not np.isfinite(distance[on_boundary]).any():
+        return None
     target = int(np.flatnonzero(on_boundary)[np.argmin(distance[on_boundary])])
     path = [target]
     while path[-1] != source:
         path.append(int(previous[path[-1]]))
     return _double_along(points, used, local, np.array(path))
+
+
+def _rows_in(rows: np.ndarray, members: np.ndarray) -> np.ndarray:
+    """(R,) bool: which rows of (R, 2) int arrays appear among `members` (K, 2)."""
+    if not len(members):
+        return np.zeros(len(rows), dtype=bool)
+    width = int(max(rows.max(), members.max())) + 1
+    return np.isin(rows[:, 0] * width + rows[:, 1], members[:, 0] * width + members[:, 1])
 
 
 def _double_along(points: np.ndarray, used: np.ndarray, local: np.ndarray, path: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -261,20 +304,22 @@ def _far_pair(points: np.ndarray) -> np.ndarray:
     return np.array([first, second] if first != second else [0, 1 % len(points)])
 
 
-def _split(points: np.ndarray, triangles: np.ndarray, faces: np.ndarray) -> list[np.ndarray]:
+def _split(points: np.ndarray, triangles: np.ndarray, faces: np.ndarray, groups: np.ndarray) -> list[np.ndarray]:
     """The pieces of `faces` on either side of a plane through their area centroid, across one
     of their principal axes: the cut that leaves the fewest pieces whose map still fails, then
     the fewest pieces, then the lowest worst distortion. A horn is cut lengthwise into two half
     tubes that map well, where a cut across it would leave a tube to cut again; a plane cut
-    leaves contiguous halves, which noisy normals would not."""
+    leaves contiguous halves, which noisy normals would not. A group's triangles go to the side
+    of the group's centroid."""
     corners = points[triangles[faces]].astype(np.float64)
     area = np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1)
     centroids = corners.mean(axis=1)
     centred = centroids - np.average(centroids, axis=0, weights=area + np.finfo(np.float64).tiny)
     axes = np.linalg.eigh((centred * area[:, None]).T @ centred)[1][:, ::-1].T
+    centres = _group_centres(centred, area, groups[faces])
     best, best_key = [faces], None
     for axis in axes:
-        side = centred @ axis > 0
+        side = centres @ axis > 0
         if not side.any() or side.all():
             continue
         pieces = _components(triangles, faces[side]) + _components(triangles, faces[~side])
@@ -283,6 +328,17 @@ def _split(points: np.ndarray, triangles: np.ndarray, faces: np.ndarray) -> list
         if best_key is None or key < best_key:
             best, best_key = pieces, key
     return best
+
+
+def _group_centres(centroids: np.ndarray, area: np.ndarray, groups: np.ndarray) -> np.ndarray:
+    """(T, 3) each triangle's group's area centroid (its own centroid where it is alone)."""
+    _, member, size = np.unique(groups, return_inverse=True, return_counts=True)
+    member = member.ravel()
+    if (size == 1).all():
+        return centroids
+    weight = area + np.finfo(np.float64).tiny
+    sums = np.stack([np.bincount(member, weights=weight * centroids[:, k]) for k in range(3)], axis=1)
+    return (sums / np.bincount(member, weights=weight)[:, None])[member]
 
 
 def _planar_map(points: np.ndarray, triangles: np.ndarray) -> np.ndarray | None:

@@ -51,18 +51,21 @@ class MeshAdamConfig:
 class SmoothingSystem:
     """(I + λLᵏ) over the editable vertices of one topology, factorised once (k = `order`).
 
-    faces (F, 3) int64; frozen (V,) bool. L is the combinatorial Laplacian of the whole mesh, so
+    faces (F, 3) int64 (the topology it belongs to); frozen (V,) bool; edges (E, 2) the graph of
+    L, by default the faces' edges (a subdivision cage passes its polygons' edges, without the
+    diagonals of their triangles). L is the combinatorial Laplacian of the whole mesh, so
     for k = 2 the frozen ring and the ring beyond it both hold the update at zero: it leaves the
     border with zero slope (no crease along the selection), where k = 1 only keeps it continuous.
     `solve(b)` takes (E, 3) rows in the order of `editable` (the editable vertex ids) and returns
     the system's inverse applied to b, on b's device.
     """
 
-    def __init__(self, faces: torch.Tensor, frozen: torch.Tensor, smoothing: float, order: int = 1):
+    def __init__(self, faces: torch.Tensor, frozen: torch.Tensor, smoothing: float, order: int = 1,
+                 edges: torch.Tensor | None = None):
         self.faces = faces
         self.editable = torch.nonzero(~frozen).squeeze(1)
         num, total = self.editable.numel(), frozen.numel()
-        edges = build_adjacency(faces, total).edges.cpu().numpy()
+        edges = (build_adjacency(faces, total).edges if edges is None else edges).cpu().numpy()
         adjacency = coo_matrix((np.ones(2 * len(edges)), (np.r_[edges[:, 0], edges[:, 1]], np.r_[edges[:, 1], edges[:, 0]])),
                                shape=(total, total)).tocsr()
         laplacian = diags(np.asarray(adjacency.sum(axis=1)).ravel()) - adjacency

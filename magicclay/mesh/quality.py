@@ -25,10 +25,12 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass
 
+import numpy as np
 import torch
 
 from magicclay.mesh.adjacency import build_adjacency
 from magicclay.mesh.geometry import face_normals, triangle_corners
+from magicclay.mesh.subdivision import corner_edges
 from magicclay.mesh.surface import SurfaceMesh, sub_mesh
 
 SOURCE = "source_index"
@@ -299,3 +301,47 @@ def out_of_bounds(figures: dict, bounds: dict) -> list[str]:
         elif high is not None and value > high:
             failures.append(f"{name} {value:.4g} > {high:g}")
     return failures
+
+
+# --------------------------------------------------------------------------- subdivision cages
+
+
+def cage_figures(counts: np.ndarray, indices: np.ndarray, region: np.ndarray, input_counts: np.ndarray,
+                 input_indices: np.ndarray, input_region: np.ndarray) -> dict:
+    """Figures of an edited subdivision cage's region (polygons `region` (F,) bool of the cage
+    counts/indices) against the input's (`input_region` of input_counts/indices):
+
+    * cage_quads: the share of the region's polygons that are quads (input_cage_quads);
+    * cage_extraordinary: the share of the region's points off the regular valence (4 inside,
+      3 on a boundary), where a Catmull–Clark surface is least smooth (input_cage_extraordinary);
+    * cage_polygons_ratio: the region's polygons after over before;
+    * cage_open_edges: region edges one polygon uses that two used in the input (cracks,
+      T-junctions)."""
+    after, before = _cage_region(counts, indices, region), _cage_region(input_counts, input_indices, input_region)
+    open_after = set(map(tuple, after["open"])) - set(map(tuple, before["open"]))
+    return {
+        "cage_quads": after["quads"],
+        "input_cage_quads": before["quads"],
+        "cage_extraordinary": after["extraordinary"],
+        "input_cage_extraordinary": before["extraordinary"],
+        "cage_polygons_ratio": float(region.sum()) / max(int(input_region.sum()), 1),
+        "cage_open_edges": len(open_after),
+    }
+
+
+def _cage_region(counts: np.ndarray, indices: np.ndarray, region: np.ndarray) -> dict:
+    counts, indices = np.asarray(counts, dtype=np.int64), np.asarray(indices, dtype=np.int64)
+    corner_face = np.repeat(np.arange(len(counts)), counts)
+    starts = (np.cumsum(counts) - counts)[corner_face]
+    next_corner = starts + (np.arange(len(indices)) - starts + 1) % counts[corner_face]
+    num_points = int(indices.max()) + 1
+    edges, corner_edge, uses = corner_edges(indices, next_corner, num_points)
+    valence = np.bincount(edges.ravel(), minlength=num_points)
+    boundary = np.zeros(num_points, dtype=bool)
+    boundary[edges[uses == 1].ravel()] = True
+    points = np.unique(indices[region[corner_face]])
+    regular = np.where(boundary, 3, 4)
+    region_edges = np.unique(corner_edge[region[corner_face]])
+    return {"quads": float((counts[region] == 4).mean()) if region.any() else 1.0,
+            "extraordinary": float((valence[points] != regular[points]).mean()) if len(points) else 0.0,
+            "open": edges[region_edges[uses[region_edges] == 1]]}

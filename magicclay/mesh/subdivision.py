@@ -31,6 +31,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.sparse import coo_matrix, csr_matrix, identity, vstack
 
+from magicclay.mesh.surface import SurfaceMesh
+
 CATMULL_CLARK = "catmullClark"
 BILINEAR = "bilinear"
 NONE = "none"
@@ -120,6 +122,13 @@ def corner_edges(indices: np.ndarray, next_corner: np.ndarray, num_vertices: int
     unique, corner_edge = np.unique(keys, return_inverse=True)
     edges = np.stack([unique // num_vertices, unique % num_vertices], axis=1)
     return edges, corner_edge.ravel(), np.bincount(corner_edge.ravel(), minlength=len(unique))
+
+
+def polygon_edges(counts: np.ndarray, indices: np.ndarray) -> np.ndarray:
+    """(E, 2) int64 the edges of polygons (counts (F,), indices (C,)) as sorted point pairs."""
+    counts, indices = np.asarray(counts, dtype=np.int64), np.asarray(indices, dtype=np.int64)
+    num_points = int(indices.max()) + 1 if len(indices) else 0
+    return _Level(counts, indices, num_points, np.zeros(len(counts), dtype=bool), np.arange(len(counts))).edges
 
 
 def edge_ids(edges: np.ndarray, pairs: np.ndarray, num_vertices: int) -> np.ndarray:
@@ -499,3 +508,26 @@ def _ring_vertex_mask(n: int, faces: np.ndarray, edge_sharpness: np.ndarray, ver
         mask[1: n + 1] = 1.0 / n**2
         mask += faces.sum(axis=0) / n**2
     return mask
+
+
+@dataclass
+class SubdivisionCage:
+    """A subdivision surface's cage as an edit moves it.
+
+    mesh: the cage as a SurfaceMesh (points, frozen mask, polygons fan-triangulated, attribute
+    tables); counts (F,) and indices (C,) its polygons; edges (E, 2) int64 their edges;
+    stencil (R, N): the limit surface of the whole cage, one row per vertex of the surface mesh
+    an edit optimises (`Refinement.stencil`).
+    """
+
+    mesh: SurfaceMesh
+    counts: np.ndarray
+    indices: np.ndarray
+    edges: np.ndarray
+    stencil: csr_matrix
+
+    def moving(self) -> np.ndarray:
+        """(R,) bool: surface vertices whose stencil touches an editable cage point (the others
+        never move)."""
+        editable = (~self.mesh.frozen.cpu().numpy()).astype(np.float64)
+        return (self.stencil @ editable) > 0

@@ -29,7 +29,7 @@ from magicclay.usd.assets import define_textured_material
 from magicclay.usd.atomic import write_bytes
 from magicclay.usd.images import FORMAT_ENCODING, LINEAR, SOURCE_COLOR_SPACE, TEXTURE_FORMATS, asset_bytes, stored_texels, write_texture
 from magicclay.usd.primvars import PrimvarData, vt_array, vt_int_array
-from magicclay.usd.read import EditInput, flattened
+from magicclay.usd.read import EditInput, flattened, triangulate
 from magicclay.usd.shading import (
     UDIM_ORIGINAL,
     UDIM_PATTERN,
@@ -106,14 +106,17 @@ class Appearance:
 
 @dataclass
 class Charts:
-    """A UV atlas of triangles: values (U, 2) float32 in [0, 1]², indices (M, 3) int64 into
-    values, point (U,) int64: the mesh point each UV vertex sits on (xatlas splits at seams),
-    size: the tile's (width, height) in texels."""
+    """A UV atlas of polygons: values (U, 2) float32 in [0, 1]², indices (M, 3) int64 into
+    values over the polygons' fan triangles, corner_ids (C,) int64 into values per polygon
+    corner, point (U,) int64: the mesh point each UV vertex sits on (xatlas splits at seams),
+    size: the tile's (width, height) in texels, faces: how many polygons it holds."""
 
     values: np.ndarray
     indices: np.ndarray
     point: np.ndarray
     size: tuple[int, int]
+    corner_ids: np.ndarray
+    faces: int
 
     def figures(self, points: np.ndarray) -> dict:
         """uv_charts, charts_per_1000_faces and uv_stretch_p95 (the 95th percentile over faces of
@@ -123,7 +126,7 @@ class Charts:
             shape=(len(self.values),) * 2), directed=False)
         used = len(np.unique(self.indices))
         charts = count - (len(self.values) - used)
-        return {"uv_charts": int(charts), "charts_per_1000_faces": 1000.0 * charts / max(len(self.indices), 1),
+        return {"uv_charts": int(charts), "charts_per_1000_faces": 1000.0 * charts / max(self.faces, 1),
                 "uv_stretch_p95": uv_stretch(points[self.point][self.indices], self.values[self.indices] * np.array(self.size),
                                              STRETCH_PERCENTILE)}
 
@@ -206,13 +209,15 @@ class BakeResult:
 # --------------------------------------------------------------------------- unwrapping
 
 
-def unwrap(points: np.ndarray, triangles: np.ndarray, resolution: int | None = None,
+def unwrap(points: np.ndarray, counts: np.ndarray, indices: np.ndarray, resolution: int | None = None,
            texels_per_unit: float | None = None) -> Charts:
-    """Charts of `triangles` ((M, 3) int64 into points (N, 3) float32): `magicclay.mesh.charts`
-    cuts and maps them, xatlas packs them for a `resolution`² tile, or at `texels_per_unit`
-    texels per unit length into a tile sized to fit (at most MAX_TILE_RESOLUTION a side). Face
-    order and each face's corner order are kept: corner k of face m sits on point triangles[m, k]."""
-    chart, corner_uv = patch_charts(points, triangles)
+    """Charts of polygons (counts (M,), indices (C,) int64 into points (N, 3) float32):
+    `magicclay.mesh.charts` cuts and maps their fan triangles, never between two triangles of one
+    polygon, xatlas packs them for a `resolution`² tile, or at `texels_per_unit` texels per unit
+    length into a tile sized to fit (at most MAX_TILE_RESOLUTION a side). Face order and each
+    face's corner order are kept: corner k of a face sits on its k-th point."""
+    triangles, tri_face, tri_corner = triangulate(counts, indices)
+    chart, corner_uv = patch_charts(points, triangles, tri_face)
     # One packing vertex per (chart, point, uv): charts stay connected inside and apart from each
     # other, and the two sides of a seam inside a chart keep their own uv. Ids are exact in float64.
     keys, vertex = np.unique(np.column_stack([np.repeat(chart, 3), triangles.ravel(), corner_uv.reshape(-1, 2)]),
@@ -234,14 +239,17 @@ def unwrap(points: np.ndarray, triangles: np.ndarray, resolution: int | None = N
         pack.resolution = resolution
     atlas.generate(options, pack)
     if texels_per_unit is not None and max(atlas.width, atlas.height) > MAX_TILE_RESOLUTION:
-        return unwrap(points, triangles, resolution=MAX_TILE_RESOLUTION)
+        return unwrap(points, counts, indices, resolution=MAX_TILE_RESOLUTION)
     if atlas.atlas_count != 1:
         raise RuntimeError(f"xatlas packed the charts into {atlas.atlas_count} atlases; expected one tile")
-    vmapping, indices, uvs = atlas[0]
-    if not np.array_equal(vmapping[indices], vertex.reshape(-1, 3)):
+    vmapping, atlas_indices, uvs = atlas[0]
+    if not np.array_equal(vmapping[atlas_indices], vertex.reshape(-1, 3)):
         raise RuntimeError("xatlas reordered face corners")
-    return Charts(values=uvs.astype(np.float32), indices=indices.astype(np.int64), point=keys[vmapping.astype(np.int64), 1],
-                  size=(int(atlas.width), int(atlas.height)))
+    atlas_indices = atlas_indices.astype(np.int64)
+    corner_ids = np.empty(len(indices), dtype=np.int64)
+    corner_ids[tri_corner.ravel()] = atlas_indices.ravel()
+    return Charts(values=uvs.astype(np.float32), indices=atlas_indices, point=keys[vmapping.astype(np.int64), 1],
+                  size=(int(atlas.width), int(atlas.height)), corner_ids=corner_ids, faces=len(counts))
 
 
 # --------------------------------------------------------------------------- baking
@@ -306,10 +314,10 @@ def extended_texcoords(primvar: PrimvarData, edit_input: EditInput, layout: Outp
     chart values moved into UDIM tile `new_tile`; kept corners keep their value ids, new
     corners index the appended values (the xatlas indices, offset)."""
     ids = corner_value_ids(primvar, edit_input)
-    kept = layout.corner_source >= 0
+    kept = ~layout.fresh_corner
     indices = np.empty(len(layout.corner_source), dtype=np.int64)
     indices[kept] = ids[layout.corner_source[kept]]
-    indices[~kept] = len(primvar.values) + charts.indices.ravel()
+    indices[~kept] = len(primvar.values) + charts.corner_ids
     shifted = charts.values + np.array(udim_offset(new_tile), dtype=np.float32)
     values = np.concatenate([primvar.values, shifted.astype(primvar.values.dtype)])
     return PrimvarData(primvar.name, primvar.type_name, UsdGeom.Tokens.faceVarying, 1, values, indices)
@@ -326,7 +334,7 @@ def _usable_texcoord(primvar: PrimvarData | None) -> bool:
 
 def _frozen_outside_tile(primvar: PrimvarData, edit_input: EditInput, layout: OutputLayout) -> int:
     """Kept corners whose UVs leave tile 1001 ([0, 1]²): under UDIM they look up no tile."""
-    ids = corner_value_ids(primvar, edit_input)[layout.corner_source[layout.corner_source >= 0]]
+    ids = corner_value_ids(primvar, edit_input)[layout.corner_source[~layout.fresh_corner]]
     uv = primvar.values[ids]
     low, high = UNIT_INTERVAL_INCLUSIVE
     return int(((uv < low) | (uv > high)).any(axis=1).sum())
@@ -390,21 +398,59 @@ def bake_textured(stage: Usd.Stage, edit_input: EditInput, layout: OutputLayout,
     ]
     if appearance.colors == "displaycolor":
         result.warnings.append("the input is textured: colors=displaycolor ignored, the new faces are baked into the texture")
-    if len(layout.new_triangles):
-        uv = primvar.values[corner_value_ids(primvar, edit_input)[edit_input.tri_corner]]
-        corners = edit_input.points[edit_input.triangles]
-        density = texel_density(uv, corners, (width, height))
-        if appearance.texture_resolution is not None:
-            charts = unwrap(layout.points, layout.new_triangles, resolution=appearance.texture_resolution)
-        else:
-            charts = unwrap(layout.points, layout.new_triangles, texels_per_unit=float(np.sqrt(density)))
-        new_uv, new_corners = charts.values[charts.indices], layout.points[layout.new_triangles]
-        result.figures = {**charts.figures(layout.points),
-                          "texel_density_ratio": texel_density(new_uv, new_corners, charts.size) / density}
-        texels = _bake_charts(_transferred(appearance, edit_input), layout.points, charts)
+    if layout.fresh_face.any():
+        surface = edit_input.surface
+        density = texel_density(edit_input.surface_corner_values(primvar), surface.points[surface.triangles], (width, height))
+        charts = _fresh_charts(edit_input, layout, appearance.texture_resolution, float(np.sqrt(density)))
+        texcoords = extended_texcoords(primvar, edit_input, layout, charts, new_tile)
+        corners, uv = _painted(edit_input, layout, charts, texcoords, udim_offset(new_tile))
+        result.figures = {**charts.figures(_unwrapped_points(edit_input, layout)),
+                          "texel_density_ratio": texel_density(uv, corners, charts.size) / density}
+        texels = _bake_surface(_transferred(appearance, edit_input), corners, uv, charts.size)
         result.textures.append(TextureFile(name=tile_name.replace(UDIM_PATTERN, str(new_tile)), format=fmt, texels=texels))
-        result.primvars[binding.primvar] = extended_texcoords(primvar, edit_input, layout, charts, new_tile)
+        result.primvars[binding.primvar] = texcoords
     return result
+
+
+def _unwrapped_points(edit_input: EditInput, layout: OutputLayout) -> np.ndarray:
+    """The points the fresh polygons are unwrapped on: the output's, or for a subdivision cage the
+    limit positions of its points (the surface a renderer textures, whose area sets the density)."""
+    if not edit_input.subdivided:
+        return layout.points
+    return (edit_input.surface.refinement.stencil @ layout.points.astype(np.float64))[: len(layout.points)].astype(np.float32)
+
+
+def _fresh_charts(edit_input: EditInput, layout: OutputLayout, resolution: int | None, texels_per_unit: float | None) -> Charts:
+    """Charts of the fresh faces: into a `resolution`² tile, else at `texels_per_unit`."""
+    counts, indices = layout.fresh_polygons()
+    points = _unwrapped_points(edit_input, layout)
+    if resolution is not None:
+        return unwrap(points, counts, indices, resolution=resolution)
+    return unwrap(points, counts, indices, texels_per_unit=texels_per_unit)
+
+
+def _painted(edit_input: EditInput, layout: OutputLayout, charts: Charts, texcoords: PrimvarData,
+             offset: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """(corners (T, 3, 3), uv (T, 3, 2) in the tile's [0, 1]²) of the triangles the bake paints: the
+    charts' fan triangles on the output points, or on a subdivision cage its limit surface's
+    triangles inside the fresh polygons with their texcoords refined as a renderer refines them."""
+    if not edit_input.subdivided:
+        return layout.points[charts.point][charts.indices], charts.values[charts.indices]
+    output = replace(edit_input, points=layout.points, counts=layout.counts, indices=layout.indices)
+    surface = output.surface
+    fresh = layout.fresh_face[surface.tri_face]
+    uv = output.surface_corner_values(texcoords)[fresh] - np.array(offset, dtype=np.float32)
+    return surface.points[surface.triangles[fresh]], uv
+
+
+def _bake_surface(appearance: Appearance, corners: np.ndarray, uv: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """The tile of `size` painted from triangles (T, 3, 3) laid out at uv (T, 3, 2)."""
+    device = torch.device(appearance.device)
+    triangles = torch.arange(3 * len(corners), device=device).reshape(-1, 3)
+    texels = bake_texels(appearance.color_fn, torch.from_numpy(np.ascontiguousarray(corners.reshape(-1, 3), dtype=np.float32)).to(device),
+                         torch.from_numpy(np.ascontiguousarray(uv.reshape(-1, 2), dtype=np.float32)).to(device), triangles, size,
+                         appearance.supersample)
+    return texels.cpu().numpy()
 
 
 def _transferred(appearance: Appearance, edit_input: EditInput) -> Appearance:
@@ -413,21 +459,9 @@ def _transferred(appearance: Appearance, edit_input: EditInput) -> Appearance:
 
     if appearance.transfer_from is None:
         return appearance
-    source = TextureSource.of(edit_input.points, edit_input.triangles, edit_input.selected_triangles, appearance.transfer_from)
+    surface = edit_input.surface
+    source = TextureSource.of(surface.points, surface.triangles, edit_input.selected_surface_triangles, appearance.transfer_from)
     return appearance if source is None else replace(appearance, color_fn=source.blend(appearance.color_fn))
-
-
-def _bake_charts(appearance: Appearance, points: np.ndarray, charts: Charts) -> np.ndarray:
-    device = torch.device(appearance.device)
-    texels = bake_texels(
-        appearance.color_fn,
-        torch.from_numpy(points[charts.point]).to(device),
-        torch.from_numpy(charts.values).to(device),
-        torch.from_numpy(charts.indices).to(device),
-        charts.size,
-        appearance.supersample,
-    )
-    return texels.cpu().numpy()
 
 
 # --------------------------------------------------------------------------- untextured inputs
@@ -443,10 +477,9 @@ def bake_untextured(edit_input: EditInput, layout: OutputLayout, appearance: App
         return bake_display_color(edit_input, layout, appearance)
     fmt = appearance.texture_format
     resolution = appearance.texture_resolution or DEFAULT_RESOLUTION
-    values, corner_ids, texels = _new_atlas_with_neutral(appearance, layout, resolution)
-    kept = layout.corner_source >= 0
+    values, corner_ids, texels = _new_atlas_with_neutral(appearance, edit_input, layout, resolution)
     indices = np.full(len(layout.corner_source), len(values) - 1, dtype=np.int64)
-    indices[~kept] = corner_ids.ravel()
+    indices[layout.fresh_corner] = corner_ids
     name = SPARE_TEXCOORD if BAKED_TEXCOORD in edit_input.primvars else BAKED_TEXCOORD
     texcoord = PrimvarData(name, Sdf.ValueTypeNames.TexCoord2fArray, UsdGeom.Tokens.faceVarying, 1, values, indices)
     file_name = f"{stem}.{fmt}"
@@ -469,21 +502,26 @@ class _Baked:
     figures: dict
 
 
-def _new_atlas_with_neutral(appearance: Appearance, layout: OutputLayout, resolution: int) -> tuple[np.ndarray, np.ndarray, _Baked]:
-    """(uv values (U+1, 2) whose last entry is the neutral block's centre, the new triangles'
-    corner indices (M, 3), the baked tile and the atlas figures)."""
-    if not len(layout.new_triangles):
+def _new_atlas_with_neutral(appearance: Appearance, edit_input: EditInput, layout: OutputLayout,
+                            resolution: int) -> tuple[np.ndarray, np.ndarray, _Baked]:
+    """(uv values (U+1, 2) whose last entry is the neutral block's centre, the fresh corners'
+    value ids (C_fresh,), the baked tile and the atlas figures)."""
+    if not layout.fresh_face.any():
         image = np.full((resolution, NEUTRAL_TEXELS, 3), UNTEXTURED_GREY, dtype=np.float32)
-        return np.array([[0.5, 0.5]], dtype=np.float32), np.zeros((0, 3), dtype=np.int64), _Baked(image, {})
-    charts = unwrap(layout.points, layout.new_triangles, resolution)
+        return np.array([[0.5, 0.5]], dtype=np.float32), np.zeros(0, dtype=np.int64), _Baked(image, {})
+    charts = _fresh_charts(edit_input, layout, resolution, None)
     width, height = charts.size
-    squeezed = replace(charts, values=charts.values * np.array([width / (width + NEUTRAL_TEXELS), 1.0], dtype=np.float32),
-                       size=(width + NEUTRAL_TEXELS, height))
-    image = _bake_charts(appearance, layout.points, squeezed)
-    image[:, width:] = UNTEXTURED_GREY
+    squeeze = np.array([width / (width + NEUTRAL_TEXELS), 1.0], dtype=np.float32)
+    squeezed = replace(charts, values=charts.values * squeeze, size=(width + NEUTRAL_TEXELS, height))
     neutral_centre = (width + NEUTRAL_TEXELS / 2) / (width + NEUTRAL_TEXELS)
     values = np.concatenate([squeezed.values, np.array([[neutral_centre, 0.5]], dtype=np.float32)])
-    return values, charts.indices, _Baked(image, charts.figures(layout.points))
+    texcoord = PrimvarData(BAKED_TEXCOORD, Sdf.ValueTypeNames.TexCoord2fArray, UsdGeom.Tokens.faceVarying, 1, values,
+                           np.where(layout.fresh_corner, 0, len(values) - 1).astype(np.int64))
+    texcoord.indices[layout.fresh_corner] = charts.corner_ids
+    corners, uv = _painted(edit_input, layout, squeezed, texcoord, (0, 0))
+    image = _bake_surface(appearance, corners, uv, squeezed.size)
+    image[:, width:] = UNTEXTURED_GREY
+    return values, charts.corner_ids, _Baked(image, charts.figures(_unwrapped_points(edit_input, layout)))
 
 
 def _material_path(mesh_path: str, stem: str) -> str:

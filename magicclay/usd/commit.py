@@ -11,6 +11,7 @@ from pxr import Sdf, Usd, UsdGeom
 
 from magicclay.errors import OptimizationError, QualityGateError
 from magicclay.mesh import SurfaceMesh
+from magicclay.mesh.quality import cage_figures
 from magicclay.usd.bake import Appearance, plan_bake
 from magicclay.usd.history import (
     apply_edit_api,
@@ -82,7 +83,7 @@ def commit_edit(
     layout = layout_output(edit_input, mesh)
     bake = plan_bake(composed, edit_input, layout, appearance, edit_id) if appearance is not None else None
     summary = author_edit(composed, edit_input, mesh, layout, bake=bake)
-    figures = {**(quality or {}), **(bake.figures if bake is not None else {})}
+    figures = {**(quality or {}), **(bake.figures if bake is not None else {}), **_cage_figures(edit_input, layout)}
     failures = gate(figures) if gate is not None else []
     if failures:
         raise QualityGateError(f"{edit_input.prim_path}: the edit fails the quality gate: {'; '.join(failures)} "
@@ -98,6 +99,14 @@ def commit_edit(
     layer_path, root_path = save_edit(stage, edit_layer, edit_id, output, comment=f"magicclay-usd {edit_id}")
     return CommittedEdit(edit_id=edit_id, number=number, layer_path=layer_path, root_path=root_path, summary=summary,
                          quality=figures, frozen_max_abs_change=frozen_change)
+
+
+def _cage_figures(edit_input: EditInput, layout) -> dict:
+    """A subdivision cage's quad share, extraordinary points and polygon count in the region."""
+    if not edit_input.subdivided:
+        return {}
+    region = edit_input.selected_faces[layout.face_source]
+    return cage_figures(layout.counts, layout.indices, region, edit_input.counts, edit_input.indices, edit_input.selected_faces)
 
 
 def frozen_points_change(stage: Usd.Stage, edit_input: EditInput) -> float:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -11,11 +12,23 @@ from pxr import Gf, Usd, UsdGeom, UsdShade, UsdSkel
 
 from magicclay.errors import InputError
 from magicclay.mesh import SurfaceMesh
+from magicclay.mesh.subdivision import (
+    BILINEAR,
+    NONE,
+    Refinement,
+    SubdivisionCage,
+    SubdivisionRules,
+    TopologyError,
+    polygon_edges,
+    refine,
+    refine_face_varying,
+)
 from magicclay.mesh.weld import weld
 from magicclay.usd.primvars import STATIC_TIME, MeshSizes, PrimvarData, read_primvars
 from magicclay.usd.selection import read_selection
 from magicclay.usd.skin import SkinBinding, read_skin
 from magicclay.usd.stage import find_mesh, open_stage
+from magicclay.usd.subdivision import read_subdivision
 
 # Vertex attribute columns of the welded SurfaceMesh (see SurfaceMesh's transfer rules).
 SOURCE_INDEX = "source_index"
@@ -26,6 +39,8 @@ BLENDSHAPE_PREFIX = "blendshape:"
 INBETWEEN_SEPARATOR = "#"
 # Target shapes `read_reference_mesh` reads with trimesh rather than USD.
 MESH_SUFFIXES = (".obj", ".ply", ".stl", ".off", ".glb", ".gltf")
+# Refinement of a subdivision surface's cage (EditConfig.subdivision's defaults).
+DEFAULT_LEVELS = 2
 
 
 @dataclass
@@ -55,6 +70,19 @@ class BlendShapeData:
 
 
 @dataclass
+class Surface:
+    """The surface a renderer shows: the polygons' triangles, or a subdivision surface's cage
+    refined to its limit surface. points (P, 3) float32 local; triangles (T, 3) int64 into them,
+    wound outward; tri_face (T,) the polygon each lies in; refinement: the cage's stencil and
+    refined quads (two triangles each, in order), None for `subdivisionScheme = none`."""
+
+    points: np.ndarray
+    triangles: np.ndarray
+    tri_face: np.ndarray
+    refinement: Refinement | None = None
+
+
+@dataclass
 class EditInput:
     """The mesh prim to edit, as arrays exactly as authored plus a welded triangle mesh.
 
@@ -66,6 +94,9 @@ class EditInput:
     point_to_welded (N,) maps points to welded vertices (W), first occurrence first.
     texture: the bound diffuse texture (`magicclay.usd.shading.FrozenTexture`) when it was
     read (`read_edit_input(with_texture=True)`) and the input has one.
+    subdivision: its subdivision rules; a subdivision surface (scheme other than none) is not
+    welded (its cage's points are its vertices) and is optimised and judged on its cage refined
+    `levels` times (`surface`, at the limit when `limit`).
     """
 
     stage_path: Path
@@ -92,6 +123,69 @@ class EditInput:
     extra: dict = field(default_factory=dict)
     texture: object | None = None
     left_handed: bool = False
+    subdivision: SubdivisionRules = field(default_factory=lambda: SubdivisionRules(scheme=NONE))
+    levels: int = DEFAULT_LEVELS
+    limit: bool = True
+
+    @property
+    def subdivided(self) -> bool:
+        return self.subdivision.subdivided
+
+    @cached_property
+    def surface(self) -> Surface:
+        """The surface every figure and render of the edit looks at (see `Surface`)."""
+        if not self.subdivided:
+            return Surface(self.points, self.triangles, self.tri_face)
+        try:
+            refinement = refine(self.counts, self.indices, len(self.points), self.subdivision, self.levels, self.limit)
+        except TopologyError as error:
+            raise InputError(f"{self.prim_path}: cannot subdivide: {error}") from None
+        points = (refinement.stencil @ self.points.astype(np.float64)).astype(np.float32)
+        triangles = refinement.triangles
+        if self.left_handed:
+            triangles = triangles[:, OTHER_WINDING]
+        return Surface(points, triangles, refinement.triangle_face, refinement)
+
+    @property
+    def selected_surface_triangles(self) -> np.ndarray:
+        return self.selected_faces[self.surface.tri_face]
+
+    def surface_corner_values(self, primvar: PrimvarData) -> np.ndarray:
+        """(T, 3, K) a vertex, varying or faceVarying primvar's values at the corners of the surface's
+        triangles: the authored values, or on a subdivision surface the values refined as
+        renderers refine them (vertex data by the subdivision rules, varying data bilinearly,
+        faceVarying data by `faceVaryingLinearInterpolation` on the topology of equal values at
+        each point, as Blender reads it)."""
+        values = flattened(primvar).reshape(-1, primvar.element_size * int(np.prod(primvar.values.shape[1:])))
+        per_corner = values if primvar.interpolation == UsdGeom.Tokens.faceVarying else values[self.indices]
+        if not self.subdivided:
+            return per_corner[self.tri_corner]
+        surface = self.surface
+        if primvar.interpolation == UsdGeom.Tokens.vertex:
+            return (surface.refinement.stencil @ values.astype(np.float64))[surface.triangles].astype(values.dtype)
+        if primvar.interpolation == UsdGeom.Tokens.varying:
+            bilinear = refine(self.counts, self.indices, len(self.points), SubdivisionRules(scheme=BILINEAR), self.levels)
+            return (bilinear.stencil @ values.astype(np.float64))[surface.triangles].astype(values.dtype)
+        distinct, ids = np.unique(per_corner, axis=0, return_inverse=True)
+        refined = refine_face_varying(self.counts, self.indices, len(self.points), ids.ravel(), len(distinct), self.subdivision,
+                                      self.levels, self.limit)
+        triangles = refined.triangles[:, OTHER_WINDING] if self.left_handed else refined.triangles
+        return (refined.stencil @ distinct.astype(np.float64))[triangles].astype(values.dtype)
+
+    def subdivision_cage(self, device: str | torch.device = "cpu") -> SubdivisionCage | None:
+        """The cage of a subdivision surface as the edit moves it (None for scheme none): its
+        points with the frozen mask, polygons and edges, and the stencil of `surface_mesh`'s vertices."""
+        if not self.subdivided:
+            return None
+        cage = SurfaceMesh(
+            vertices=torch.from_numpy(self.points.copy()),
+            faces=torch.from_numpy(self.triangles.copy()),
+            frozen=torch.from_numpy(self.frozen_welded()),
+            vertex_attrs={SOURCE_INDEX: torch.arange(len(self.points), dtype=torch.long)},
+            face_attrs={SOURCE_TRIANGLE: torch.arange(len(self.triangles), dtype=torch.long)},
+        )
+        return SubdivisionCage(mesh_to_device(cage, device), self.counts, self.indices, polygon_edges(self.counts, self.indices),
+                               self.surface.refinement.stencil)
 
     @property
     def sizes(self) -> MeshSizes:
@@ -118,7 +212,13 @@ class EditInput:
         return {1: "Y", 2: "Z"}.get(axis, self.up_axis) if local[axis] > 0 else self.up_axis
 
     def surface_mesh(self, device: str | torch.device = "cpu") -> SurfaceMesh:
-        """The welded triangle mesh with every per-vertex quantity in its attribute table."""
+        """The welded triangle mesh with every per-vertex quantity in its attribute table; for a
+        subdivision surface its limit surface (`surface`), whose vertices are no cage points and
+        carry no attributes (the cage does). Its frozen mask is the selection's, as for any mesh
+        (vertices of the kept polygons' surface); which of its vertices move is the cage's
+        business (`SubdivisionCage.moving`: the kept surface next to the selection moves too)."""
+        if self.subdivided:
+            return self._limit_mesh(device)
         first_point = first_points(self.point_to_welded, len(self.welded_points))
         vertex_attrs = {SOURCE_INDEX: torch.arange(len(self.welded_points), dtype=torch.long)}
         for name, primvar in self.primvars.items():
@@ -136,6 +236,20 @@ class EditInput:
             frozen=torch.from_numpy(self.frozen_welded()),
             vertex_attrs=vertex_attrs,
             face_attrs={SOURCE_TRIANGLE: torch.arange(len(self.triangles), dtype=torch.long)},
+        )
+        return mesh_to_device(mesh, device)
+
+
+    def _limit_mesh(self, device) -> SurfaceMesh:
+        surface = self.surface
+        frozen = np.zeros(len(surface.points), dtype=bool)
+        frozen[surface.triangles[~self.selected_surface_triangles].ravel()] = True
+        mesh = SurfaceMesh(
+            vertices=torch.from_numpy(surface.points.copy()),
+            faces=torch.from_numpy(surface.triangles.copy()),
+            frozen=torch.from_numpy(frozen),
+            vertex_attrs={SOURCE_INDEX: torch.arange(len(surface.points), dtype=torch.long)},
+            face_attrs={SOURCE_TRIANGLE: torch.arange(len(surface.triangles), dtype=torch.long)},
         )
         return mesh_to_device(mesh, device)
 
@@ -179,9 +293,11 @@ def triangulate(counts: np.ndarray, indices: np.ndarray) -> tuple[np.ndarray, np
 
 
 def read_edit_input(stage_or_path, prim_path: str | None = None, selection: str | None = None, require_selection: bool = True,
-                    with_texture: bool = False) -> EditInput:
+                    with_texture: bool = False, levels: int = DEFAULT_LEVELS, limit: bool = True) -> EditInput:
     """Read the mesh to edit from a stage (path or opened Usd.Stage); `with_texture` also reads
-    the texels of its bound diffuse texture (an edit needs them, a selection does not)."""
+    the texels of its bound diffuse texture (an edit needs them, a selection does not). A
+    subdivision surface is refined `levels` times (at its limit when `limit`) wherever its
+    surface is looked at (`EditInput.surface`)."""
     stage = stage_or_path if isinstance(stage_or_path, Usd.Stage) else open_stage(stage_or_path)
     mesh = find_mesh(stage, prim_path)
     where = str(mesh.GetPath())
@@ -194,7 +310,12 @@ def read_edit_input(stage_or_path, prim_path: str | None = None, selection: str 
     if left_handed:
         tri_corner = tri_corner[:, OTHER_WINDING]
         triangles = indices[tri_corner]
-    welded_points, _, point_to_welded = weld(torch.from_numpy(points.copy()), torch.from_numpy(triangles))
+    subdivision = read_subdivision(mesh, counts, len(points))
+    if subdivision.subdivided:  # the cage's points are the surface's vertices, coincident or not
+        welded_points, point_to_welded = points, torch.arange(len(points))
+    else:
+        welded_points, _, point_to_welded = weld(torch.from_numpy(points.copy()), torch.from_numpy(triangles))
+        welded_points = welded_points.numpy()
     selected = (
         read_selection(mesh, selection, counts, indices, len(points))
         if require_selection or selection
@@ -214,7 +335,7 @@ def read_edit_input(stage_or_path, prim_path: str | None = None, selection: str 
         tri_face=tri_face,
         tri_corner=tri_corner,
         point_to_welded=point_to_welded.numpy(),
-        welded_points=welded_points.numpy(),
+        welded_points=welded_points,
         selected_faces=selected,
         primvars=read_primvars(mesh),
         normals=np.asarray(normals, dtype=np.float32) if normals is not None else None,
@@ -225,6 +346,9 @@ def read_edit_input(stage_or_path, prim_path: str | None = None, selection: str 
         material_binding=_material_binding(mesh),
         local_to_world=UsdGeom.Xformable(mesh).ComputeLocalToWorldTransform(STATIC_TIME),
         left_handed=left_handed,
+        subdivision=subdivision,
+        levels=levels,
+        limit=limit,
     )
     if with_texture:
         from magicclay.usd.shading import frozen_texture  # shading reads the EditInput defined here
@@ -235,8 +359,9 @@ def read_edit_input(stage_or_path, prim_path: str | None = None, selection: str 
 
 def read_reference_mesh(path: Path, edit_input: EditInput | None) -> tuple[np.ndarray, np.ndarray]:
     """Target triangles in the edited prim's local space: a USD stage (its one mesh, placed by its
-    world transform; in world space when `edit_input` is None) or a mesh file (taken to be in the
-    prim's local space already). (vertices (N, 3) float32, faces (M, 3) int64)."""
+    world transform; in world space when `edit_input` is None; a subdivision surface's limit
+    surface, refined as the edited input is) or a mesh file (taken to be in the prim's local space
+    already). (vertices (N, 3) float32, faces (M, 3) int64)."""
     if path.suffix.lower() in MESH_SUFFIXES:
         import trimesh
 
@@ -245,13 +370,17 @@ def read_reference_mesh(path: Path, edit_input: EditInput | None) -> tuple[np.nd
         except (ValueError, OSError) as exc:
             raise InputError(f"--reference {path}: cannot read mesh ({exc})") from None
         return np.asarray(mesh.vertices, dtype=np.float32), np.asarray(mesh.faces, dtype=np.int64)
-    target = read_edit_input(path, None, require_selection=False)
+    levels, limit = (edit_input.levels, edit_input.limit) if edit_input is not None else (DEFAULT_LEVELS, True)
+    target = read_edit_input(path, None, require_selection=False, levels=levels, limit=limit)
     to_local = target.local_to_world
     if edit_input is not None:
         to_local = to_local * world_to_world(target, edit_input) * edit_input.local_to_world.GetInverse()
-    homogeneous = np.concatenate([target.welded_points.astype(np.float64), np.ones((len(target.welded_points), 1))], axis=1)
+    # A subdivision surface's target is the surface it renders as.
+    points, triangles = ((target.surface.points, target.surface.triangles) if target.subdivided
+                         else (target.welded_points, target.point_to_welded[target.triangles]))
+    homogeneous = np.concatenate([points.astype(np.float64), np.ones((len(points), 1))], axis=1)
     placed = homogeneous @ np.asarray(to_local)
-    return placed[:, :3].astype(np.float32), target.point_to_welded[target.triangles]
+    return placed[:, :3].astype(np.float32), triangles
 
 
 # Row vectors: a Z-up world turned a quarter about X has its up along +Y, and back.

@@ -117,9 +117,10 @@ class FrozenTexture:
     """The input's diffuse texture, for drawing kept faces during the optimisation so that the
     appearance field learns the colours around the selection (the new faces are baked from it).
 
-    uv (T, 3, 2) float32 texcoords of every input triangle corner (v up); image (H, W, 3)
-    float32 linear, row 0 = top; usable (T,) bool: triangles whose corners address `image`
-    (for a UDIM texture, tile 1001 only).
+    uv (T, 3, 2) float32 texcoords of every corner of the input's surface triangles (v up;
+    `EditInput.surface`: a subdivision surface's refined ones); image (H, W, 3) float32 linear,
+    row 0 = top; usable (T,) bool: triangles whose corners address `image` (for a UDIM texture,
+    tile 1001 only).
     """
 
     uv: np.ndarray
@@ -133,7 +134,7 @@ def frozen_texture(stage: Usd.Stage, edit_input: EditInput) -> FrozenTexture | N
     if binding is None or binding.primvar not in edit_input.primvars:
         return None
     primvar = edit_input.primvars[binding.primvar]
-    uv = primvar.values[corner_value_ids(primvar, edit_input)[edit_input.tri_corner]].astype(np.float32)
+    uv = edit_input.surface_corner_values(primvar).astype(np.float32)
     is_udim = UDIM_PATTERN in binding.authored_file
     source = existing_tiles(stage, binding).get(UDIM_ORIGINAL) if is_udim else binding.resolved_file
     if source is None:

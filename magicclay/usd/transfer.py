@@ -2,7 +2,9 @@
 
 Frozen points keep their index and bits; points of the selected region that the edit removed
 leave free slots that new vertices fill first; the rest is appended. Unselected polygons are
-kept verbatim (quads stay quads) and come first, new triangles follow.
+kept verbatim (quads stay quads) and come first, new triangles follow. A subdivision surface's
+cage keeps its polygons whatever moved: a selected polygon whose points moved is *reshaped*,
+kept as authored but with fresh face-varying data (baked texcoords, recomputed normals).
 """
 
 from __future__ import annotations
@@ -32,7 +34,9 @@ class OutputLayout:
     points); the output lists both in the order of their original polygons, each new triangle
     where the polygon it came from was (new triangles in their own order); face_source (K+M,) the original
     polygon each output face keeps or inherits from; new_parent_triangle (M,) input triangle ids;
-    corner_source (C',) the input face-vertex each output corner copies, -1 on new triangles.
+    corner_source (C',) the input face-vertex each output corner copies, -1 on new triangles;
+    fresh_corner (C',) bool: the corners whose face-varying data is made anew (new triangles'
+    and reshaped polygons'), fresh_face (F',) bool the faces they belong to.
     """
 
     points: np.ndarray
@@ -45,10 +49,17 @@ class OutputLayout:
     face_source: np.ndarray
     new_parent_triangle: np.ndarray
     corner_source: np.ndarray
+    fresh_corner: np.ndarray
+    fresh_face: np.ndarray
 
     @property
     def num_new_points(self) -> int:
         return int((self.point_source < 0).sum())
+
+    def fresh_polygons(self) -> tuple[np.ndarray, np.ndarray]:
+        """(counts, indices) of the fresh faces in output order, their corners in output order:
+        the new triangles, row by row, for a mesh without subdivision."""
+        return self.counts[self.fresh_face], self.indices[self.fresh_corner]
 
 
 
@@ -70,7 +81,7 @@ def layout_output(edit_input: EditInput, mesh: SurfaceMesh) -> OutputLayout:
     faces = mesh.faces.cpu().numpy()
     _check_frozen_bits(edit_input, vertices, source)
     points, point_source, vertex_point = _place_points(edit_input, vertices, source)
-    kept_faces, is_kept_triangle = _match_kept_faces(edit_input, faces, source, vertices)
+    kept_faces, is_kept_triangle, reshaped = _match_kept_faces(edit_input, faces, source, vertices)
     parent = mesh.face_attrs[SOURCE_TRIANGLE].cpu().numpy()[~is_kept_triangle]
     order = np.argsort(edit_input.tri_face[parent], kind="stable")
     new_faces, parent = faces[~is_kept_triangle][order], parent[order]
@@ -82,6 +93,7 @@ def layout_output(edit_input: EditInput, mesh: SurfaceMesh) -> OutputLayout:
     kept_corner = corners_of_faces(edit_input, kept_faces)
     counts = np.concatenate([edit_input.counts[kept_faces], np.full(len(new_faces), 3, dtype=np.int64)])
     gather = _corner_gather(counts, item_order)
+    fresh_face = np.concatenate([reshaped, np.ones(len(new_faces), dtype=bool)])[item_order]
     return OutputLayout(
         points=points,
         point_source=point_source,
@@ -93,6 +105,8 @@ def layout_output(edit_input: EditInput, mesh: SurfaceMesh) -> OutputLayout:
         face_source=np.concatenate([kept_faces, new_source])[item_order],
         new_parent_triangle=parent,
         corner_source=np.concatenate([kept_corner, np.full(3 * len(new_faces), -1)])[gather],
+        fresh_corner=np.repeat(fresh_face, counts[item_order]),
+        fresh_face=fresh_face,
     )
 
 
@@ -155,13 +169,15 @@ def _place_points(edit_input: EditInput, vertices: np.ndarray, source: np.ndarra
 
 
 def _match_kept_faces(edit_input: EditInput, faces: np.ndarray, source: np.ndarray, vertices: np.ndarray):
-    """Intact input polygons (every unselected one must be) and which mesh triangles belong to
-    them; a triangle with a moved vertex is not intact."""
+    """Intact input polygons (every unselected one must be), which mesh triangles belong to
+    them, and which intact polygons are reshaped (K,) bool. A triangle with a moved vertex is
+    not intact, except on a subdivision surface, whose polygons keep their topology: there it
+    makes its polygon reshaped."""
     mesh_welded = source[faces]
     present = source >= 0
     unmoved = present.copy()
     unmoved[present] = (edit_input.welded_points[source[present]].view(np.uint32) == vertices[present].view(np.uint32)).all(axis=1)
-    valid = (mesh_welded >= 0).all(axis=1) & unmoved[faces].all(axis=1)
+    valid = (mesh_welded >= 0).all(axis=1) & (unmoved[faces].all(axis=1) | edit_input.subdivided)
     input_ids, mesh_ids = _triangle_ids(edit_input.point_to_welded[edit_input.triangles], mesh_welded[valid],
                                         len(edit_input.welded_points))
     present = np.isin(input_ids, mesh_ids)
@@ -172,7 +188,13 @@ def _match_kept_faces(edit_input: EditInput, faces: np.ndarray, source: np.ndarr
         raise OptimizationError(f"{edit_input.prim_path}: the edit changed unselected face {broken[0]}; refusing to write")
     kept = np.zeros(len(faces), dtype=bool)
     kept[valid] = np.isin(mesh_ids, input_ids[intact[edit_input.tri_face]])
-    return np.flatnonzero(intact), kept
+    moved_input = np.zeros(len(edit_input.welded_points), dtype=bool)
+    moved_input[source[(source >= 0) & ~unmoved]] = True
+    moved_corner = moved_input[edit_input.point_to_welded[edit_input.indices]]
+    moved_face = np.bincount(np.repeat(np.arange(len(edit_input.counts)), edit_input.counts), weights=moved_corner,
+                             minlength=len(edit_input.counts)) > 0
+    kept_faces = np.flatnonzero(intact)
+    return kept_faces, kept, moved_face[kept_faces]
 
 
 def _triangle_ids(first: np.ndarray, second: np.ndarray, num_points: int) -> tuple[np.ndarray, np.ndarray]:

@@ -221,11 +221,11 @@ def _author_normals(usd_mesh: UsdGeom.Mesh, context: _TransferContext, summary: 
             out[frozen_points] = values.reshape(-1, 3)[layout.point_source[frozen_points]]
         elif interpolation == UsdGeom.Tokens.faceVarying:
             out = fresh[layout.indices]
-            kept = context.corner_source >= 0
+            kept = ~layout.fresh_corner
             out[kept] = values.reshape(-1, 3)[context.corner_source[kept]]
         elif interpolation == UsdGeom.Tokens.uniform:
             out = face_normals(layout.points, layout.counts, layout.indices, edit_input.left_handed)
-            kept = context.corner_source[np.cumsum(layout.counts) - layout.counts] >= 0
+            kept = ~layout.fresh_face
             out[kept] = values.reshape(-1, 3)[layout.face_source[kept]]
         else:
             summary.warnings.append(f"normals with {interpolation} interpolation are kept as authored")

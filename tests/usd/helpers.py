@@ -155,3 +155,57 @@ def blend_shape_stage(folder):
     binding.CreateBlendShapeTargetsRel().AddTarget(shape.GetPath())
     asset.GetRootLayer().Save()
     return path, prim, str(shape.GetPath())
+
+
+CAGE_RADIUS = 0.5
+
+
+def quad_sphere(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(points (P, 3) float32, quads (6n², 4), corner uvs (6n², 4, 2)) of a cube whose faces are
+    n × n quads, pushed onto a sphere of CAGE_RADIUS: an all-quad Catmull–Clark cage with eight
+    valence-3 points. Each cube face is a uv chart of a 3 × 2 atlas."""
+    grid = np.linspace(-1.0, 1.0, n + 1)
+    keys, quads, uvs = {}, [], []
+    frames = [(0, 1, 2, 1.0), (0, 1, 2, -1.0), (1, 2, 0, 1.0), (1, 2, 0, -1.0), (2, 0, 1, 1.0), (2, 0, 1, -1.0)]
+    for side, (a, b, c, sign) in enumerate(frames):
+        ids = np.empty((n + 1, n + 1), dtype=np.int64)
+        for i, u in enumerate(grid):
+            for j, v in enumerate(grid):
+                point = np.zeros(3)
+                point[a], point[b], point[c] = u * sign, v, sign
+                ids[i, j] = keys.setdefault(tuple(np.round(point, 9)), len(keys))
+        for i in range(n):
+            for j in range(n):
+                quads.append([ids[i, j], ids[i + 1, j], ids[i + 1, j + 1], ids[i, j + 1]])
+                corner = np.array([[i, j], [i + 1, j], [i + 1, j + 1], [i, j + 1]], dtype=np.float64) / n
+                uvs.append((corner + [side % 3, side // 3]) / [3.0, 2.0])
+    points = np.array(list(keys), dtype=np.float64)
+    points = CAGE_RADIUS * points / np.linalg.norm(points, axis=1, keepdims=True)
+    quads = np.asarray(quads)
+    corners = points[quads]
+    normal = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    if (np.einsum("ij,ij->i", normal, corners.mean(axis=1)) < 0).any():  # wind every quad outward
+        quads, uvs = quads[:, ::-1], [uv[::-1] for uv in uvs]
+    return points.astype(np.float32), quads, np.asarray(uvs, dtype=np.float32)
+
+
+def cage_stage(folder: Path, n: int = 4, name: str = "Cage", texture: Path | None = None,
+               points: np.ndarray | None = None) -> tuple[Path, str]:
+    """A shot over a quad-sphere Catmull–Clark cage (`quad_sphere`) with a faceVarying st; its
+    `points` replaced when given (a sculpted target of the same cage)."""
+    from pxr import Sdf, UsdGeom
+
+    cage_points, quads, uvs = quad_sphere(n)
+    path, prim = build_stage(folder / f"{name.lower()}.usda", cage_points if points is None else points,
+                             quads[:, :3], uvs[:, :3], texture=texture, name=name)
+    asset = Usd.Stage.Open(str(path.with_name(f"{name.lower()}.asset.usdc")))
+    mesh = UsdGeom.Mesh(asset.GetPrimAtPath(prim))
+    mesh.GetFaceVertexCountsAttr().Set(Vt.IntArray([4] * len(quads)))
+    mesh.GetFaceVertexIndicesAttr().Set(Vt.IntArray(quads.ravel().tolist()))
+    mesh.GetSubdivisionSchemeAttr().Set(UsdGeom.Tokens.catmullClark)
+    values, indices = np.unique(uvs.reshape(-1, 2), axis=0, return_inverse=True)
+    st = UsdGeom.PrimvarsAPI(mesh).CreatePrimvar("st", Sdf.ValueTypeNames.TexCoord2fArray, UsdGeom.Tokens.faceVarying)
+    st.Set(Vt.Vec2fArray.FromNumpy(np.ascontiguousarray(values)))
+    st.SetIndices(Vt.IntArray(indices.ravel().tolist()))
+    asset.GetRootLayer().Save()
+    return path, prim

@@ -207,16 +207,34 @@ def test_unwrap_keeps_faces_and_corners():
     points = np.random.default_rng(0).random((40, 3)).astype(np.float32)
     triangles = np.random.default_rng(1).integers(0, 40, (30, 3))
     triangles = triangles[(triangles[:, 0] != triangles[:, 1]) & (triangles[:, 1] != triangles[:, 2]) & (triangles[:, 0] != triangles[:, 2])]
-    charts = unwrap(points, triangles, TILE_RESOLUTION)
+    charts = unwrap(points, np.full(len(triangles), 3), triangles.ravel(), TILE_RESOLUTION)
     np.testing.assert_array_equal(charts.point[charts.indices], triangles)
+    np.testing.assert_array_equal(charts.corner_ids, charts.indices.ravel())
     assert charts.values.min() >= 0.0 and charts.values.max() <= 1.0
+
+
+def test_unwrap_keeps_polygons_whole():
+    """A quad cage's polygons are unwrapped whole: every corner has one uv, shared by the
+    polygon's fan triangles, even where a quad bends past the crease angle or the patch is split."""
+    from tests.usd.helpers import quad_sphere
+
+    points, quads, _ = quad_sphere(3)
+    bent = points.copy()
+    bent[quads[0, 2]] *= 1.8  # folds quad 0 along its fan diagonal
+    charts = unwrap(bent, np.full(len(quads), 4), quads.ravel(), resolution=256)
+    np.testing.assert_array_equal(charts.point[charts.corner_ids], quads.ravel())
+    fan = charts.indices.reshape(len(quads), 2, 3)
+    corner = charts.corner_ids.reshape(-1, 4)
+    np.testing.assert_array_equal(fan[:, 0], corner[:, [0, 1, 2]])
+    np.testing.assert_array_equal(fan[:, 1], corner[:, [0, 2, 3]])
+    assert charts.faces == len(quads)
 
 
 def test_unwrap_keeps_the_sides_of_a_seam_apart():
     from tests.mesh.test_charts import open_cone
 
     points, triangles = open_cone()
-    charts = unwrap(points.astype(np.float32), triangles, resolution=256)
+    charts = unwrap(points.astype(np.float32), np.full(len(triangles), 3), triangles.ravel(), resolution=256)
     uv = charts.values[charts.indices] * np.array(charts.size)
     assert charts.figures(points)["uv_charts"] == 1
     assert uv_stretch(points[triangles], uv, percentile=100) < 1.05, "each side of the seam kept its own uv"
@@ -444,7 +462,7 @@ def _barycentrics(points: np.ndarray, corners: np.ndarray) -> np.ndarray:
 
 def _small_charts():
     points, faces, _ = load_obj(shared_data("spot", "spot_triangulated.obj"))
-    charts = unwrap(points, faces[:CUDA_FACES], TILE_RESOLUTION)
+    charts = unwrap(points, np.full(CUDA_FACES, 3), faces[:CUDA_FACES].ravel(), TILE_RESOLUTION)
     return torch.from_numpy(points[charts.point]), torch.from_numpy(charts.values), torch.from_numpy(charts.indices)
 
 
