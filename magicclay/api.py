@@ -266,7 +266,7 @@ def _run_job(job: _Job, stage: Usd.Stage, edit_input: EditInput) -> EditReport:
     appearance = Appearance(color_fn=result.appearance, texture_format=bake.texture_format,
                             texture_resolution=bake.texture_resolution, colors=bake.colors,
                             transfer_from=texture if bake.texture_transfer else None)
-    quality = measure_quality(result.mesh, edit_input.surface_mesh()).to_dict()
+    quality = measure_quality(result.mesh, edit_input.surface_mesh(), _target_mesh(recipe, edit_input)).to_dict()
     written = result.cage if result.cage is not None else result.mesh  # a cage's polygons, not its limit surface
     counts = _counts(edit_input, written)
     with temporary_folder(job.preview) as staged:
@@ -313,6 +313,17 @@ def plan_and_guidance(edit_input: EditInput, recipe: GuidanceRecipe, config: Edi
     plan = plan_edit(edit_input.surface_mesh(device), config, None if target is None else torch.from_numpy(target).to(device),
                      getattr(recipe, "framing", None), None if cage is None else torch.from_numpy(cage.moving()).to(device))
     return plan, recipe.build(GuidanceSetup(plan, device, config, edit_input))
+
+
+def _target_mesh(recipe: GuidanceRecipe, edit_input: EditInput) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """A reference edit's target (vertices, faces) in the input's coordinates, whose own figures
+    in the region bound what the edit may ask for; None for other guidance."""
+    from magicclay.guidance.recipes import ReferenceRecipe
+
+    if not isinstance(recipe, ReferenceRecipe):
+        return None
+    points, triangles = recipe.target(edit_input)
+    return torch.from_numpy(points), torch.from_numpy(triangles)
 
 
 def _default_label(recipe: GuidanceRecipe) -> str:

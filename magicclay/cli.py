@@ -217,6 +217,8 @@ def _add_edit_options(p) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--resolution", type=int, help="mesh render size (the SDF volume render is capped at 128)")
     p.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
+    p.add_argument("--subdivision-levels", type=int, metavar="N",
+                   help="a subdivision surface is optimised and judged on its cage refined N times (default 2, 1 to 4)")
     _add_threads(p)
     p.add_argument("--preset", choices=("draft", "final"),
                    help="a named schedule under --config and the flags. draft: 200 iterations at 64² with a CPU-sized "
@@ -293,7 +295,7 @@ def _edit_call(args) -> dict:
 
     return {
         "config": build_config(args.config, args.seed, args.device, args.iterations, args.resolution, args.quality_gate,
-                               preset=args.preset),
+                               preset=args.preset, subdivision_levels=args.subdivision_levels),
         "events": [ProgressPrinter()] + ([LossLog(args.log)] if args.log is not None else []),
         "resume": args.resume,
         "bake": BakeOptions(texture_format=args.texture_format, texture_resolution=args.texture_resolution,

@@ -213,7 +213,9 @@ class QualityConfig:
     """The quality gate (on by default): an edit whose figures (magicclay.mesh.quality and the
     bake's texture figures) leave these bounds fails with exit 3 before anything is written, so
     a farm never publishes a torn mesh. Fractions are of the edited region's faces or edges;
-    folds and slivers are judged above the input region's own (input_folded_edges, input_slivers)."""
+    folds and slivers are judged above the input region's own (input_folded_edges, input_slivers),
+    self-intersections above the input region's and a reference target's own, and crossings of
+    kept faces the input did not cross on their own (self_intersecting_kept, absolute)."""
 
     gate: bool = True
     max_self_intersecting: float = 0.005
@@ -225,15 +227,24 @@ class QualityConfig:
     # (the demo's unmoved head region, 194 faces, maps to 3 charts within the stretch bound).
     min_charts_allowed: int = 4
     texel_density_ratio: tuple[float, float] = (0.8, 1.25)
+    # Subdivision cages (magicclay.mesh.quality.cage_figures): the region stays this much quads
+    # where the input's was, its extraordinary points within this share (or the input's own), its
+    # polygons grow at most this much, and it opens no edge.
+    min_cage_quads: float = 0.9
+    max_cage_extraordinary: float = 0.15
+    max_cage_polygons_ratio: float = 2.0
 
     def bounds(self) -> dict[str, tuple[float | None, float | None]]:
         """figure name -> (low, high), None for an open side."""
         return {
-            "self_intersecting": (None, self.max_self_intersecting),
+            "self_intersecting_added": (None, self.max_self_intersecting),
+            "self_intersecting_kept": (None, self.max_self_intersecting),
             "folded_edges_added": (None, self.max_folded_edges),
             "slivers_added": (None, self.max_slivers),
             "seam_ridge_p95_deg": (None, self.max_seam_ridge_deg),
             "texel_density_ratio": self.texel_density_ratio,
+            "cage_polygons_ratio": (None, self.max_cage_polygons_ratio),
+            "cage_open_edges": (None, 0),
         }
 
     def failures(self, figures: dict) -> list[str]:
@@ -241,13 +252,28 @@ class QualityConfig:
         if not self.gate:
             return []
         judged = {**figures}
-        for name in ("folded_edges", "slivers"):
+        for name in ("folded_edges", "slivers", "self_intersecting"):
             if name in figures:
-                judged[f"{name}_added"] = max(0.0, figures[name] - figures.get(f"input_{name}", 0.0))
+                allowed = max(figures.get(f"input_{name}", 0.0), figures.get(f"target_{name}") or 0.0)
+                judged[f"{name}_added"] = max(0.0, figures[name] - allowed)
         failures = out_of_bounds(judged, self.bounds())
+        failures += self._cage_failures(figures)
         charts, rate = figures.get("uv_charts"), figures.get("charts_per_1000_faces")
         if charts is not None and charts > self.min_charts_allowed and rate > self.max_charts_per_1000_faces:
             failures.append(f"charts_per_1000_faces {rate:.4g} > {self.max_charts_per_1000_faces:g} ({charts} charts)")
+        return failures
+
+    def _cage_failures(self, figures: dict) -> list[str]:
+        """The quad share is held where the input's region had it, the extraordinary points at
+        the larger of the bound and the input's own share."""
+        failures = []
+        quads, input_quads = figures.get("cage_quads"), figures.get("input_cage_quads")
+        if quads is not None and input_quads >= self.min_cage_quads and quads < self.min_cage_quads:
+            failures.append(f"cage_quads {quads:.4g} < {self.min_cage_quads:g} (input {input_quads:.4g})")
+        extraordinary, before = figures.get("cage_extraordinary"), figures.get("input_cage_extraordinary")
+        if extraordinary is not None and extraordinary > max(self.max_cage_extraordinary, before):
+            failures.append(f"cage_extraordinary {extraordinary:.4g} > {max(self.max_cage_extraordinary, before):.4g} "
+                            f"(input {before:.4g})")
         return failures
 
 
@@ -364,10 +390,11 @@ def load_config(path: Path | None, preset: str | None = None, **overrides: Any) 
 
 
 def build_config(config_file: Path | None = None, seed: int = 0, device: str = "auto", iterations: int | None = None,
-                 resolution: int | None = None, quality_gate: bool = True, preset: str | None = None) -> EditConfig:
+                 resolution: int | None = None, quality_gate: bool = True, preset: str | None = None,
+                 subdivision_levels: int | None = None) -> EditConfig:
     """The edit CLI's settings: the `preset` (PRESETS), then the TOML `config_file`, then the
     flags on top. `resolution` sets the mesh render size and caps the low-resolution SDF render
-    at it; `quality_gate=False` turns the gate off."""
+    at it; `quality_gate=False` turns the gate off; `subdivision_levels` sets subdivision.levels."""
     config = load_config(config_file, preset=preset, seed=seed, device=device)
     nested: dict = {}
     if iterations is not None:
@@ -378,4 +405,7 @@ def build_config(config_file: Path | None = None, seed: int = 0, device: str = "
         nested["render"] = {"mesh_resolution": resolution, "sdf_resolution": min(resolution, config.render.sdf_resolution)}
     if not quality_gate:
         nested["quality"] = {"gate": False}
+    if subdivision_levels is not None:
+        SubdivisionConfig(levels=subdivision_levels).check("--subdivision-levels")
+        nested["subdivision"] = {"levels": subdivision_levels}
     return apply_overrides(config, nested, where="options")

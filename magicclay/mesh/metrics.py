@@ -48,3 +48,35 @@ def region_curvature(curvature: torch.Tensor, area: torch.Tensor, region: torch.
     h, w = curvature[region], area[region] / area[region].sum()
     mean = float((w * h).sum())
     return mean, float((w * (h - mean).square()).sum().sqrt())
+
+
+def surface_agreement(vertices: torch.Tensor, faces: torch.Tensor, target_vertices: torch.Tensor,
+                      target_faces: torch.Tensor) -> dict[str, float]:
+    """How closely a surface follows a target, both given as triangles: each face's centroid
+    against the other surface's nearest centroid, weighted by face area, in the surfaces' units.
+
+    chamfer_to_target: from the surface to the target; chamfer_from_target: the other way (a
+    target feature the surface misses shows only here); chamfer: their mean; normal_angle_deg:
+    the mean angle between each face's normal and its nearest target face's, weighted by area."""
+    ours, theirs = _faces(vertices, faces), _faces(target_vertices, target_faces)
+    to_target, nearest_target = _nearest_index(ours[0], theirs[0])
+    from_target, _ = _nearest_index(theirs[0], ours[0])
+    cosine = (ours[1] * theirs[1][nearest_target]).sum(-1).clamp(-1.0, 1.0)
+    forward = float((ours[2] * to_target).sum() / ours[2].sum())
+    backward = float((theirs[2] * from_target).sum() / theirs[2].sum())
+    return {"chamfer_to_target": forward, "chamfer_from_target": backward, "chamfer": 0.5 * (forward + backward),
+            "normal_angle_deg": float((ours[2] * torch.rad2deg(torch.arccos(cosine))).sum() / ours[2].sum())}
+
+
+def _faces(vertices: torch.Tensor, faces: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(centroids (F, 3), unit normals (F, 3), areas (F,)) float64."""
+    corners = vertices.double()[faces.long()]
+    normal = torch.linalg.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0], dim=-1)
+    length = normal.norm(dim=-1)
+    return corners.mean(dim=1), normal / length.clamp(min=torch.finfo(torch.float64).tiny)[:, None], 0.5 * length
+
+
+def _nearest_index(a: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(distance (N,), index (N,)) of each point of a (N, 3) to its nearest point of b (M, 3)."""
+    parts = [torch.cdist(part.double(), b.double()).min(dim=1) for part in a.split(CHAMFER_CHUNK)]
+    return torch.cat([p.values for p in parts]), torch.cat([p.indices for p in parts])

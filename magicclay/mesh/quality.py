@@ -5,6 +5,10 @@ kept faces K are the rest, which never change. Figures (fractions in [0, 1], ang
 degrees):
 
 * self_intersecting: R faces that cross another face of the mesh (`self_intersecting_faces`);
+  input_self_intersecting the same on the input's region (lips that touch, an eyeball sunk in
+  its socket), target_self_intersecting on the part of a reference target the region is meant
+  to become, and self_intersecting_kept the R faces that cross a kept face the input's region
+  did not cross (an edit pushed into the rest of the asset, which nothing excuses);
 * folded_edges: edges of R whose dihedral angle (between the two face normals) exceeds
   FOLD_ANGLE_DEG;
 * slivers: R faces with a corner below SLIVER_ANGLE_DEG;
@@ -28,12 +32,13 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import torch
 
-from magicclay.mesh.adjacency import build_adjacency
+from magicclay.mesh.adjacency import build_adjacency, ring_distance
 from magicclay.mesh.geometry import face_normals, triangle_corners
 from magicclay.mesh.subdivision import corner_edges
 from magicclay.mesh.surface import SurfaceMesh, sub_mesh
 
 SOURCE = "source_index"
+SOURCE_TRIANGLE = "source_triangle"
 FOLD_ANGLE_DEG = 60.0
 SLIVER_ANGLE_DEG = 10.0
 RIDGE_PERCENTILE = 0.95
@@ -41,6 +46,9 @@ RIDGE_PERCENTILE = 0.95
 OVERLAP_TOLERANCE = 1e-6
 # Broad-phase cells are this many times the median bounding-box size of the region's faces.
 CELL_SIZE_FACES = 2.0
+# Crossings of kept faces within this many rings of where the input already crossed itself are
+# the input's contact moving along (self_intersecting_kept).
+CONTACT_RINGS = 4
 # Candidate pairs tested at once by the narrow phase.
 PAIR_CHUNK = 1 << 18
 
@@ -54,26 +62,37 @@ class MeshQuality:
     seam_ridge_p95_deg: float
     input_folded_edges: float
     input_slivers: float
+    input_self_intersecting: float = 0.0
+    self_intersecting_kept: float = 0.0
+    target_self_intersecting: float | None = None
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        figures = asdict(self)
+        if figures["target_self_intersecting"] is None:
+            del figures["target_self_intersecting"]
+        return figures
 
 
-def measure_quality(result: SurfaceMesh, original: SurfaceMesh) -> MeshQuality:
+def measure_quality(result: SurfaceMesh, original: SurfaceMesh,
+                    target: tuple[torch.Tensor, torch.Tensor] | None = None) -> MeshQuality:
     """Figures of the edited `result` against the `original` it came from (same frozen set:
-    the frozen vertices of both are the selection's border and everything outside)."""
+    the frozen vertices of both are the selection's border and everything outside) and, for a
+    reference edit, the `target` (vertices (N, 3), faces (M, 3) in the input's coordinates)."""
     with torch.no_grad():
         if not (~result.frozen).any():
             return MeshQuality(0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+        target_crossing = None if target is None else target_self_intersecting(*target, original)
         result, original = _near_regions(result, original)
         vertices = result.vertices.detach().double()
         region = ~result.frozen[result.faces].all(dim=1)
         count = int(region.sum())
-        crossing = self_intersecting_faces(vertices, result.faces, region)
+        first, second = intersecting_pairs(vertices, result.faces, region)
+        crossing = _flags(first, second, result.num_faces)
         angles, edges, edge_region = dihedral_angles(vertices, result.faces, region)
         ridge = seam_ridge(result, angles, edges, edge_region, original)
         input_vertices = original.vertices.detach().double()
         input_region = ~original.frozen[original.faces].all(dim=1)
+        input_crossing = self_intersecting_faces(input_vertices, original.faces, input_region)
         input_angles, _, input_edge_region = dihedral_angles(input_vertices, original.faces, input_region)
         return MeshQuality(
             region_faces=count,
@@ -83,7 +102,54 @@ def measure_quality(result: SurfaceMesh, original: SurfaceMesh) -> MeshQuality:
             seam_ridge_p95_deg=ridge,
             input_folded_edges=_fraction(input_angles[input_edge_region] > FOLD_ANGLE_DEG),
             input_slivers=_fraction(min_corner_angles(input_vertices, original.faces)[input_region] < SLIVER_ANGLE_DEG),
+            input_self_intersecting=float(input_crossing[input_region].double().mean()),
+            self_intersecting_kept=_kept_crossings(result, original, region, first, second, input_crossing),
+            target_self_intersecting=target_crossing,
         )
+
+
+def _flags(first: torch.Tensor, second: torch.Tensor, count: int) -> torch.Tensor:
+    flagged = torch.zeros(count, dtype=torch.bool, device=first.device)
+    flagged[first] = True
+    flagged[second] = True
+    return flagged
+
+
+def _kept_crossings(result: SurfaceMesh, original: SurfaceMesh, region: torch.Tensor, first: torch.Tensor, second: torch.Tensor,
+                    input_crossing: torch.Tensor) -> float:
+    """The share of region faces that cross a kept face away from where the input already
+    crossed itself: beyond CONTACT_RINGS of the input's crossing faces (touching lips stay in
+    contact a few faces along when both sides move). Kept faces are the input's own, found by
+    their source triangle."""
+    source = result.face_attrs.get(SOURCE_TRIANGLE)
+    original_source = original.face_attrs.get(SOURCE_TRIANGLE)
+    if source is None or original_source is None or not region.any():
+        return 0.0
+    edges = build_adjacency(original.faces, original.num_vertices).edges
+    contact = torch.zeros(original.num_vertices, dtype=torch.bool, device=original.device)
+    contact[original.faces[input_crossing].reshape(-1)] = True
+    near_contact = (ring_distance(edges, contact, CONTACT_RINGS) <= CONTACT_RINGS)[original.faces].any(dim=1)
+    was_crossing = torch.zeros(int(max(source.max(), original_source.max())) + 1, dtype=torch.bool, device=source.device)
+    was_crossing[original_source[near_contact]] = True
+    hits = torch.zeros(result.num_faces, dtype=torch.bool, device=region.device)
+    for a, b in ((first, second), (second, first)):
+        new = region[a] & ~region[b] & ~was_crossing[source[b]]
+        hits[a[new]] = True
+    return float(hits[region].double().mean())
+
+
+def target_self_intersecting(vertices: torch.Tensor, faces: torch.Tensor, original: SurfaceMesh) -> float:
+    """The share of a target's region faces (those whose corners' nearest input vertices are all
+    editable: the part of the target the selection is meant to become) that cross another face."""
+    from scipy.spatial import cKDTree
+
+    points = vertices.detach().cpu().double().numpy()
+    _, nearest = cKDTree(original.vertices.detach().cpu().double().numpy()).query(points)
+    editable = torch.from_numpy(~original.frozen.cpu().numpy()[nearest]).to(faces.device)
+    region = editable[faces].all(dim=1)
+    if not region.any():
+        return 0.0
+    return float(self_intersecting_faces(vertices.detach().double(), faces, region)[region].double().mean())
 
 
 def near_region(mesh: SurfaceMesh) -> tuple[SurfaceMesh, torch.Tensor]:
@@ -181,13 +247,15 @@ def self_intersecting_faces(vertices: torch.Tensor, faces: torch.Tensor, region:
     `dihedral_angles`); faces sharing one vertex count when an edge of one crosses the other
     away from that vertex; other pairs when the closed triangles overlap (separating axes).
     """
-    flagged = torch.zeros(faces.shape[0], dtype=torch.bool, device=faces.device)
+    return _flags(*intersecting_pairs(vertices, faces, region), faces.shape[0])
+
+
+def intersecting_pairs(vertices: torch.Tensor, faces: torch.Tensor, region: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The crossing face pairs (P,), (P,) of `self_intersecting_faces`, first < second."""
     first, second = candidate_pairs(vertices, faces, region)
-    for a, b in zip(first.split(PAIR_CHUNK), second.split(PAIR_CHUNK)):
-        hit = pairs_intersect(vertices, faces[a], faces[b])
-        flagged[a[hit]] = True
-        flagged[b[hit]] = True
-    return flagged
+    hits = [pairs_intersect(vertices, faces[a], faces[b]) for a, b in zip(first.split(PAIR_CHUNK), second.split(PAIR_CHUNK))]
+    hit = torch.cat(hits) if hits else torch.zeros(0, dtype=torch.bool, device=faces.device)
+    return first[hit], second[hit]
 
 
 def candidate_pairs(vertices: torch.Tensor, faces: torch.Tensor, region: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

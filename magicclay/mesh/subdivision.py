@@ -146,6 +146,12 @@ class TopologyError(ValueError):
     """The cage cannot be subdivided (a non-manifold edge, a crease on no edge)."""
 
 
+def check_cage(counts: np.ndarray, indices: np.ndarray, num_points: int, rules: SubdivisionRules) -> None:
+    """Raise TopologyError where the cage cannot be subdivided: an edge of more than two faces, a
+    crease along no edge."""
+    _first_level(np.asarray(counts, dtype=np.int64), np.asarray(indices, dtype=np.int64), num_points, rules)
+
+
 def refine(counts: np.ndarray, indices: np.ndarray, num_points: int, rules: SubdivisionRules, levels: int,
            limit: bool = True) -> Refinement:
     """The cage (counts (F,), indices (C,) into num_points points) refined `levels` times by

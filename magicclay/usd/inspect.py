@@ -12,6 +12,7 @@ from magicclay.usd.history import list_edits
 from magicclay.usd.read import read_edit_input
 from magicclay.usd.selection import SELECTION_FAMILY
 from magicclay.usd.stage import list_meshes
+from magicclay.usd.subdivision import describe
 from magicclay.usd.validate import primvar_problems, validation_errors
 
 
@@ -62,6 +63,7 @@ def inspect_mesh(stage: Usd.Stage, prim: Usd.Prim) -> dict:
         "blend_shapes": [s.path for s in edit_input.blend_shapes],
         "subsets": [{"name": s.name, "element_type": s.element_type, "family": s.family, "count": int(len(s.indices))} for s in edit_input.subsets],
         "selected_faces": int(len(selected_faces)),
+        "subdivision": describe(edit_input.subdivision),
         "material": edit_input.material_binding,
         "primvar_problems": primvar_problems(mesh),
     }
@@ -92,6 +94,22 @@ def format_report(report: dict) -> str:
         for subset in mesh["subsets"]:
             lines.append(f"  subset {subset['name']} ({subset['element_type']}, family {subset['family'] or '-'}): {subset['count']}")
         lines.append(f"  selected faces: {mesh['selected_faces']}  material: {mesh['material']}")
+        lines.append(f"  subdivision: {format_subdivision(mesh['subdivision'])}")
         lines += [f"  problem: {p}" for p in mesh["primvar_problems"]]
     lines += [f"validation: {e}" for e in report["validation_errors"]] or ["validation: no errors"]
     return "\n".join(lines)
+
+
+def format_subdivision(described: dict) -> str:
+    if described["scheme"] == "none":
+        return "none (the polygons are the surface)"
+    parts = [described["scheme"], f"interpolateBoundary {described['interpolate_boundary']}",
+             f"faceVaryingLinearInterpolation {described['face_varying_linear_interpolation']}",
+             f"triangleSubdivisionRule {described['triangle_subdivision_rule']}"]
+    if described["creases"]:
+        parts.append(f"{described['creases']} crease edges (sharpness {', '.join(f'{s:g}' for s in described['crease_sharpness'])})")
+    if described["corners"]:
+        parts.append(f"{described['corners']} corners (sharpness {', '.join(f'{s:g}' for s in described['corner_sharpness'])})")
+    if described["holes"]:
+        parts.append(f"{described['holes']} holes")
+    return ", ".join(parts)

@@ -18,7 +18,6 @@ from magicclay.mesh.subdivision import (
     Refinement,
     SubdivisionCage,
     SubdivisionRules,
-    TopologyError,
     polygon_edges,
     refine,
     refine_face_varying,
@@ -136,10 +135,7 @@ class EditInput:
         """The surface every figure and render of the edit looks at (see `Surface`)."""
         if not self.subdivided:
             return Surface(self.points, self.triangles, self.tri_face)
-        try:
-            refinement = refine(self.counts, self.indices, len(self.points), self.subdivision, self.levels, self.limit)
-        except TopologyError as error:
-            raise InputError(f"{self.prim_path}: cannot subdivide: {error}") from None
+        refinement = refine(self.counts, self.indices, len(self.points), self.subdivision, self.levels, self.limit)
         points = (refinement.stencil @ self.points.astype(np.float64)).astype(np.float32)
         triangles = refinement.triangles
         if self.left_handed:
@@ -310,7 +306,7 @@ def read_edit_input(stage_or_path, prim_path: str | None = None, selection: str 
     if left_handed:
         tri_corner = tri_corner[:, OTHER_WINDING]
         triangles = indices[tri_corner]
-    subdivision = read_subdivision(mesh, counts, len(points))
+    subdivision = read_subdivision(mesh, counts, indices, len(points))
     if subdivision.subdivided:  # the cage's points are the surface's vertices, coincident or not
         welded_points, point_to_welded = points, torch.arange(len(points))
     else:

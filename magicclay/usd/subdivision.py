@@ -19,13 +19,16 @@ from magicclay.mesh.subdivision import (
     LOOP,
     NONE,
     SubdivisionRules,
+    TopologyError,
+    check_cage,
 )
 from magicclay.usd.primvars import STATIC_TIME
 
 
-def read_subdivision(mesh: UsdGeom.Mesh, counts: np.ndarray, num_points: int) -> SubdivisionRules:
-    """The subdivision rules of `mesh` (its polygons `counts` over `num_points` points); raises
-    InputError for a description the edit does not support."""
+def read_subdivision(mesh: UsdGeom.Mesh, counts: np.ndarray, indices: np.ndarray, num_points: int) -> SubdivisionRules:
+    """The subdivision rules of `mesh` (its polygons `counts`, `indices` over `num_points`
+    points); raises InputError for a description the edit does not support or a cage that
+    cannot be subdivided."""
     where = str(mesh.GetPath())
     scheme = str(mesh.GetSubdivisionSchemeAttr().Get())
     rules = SubdivisionRules(
@@ -40,6 +43,10 @@ def read_subdivision(mesh: UsdGeom.Mesh, counts: np.ndarray, num_points: int) ->
     if scheme == NONE:
         return rules
     _check_supported(rules, where, counts)
+    try:
+        check_cage(counts, indices, num_points, rules)
+    except TopologyError as error:
+        raise InputError(f"{where}: cannot subdivide: {error}") from None
     return rules
 
 

@@ -30,7 +30,7 @@ RENDER_PIXELS = 512
 GREY = (0.6, 0.6, 0.6, 1.0)
 WIRE = (0.02, 0.02, 0.03, 1.0)
 # The cage wire's thickness as a share of the object's largest dimension.
-WIRE_THICKNESS = 0.0025
+WIRE_THICKNESS = 0.001
 
 
 def import_stage(path: str, levels: int | None = None, limit: bool = True, quality: int | None = None) -> None:

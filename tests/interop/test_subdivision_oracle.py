@@ -91,7 +91,7 @@ def ours(stage_path, prim: str, limit: bool) -> tuple[np.ndarray, np.ndarray]:
     indices = np.asarray(mesh.GetFaceVertexIndicesAttr().Get())
     points = np.asarray(mesh.GetPointsAttr().Get(), dtype=np.float64)
     uv = np.asarray(UsdGeom.PrimvarsAPI(mesh).GetPrimvar("st").Get(), dtype=np.float64)
-    rules = read_subdivision(mesh, counts, len(points))
+    rules = read_subdivision(mesh, counts, indices, len(points))
     refined = refine(counts, indices, len(points), rules, LEVELS, limit)
     # Corners of one point with equal uvs share a value, as in Blender (the export is unindexed).
     values, ids = np.unique(uv, axis=0, return_inverse=True)
