@@ -31,17 +31,18 @@ class _Stencil(torch.autograd.Function):
     @staticmethod
     def forward(ctx, matrix: torch.Tensor, transpose: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
         ctx.transpose = transpose
-        return matrix @ x
+        return torch.sparse.mm(matrix, x)
 
     @staticmethod
     def backward(ctx, grad: torch.Tensor):
-        return None, None, ctx.transpose @ grad.contiguous()
+        return None, None, torch.sparse.mm(ctx.transpose, grad.contiguous())
 
 
 def _sparse(matrix: csr_matrix, dtype: torch.dtype, device) -> torch.Tensor:
-    matrix = matrix.tocsr()
-    return torch.sparse_csr_tensor(torch.from_numpy(matrix.indptr.astype(np.int64)), torch.from_numpy(matrix.indices.astype(np.int64)),
-                                   torch.from_numpy(matrix.data), size=matrix.shape, dtype=dtype, device=device)
+    matrix = matrix.tocoo()
+    indices = torch.from_numpy(np.stack([matrix.row, matrix.col]).astype(np.int64))
+    return torch.sparse_coo_tensor(indices, torch.from_numpy(matrix.data), size=matrix.shape, dtype=dtype, device=device,
+                                   check_invariants=True).coalesce()
 
 
 @dataclass

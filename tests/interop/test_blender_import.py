@@ -37,9 +37,12 @@ RIGGED_PRIM = "/RiggedSimple/Geom/Z_UP/Armature/Bone_3/Cylinder_2"
 pytestmark = pytest.mark.skipif(not BLENDER_PYTHON.exists(), reason=f"no Blender venv at {BLENDER_PYTHON}: `make test` builds it")
 
 
-def blender_view(stage: Path, folder: Path) -> dict:
+def blender_view(stage: Path, folder: Path, subdivision: int | None = None) -> dict:
+    """What Blender's USD importer made of `stage`; with `subdivision`, imported with its
+    subdivision (Subdivision Surface modifiers at that many levels)."""
     report = folder / f"{stage.stem}.blender.json"
-    subprocess.run([str(BLENDER_PYTHON), str(PROBE), str(stage), str(report)], check=True, timeout=PROBE_TIMEOUT_S,
+    levels = [] if subdivision is None else ["--subdivision", str(subdivision)]
+    subprocess.run([str(BLENDER_PYTHON), str(PROBE), str(stage), str(report), *levels], check=True, timeout=PROBE_TIMEOUT_S,
                    capture_output=True)
     return json.loads(report.read_text())
 
