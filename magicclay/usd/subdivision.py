@@ -30,12 +30,12 @@ def read_subdivision(mesh: UsdGeom.Mesh, counts: np.ndarray, indices: np.ndarray
     points); raises InputError for a description the edit does not support or a cage that
     cannot be subdivided."""
     where = str(mesh.GetPath())
-    scheme = str(mesh.GetSubdivisionSchemeAttr().Get())
+    scheme = str(mesh.GetSubdivisionSchemeAttr().Get(STATIC_TIME))
     rules = SubdivisionRules(
         scheme=scheme,
-        interpolate_boundary=str(mesh.GetInterpolateBoundaryAttr().Get()),
-        face_varying=str(mesh.GetFaceVaryingLinearInterpolationAttr().Get()),
-        triangle_rule=str(mesh.GetTriangleSubdivisionRuleAttr().Get()),
+        interpolate_boundary=str(mesh.GetInterpolateBoundaryAttr().Get(STATIC_TIME)),
+        face_varying=str(mesh.GetFaceVaryingLinearInterpolationAttr().Get(STATIC_TIME)),
+        triangle_rule=str(mesh.GetTriangleSubdivisionRuleAttr().Get(STATIC_TIME)),
         **_creases(mesh, where, num_points),
         **_corners(mesh, where, num_points),
         holes=_holes(mesh, where, len(counts)),
