@@ -15,34 +15,12 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
-from scipy.sparse import csr_matrix
-
 from magicclay.hybrid.normalize import Normalization
 from magicclay.mesh.optim import MeshAdamConfig, SmoothingSystem, adam_step, init_state, strip_state
-from magicclay.mesh.subdivision import SubdivisionCage
+from magicclay.mesh.subdivision import SparseStencil, SubdivisionCage
 from magicclay.mesh.surface import SurfaceMesh
 
 SOURCE_INDEX = "source_index"
-
-
-class _Stencil(torch.autograd.Function):
-    """y = S x for a sparse S (W, M) and dense x (M, 3); the gradient Sᵀ g is a second sparse product."""
-
-    @staticmethod
-    def forward(ctx, matrix: torch.Tensor, transpose: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-        ctx.transpose = transpose
-        return torch.sparse.mm(matrix, x)
-
-    @staticmethod
-    def backward(ctx, grad: torch.Tensor):
-        return None, None, torch.sparse.mm(ctx.transpose, grad.contiguous())
-
-
-def _sparse(matrix: csr_matrix, dtype: torch.dtype, device) -> torch.Tensor:
-    matrix = matrix.tocoo()
-    indices = torch.from_numpy(np.stack([matrix.row, matrix.col]).astype(np.int64))
-    return torch.sparse_coo_tensor(indices, torch.from_numpy(matrix.data), size=matrix.shape, dtype=dtype, device=device,
-                                   check_invariants=True).coalesce()
 
 
 @dataclass
@@ -52,15 +30,14 @@ class CageState:
     mesh: the cage (vertices (N, 3), its frozen mask, the mesh step's moments in its attribute
     table); start (N, 3) its points at iteration 0; edges (E, 2) its polygon edges; editable (M,)
     its editable point ids; base (W, 3) the working mesh's vertices at iteration 0; matrix (W, M)
-    and transpose: the working rows of the stencil over the editable points."""
+    stencil: the working rows of the cage's stencil over the editable points."""
 
     mesh: SurfaceMesh
     start: torch.Tensor
     edges: torch.Tensor
     editable: torch.Tensor
     base: torch.Tensor
-    matrix: torch.Tensor
-    transpose: torch.Tensor
+    stencil: SparseStencil
     system: SmoothingSystem | None = None
 
     @classmethod
@@ -72,15 +49,14 @@ class CageState:
         editable = torch.nonzero(~mesh.frozen).squeeze(1)
         rows = working.vertex_attrs[SOURCE_INDEX].cpu().numpy()
         block = cage.stencil[rows][:, editable.cpu().numpy()]
-        dtype = working.vertices.dtype
         return cls(init_state(mesh), mesh.vertices.clone(), torch.from_numpy(cage.edges).to(device), editable,
-                   working.vertices.clone(), _sparse(block, dtype, device), _sparse(block.T, dtype, device))
+                   working.vertices.clone(), SparseStencil.of(block, working.vertices.dtype, device))
 
     def surface(self, vertices: torch.Tensor) -> torch.Tensor:
         """(W, 3) the working mesh's vertices for cage `vertices` (N, 3): rows no editable point
         reaches are the base's bits."""
         delta = vertices[self.editable] - self.start[self.editable]
-        return self.base + _Stencil.apply(self.matrix, self.transpose, delta)
+        return self.base + self.stencil(delta)
 
     def step(self, grad: torch.Tensor, step: int, config: MeshAdamConfig) -> None:
         """One preconditioned Adam step of the editable cage points along the loss gradient (N, 3)."""
