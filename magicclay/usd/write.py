@@ -19,6 +19,7 @@ from pxr import Sdf, Usd, UsdGeom, UsdSkel, Vt
 
 from magicclay.mesh import SurfaceMesh
 from magicclay.mesh.attributes import resparsify_weights
+from magicclay.mesh.subdivision import edge_ids, polygon_edges
 from magicclay.usd.bake import BakeResult
 from magicclay.usd.primvars import PrimvarData, vt_array, vt_int_array
 from magicclay.usd.read import PRIMVAR_PREFIX, SKIN_WEIGHTS, EditInput, flattened
@@ -44,6 +45,9 @@ class WriteSummary:
     transferred: list[str] = field(default_factory=list)
     blocked: list[str] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
+    # A subdivision surface's creases (point pairs) on edges the edit removed: dropped, since a
+    # crease needs its edge.
+    creases_dropped: list[list[int]] = field(default_factory=list)
     bake: BakeResult | None = field(default=None, repr=False)
 
 
@@ -91,6 +95,7 @@ def author_edit(
         summary.transferred.append("skel:jointIndices/jointWeights")
     _author_blend_shapes(stage, context, summary)
     _author_subsets(stage, context)
+    summary.creases_dropped = _dropped_creases(edit_input, layout)
     if bake is not None:
         bake.author(stage, edit_input.prim_path)
         summary.transferred += sorted(baked)
@@ -312,6 +317,16 @@ def _author_subsets(stage: Usd.Stage, context: _TransferContext) -> None:
             continue
         prim = stage.GetPrimAtPath(mesh_path.AppendChild(subset.name))
         UsdGeom.Subset(prim).GetIndicesAttr().Set(vt_int_array(indices))
+
+
+def _dropped_creases(edit_input: EditInput, layout: OutputLayout) -> list[list[int]]:
+    """The input's crease edges (point pairs) that are no edge of the output's polygons. The
+    subdivision attributes are left as authored: they address points, which keep their ids."""
+    creases = edit_input.subdivision.crease_edges
+    if not len(creases):
+        return []
+    kept = edge_ids(polygon_edges(layout.counts, layout.indices), creases, len(layout.points)) >= 0
+    return creases[~kept].tolist()
 
 
 def _point_subset(members: np.ndarray, layout: OutputLayout, num_input_points: int) -> np.ndarray:

@@ -140,6 +140,7 @@ def test_a_cage_edit_keeps_the_cage_and_the_kept_surface(cage_edit):
     assert quality["cage_quads"] == 1.0 and quality["cage_polygons_ratio"] == 1.0 and quality["cage_open_edges"] == 0
     assert report["faces_after"] == report["faces_before"] == len(before.counts)
     assert report["written"]["new_points"] == 0 and report["frozen_max_abs_change"] == 0.0
+    assert report["written"]["creases_dropped"] == []
 
 
 def test_a_cage_edit_keeps_kept_texcoords_and_charts_the_reshaped_polygons(cage_edit):
