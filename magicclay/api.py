@@ -266,7 +266,8 @@ def _run_job(job: _Job, stage: Usd.Stage, edit_input: EditInput) -> EditReport:
     appearance = Appearance(color_fn=result.appearance, texture_format=bake.texture_format,
                             texture_resolution=bake.texture_resolution, colors=bake.colors,
                             transfer_from=texture if bake.texture_transfer else None)
-    quality = measure_quality(result.mesh, edit_input.surface_mesh(), _target_mesh(recipe, edit_input)).to_dict()
+    measured = measure_quality(result.mesh, edit_input.surface_mesh(), _target_mesh(recipe, edit_input))
+    quality = measured.to_dict()
     written = result.cage if result.cage is not None else result.mesh  # a cage's polygons, not its limit surface
     counts = _counts(edit_input, written)
     with temporary_folder(job.preview) as staged:
@@ -274,7 +275,7 @@ def _run_job(job: _Job, stage: Usd.Stage, edit_input: EditInput) -> EditReport:
         previews = _previews(staged, edit_input, result, plan, texture) if staged is not None else []
         committed = commit_edit(stage, edit_input, written, {**provenance, **counts},
                                 job.label or _default_label(recipe), output=job.output,
-                                appearance=appearance, quality=quality, gate=config.quality.failures)
+                                appearance=appearance, quality=quality, gate=config.quality.judge, quality_faces=measured.faces)
         previews = [move_into(path, job.preview) for path in previews]
     checkpoint.unlink(missing_ok=True)
     report = EditReport(

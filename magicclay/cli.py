@@ -323,6 +323,7 @@ def _reported(args, stage: Path, call: Callable[..., object]):
                       "exit_code": code, "seconds": round(time.monotonic() - started, 3)}
             if isinstance(exc, QualityGateError):
                 failed["quality"] = exc.figures
+                failed["failed_faces"] = exc.faces
             write_report(args.json, failed)
         raise
     if args.json is not None:

@@ -30,11 +30,13 @@ class OptimizationError(MagicClayError):
 
 
 class QualityGateError(OptimizationError):
-    """The edit's quality figures leave the configured bounds; nothing was written."""
+    """The edit's quality figures leave the configured bounds; nothing was written. `faces`:
+    figure -> the input polygons it flags (where the figure names faces)."""
 
-    def __init__(self, message: str, figures: dict):
+    def __init__(self, message: str, figures: dict, faces: dict | None = None):
         super().__init__(message)
         self.figures = figures
+        self.faces = faces or {}
 
 
 class Interrupted(MagicClayError):

@@ -212,10 +212,15 @@ class SubdivisionConfig:
 class QualityConfig:
     """The quality gate (on by default): an edit whose figures (magicclay.mesh.quality and the
     bake's texture figures) leave these bounds fails with exit 3 before anything is written, so
-    a farm never publishes a torn mesh. Fractions are of the edited region's faces or edges;
-    folds and slivers are judged above the input region's own (input_folded_edges, input_slivers),
-    self-intersections above the input region's and a reference target's own, and crossings of
-    kept faces the input did not cross on their own (self_intersecting_kept, absolute)."""
+    a farm never publishes a torn mesh. Fractions are of the edited region's faces or edges.
+
+    What an input can already have is judged above its own: self-intersections, folds and
+    slivers may exceed the larger of the input region's figure (input_*) and, for a reference
+    edit, the target's (target_*) by the bound; the UV chart rate may reach the kept faces' own.
+    What no input excuses is absolute: crossing kept faces away from the input's own contact
+    (self_intersecting_kept), a new non-manifold edge, a point that is not finite, the seam
+    ridge (already measured against the input's sharpest edge there). docs/architecture.md has
+    the table."""
 
     gate: bool = True
     max_self_intersecting: float = 0.005
@@ -235,46 +240,75 @@ class QualityConfig:
     max_cage_polygons_ratio: float = 2.0
 
     def bounds(self) -> dict[str, tuple[float | None, float | None]]:
-        """figure name -> (low, high), None for an open side."""
+        """Absolute figures: name -> (low, high), None for an open side."""
         return {
-            "self_intersecting_added": (None, self.max_self_intersecting),
             "self_intersecting_kept": (None, self.max_self_intersecting),
-            "folded_edges_added": (None, self.max_folded_edges),
-            "slivers_added": (None, self.max_slivers),
             "seam_ridge_p95_deg": (None, self.max_seam_ridge_deg),
             "texel_density_ratio": self.texel_density_ratio,
             "cage_polygons_ratio": (None, self.max_cage_polygons_ratio),
             "cage_open_edges": (None, 0),
+            "non_manifold_edges_added": (None, 0),
+            "non_finite_points": (None, 0),
         }
+
+    def relative(self) -> dict[str, float]:
+        """Defects an input or a target can have, judged where the edit adds them (their
+        `*_unexcused` share): name -> its bound."""
+        return {"self_intersecting": self.max_self_intersecting, "folded_edges": self.max_folded_edges,
+                "slivers": self.max_slivers}
 
     def failures(self, figures: dict) -> list[str]:
         """One line per figure out of bounds (none when the gate is off)."""
-        if not self.gate:
-            return []
-        judged = {**figures}
-        for name in ("folded_edges", "slivers", "self_intersecting"):
-            if name in figures:
-                allowed = max(figures.get(f"input_{name}", 0.0), figures.get(f"target_{name}") or 0.0)
-                judged[f"{name}_added"] = max(0.0, figures[name] - allowed)
-        failures = out_of_bounds(judged, self.bounds())
-        failures += self._cage_failures(figures)
-        charts, rate = figures.get("uv_charts"), figures.get("charts_per_1000_faces")
-        if charts is not None and charts > self.min_charts_allowed and rate > self.max_charts_per_1000_faces:
-            failures.append(f"charts_per_1000_faces {rate:.4g} > {self.max_charts_per_1000_faces:g} ({charts} charts)")
-        return failures
+        return list(self.judge(figures).values())
 
-    def _cage_failures(self, figures: dict) -> list[str]:
+    def judge(self, figures: dict) -> dict[str, str]:
+        """The figures out of bounds, each with its line: the result's value, and the input's and
+        the target's where it is judged against them (empty when the gate is off)."""
+        if not self.gate:
+            return {}
+        judged = {**figures}
+        if "non_manifold_edges" in figures:
+            judged["non_manifold_edges_added"] = max(0, figures["non_manifold_edges"] - figures.get("input_non_manifold_edges", 0))
+        failed = {line.split()[0].removesuffix("_added"): line for line in out_of_bounds(judged, self.bounds())}
+        for name, bound in self.relative().items():
+            if figures.get(f"{name}_unexcused", 0.0) > bound:
+                failed[name] = _unexcused_line(figures, name, bound)
+        failed.update(self._chart_failures(figures))
+        failed.update(self._cage_failures(figures))
+        return failed
+
+    def _chart_failures(self, figures: dict) -> dict[str, str]:
+        """Charts per 1000 faces past the bound and the kept faces' own rate, beyond a few charts."""
+        charts, rate = figures.get("uv_charts"), figures.get("charts_per_1000_faces")
+        allowed = max(self.max_charts_per_1000_faces, figures.get("input_charts_per_1000_faces") or 0.0)
+        if charts is None or charts <= self.min_charts_allowed or rate <= allowed:
+            return {}
+        kept = figures.get("input_charts_per_1000_faces")
+        baseline = "" if kept is None else f", the kept faces' {kept:.4g}"
+        return {"charts_per_1000_faces": f"charts_per_1000_faces {rate:.4g} > {allowed:.4g} ({charts} charts{baseline})"}
+
+    def _cage_failures(self, figures: dict) -> dict[str, str]:
         """The quad share is held where the input's region had it, the extraordinary points at
         the larger of the bound and the input's own share."""
-        failures = []
+        failed = {}
         quads, input_quads = figures.get("cage_quads"), figures.get("input_cage_quads")
         if quads is not None and input_quads >= self.min_cage_quads and quads < self.min_cage_quads:
-            failures.append(f"cage_quads {quads:.4g} < {self.min_cage_quads:g} (input {input_quads:.4g})")
+            failed["cage_quads"] = f"cage_quads {quads:.4g} < {self.min_cage_quads:g} (input {input_quads:.4g})"
         extraordinary, before = figures.get("cage_extraordinary"), figures.get("input_cage_extraordinary")
         if extraordinary is not None and extraordinary > max(self.max_cage_extraordinary, before):
-            failures.append(f"cage_extraordinary {extraordinary:.4g} > {max(self.max_cage_extraordinary, before):.4g} "
-                            f"(input {before:.4g})")
-        return failures
+            failed["cage_extraordinary"] = (f"cage_extraordinary {extraordinary:.4g} > {max(self.max_cage_extraordinary, before):.4g} "
+                                            f"(input {before:.4g})")
+        return failed
+
+
+def _unexcused_line(figures: dict, name: str, bound: float) -> str:
+    """A failed defect's line: the result's share, the input's and the target's, and the share
+    away from theirs against its bound."""
+    own, target = figures.get(f"input_{name}", 0.0), figures.get(f"target_{name}")
+    theirs = f"input {own:.4g}" + ("" if target is None else f", target {target:.4g}")
+    whose = "the input's" if target is None else "the input's and the target's"
+    return (f"{name} {figures[name]:.4g} ({theirs}): {figures[f'{name}_unexcused']:.4g} of the region away from "
+            f"{whose} own > {bound:g}")
 
 
 @dataclass

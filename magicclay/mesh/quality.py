@@ -18,7 +18,13 @@ degrees):
   vertices never move, so the comparison is with the same place);
 * input_folded_edges, input_slivers: the same two fractions on the input's region, the
   baseline of assets that are sharp or thin by design (a cylinder's rim, its long side
-  triangles); the gate judges what an edit adds to them.
+  triangles); the gate judges what an edit adds to them; target_folded_edges, target_slivers
+  on a reference target's region;
+* non_manifold_edges, input_non_manifold_edges: edges of three or more faces around the region;
+  non_finite_points: editable vertices that are not finite.
+
+`MeshQuality.faces` names, per figure, the source triangles of the faces it flags, so a refusal
+can say where (`magicclay.api` turns them into the input's polygons).
 
 Texture figures (charts per 1000 faces, texel-density ratio) come from the bake
 (`magicclay.usd.bake`). Everything is O(F) tensor passes plus a uniform-grid broad phase.
@@ -27,7 +33,7 @@ Texture figures (charts per 1000 faces, texel-density ratio) come from the bake
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 import torch
@@ -36,6 +42,7 @@ from magicclay.mesh.adjacency import build_adjacency, ring_distance
 from magicclay.mesh.geometry import face_normals, triangle_corners
 from magicclay.mesh.subdivision import corner_edges
 from magicclay.mesh.surface import SurfaceMesh, sub_mesh
+from magicclay.mesh.weld import edge_statistics
 
 SOURCE = "source_index"
 SOURCE_TRIANGLE = "source_triangle"
@@ -49,6 +56,9 @@ CELL_SIZE_FACES = 2.0
 # Crossings of kept faces within this many rings of where the input already crossed itself are
 # the input's contact moving along (self_intersecting_kept).
 CONTACT_RINGS = 4
+# A defect within this many of the region's median edges of one the input or the target already
+# has is theirs (touching lips move a little as both move), not the edit's.
+CONTACT_EDGES = 3.0
 # Candidate pairs tested at once by the narrow phase.
 PAIR_CHUNK = 1 << 18
 
@@ -63,13 +73,22 @@ class MeshQuality:
     input_folded_edges: float
     input_slivers: float
     input_self_intersecting: float = 0.0
+    self_intersecting_unexcused: float = 0.0
+    folded_edges_unexcused: float = 0.0
+    slivers_unexcused: float = 0.0
     self_intersecting_kept: float = 0.0
+    non_manifold_edges: int = 0
+    input_non_manifold_edges: int = 0
+    non_finite_points: int = 0
     target_self_intersecting: float | None = None
+    target_folded_edges: float | None = None
+    target_slivers: float | None = None
+    # figure -> the source triangles (`source_triangle`) of the result's faces it flags.
+    faces: dict = field(default_factory=dict, compare=False)
 
     def to_dict(self) -> dict:
-        figures = asdict(self)
-        if figures["target_self_intersecting"] is None:
-            del figures["target_self_intersecting"]
+        figures = {k: v for k, v in asdict(self).items() if v is not None}
+        del figures["faces"]
         return figures
 
 
@@ -81,31 +100,103 @@ def measure_quality(result: SurfaceMesh, original: SurfaceMesh,
     with torch.no_grad():
         if not (~result.frozen).any():
             return MeshQuality(0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
-        target_crossing = None if target is None else target_self_intersecting(*target, original)
+        goal = None if target is None else _defects(target[0].double(), target[1], target_region(*target, original))
+        non_finite = int((~torch.isfinite(result.vertices[~result.frozen])).any(dim=1).sum())
         result, original = _near_regions(result, original)
         vertices = result.vertices.detach().double()
-        region = ~result.frozen[result.faces].all(dim=1)
-        count = int(region.sum())
-        first, second = intersecting_pairs(vertices, result.faces, region)
-        crossing = _flags(first, second, result.num_faces)
-        angles, edges, edge_region = dihedral_angles(vertices, result.faces, region)
-        ridge = seam_ridge(result, angles, edges, edge_region, original)
-        input_vertices = original.vertices.detach().double()
-        input_region = ~original.frozen[original.faces].all(dim=1)
-        input_crossing = self_intersecting_faces(input_vertices, original.faces, input_region)
-        input_angles, _, input_edge_region = dihedral_angles(input_vertices, original.faces, input_region)
+        ours = _defects(vertices, result.faces, ~result.frozen[result.faces].all(dim=1))
+        own = _defects(original.vertices.detach().double(), original.faces, ~original.frozen[original.faces].all(dim=1))
+        kept_hits = _kept_crossings(result, original, ours.region, *ours.pairs, own.crossing)
+        radius = CONTACT_EDGES * ours.median_edge()
+        baselines = [own] if goal is None else [own, goal]
         return MeshQuality(
-            region_faces=count,
-            self_intersecting=float(crossing[region].double().mean()),
-            folded_edges=_fraction(angles[edge_region] > FOLD_ANGLE_DEG),
-            slivers=_fraction(min_corner_angles(vertices, result.faces)[region] < SLIVER_ANGLE_DEG),
-            seam_ridge_p95_deg=ridge,
-            input_folded_edges=_fraction(input_angles[input_edge_region] > FOLD_ANGLE_DEG),
-            input_slivers=_fraction(min_corner_angles(input_vertices, original.faces)[input_region] < SLIVER_ANGLE_DEG),
-            input_self_intersecting=float(input_crossing[input_region].double().mean()),
-            self_intersecting_kept=_kept_crossings(result, original, region, first, second, input_crossing),
-            target_self_intersecting=target_crossing,
+            region_faces=int(ours.region.sum()),
+            **ours.fractions(""),
+            seam_ridge_p95_deg=seam_ridge(result, ours.angles, ours.edges, ours.edge_region, original),
+            **own.fractions("input_"),
+            **({} if goal is None else goal.fractions("target_")),
+            **{f"{name}_unexcused": ours.unexcused(name, baselines, radius) for name in DEFECTS},
+            self_intersecting_kept=float(kept_hits[ours.region].double().mean()),
+            non_manifold_edges=edge_statistics(result.faces)["non_manifold_edges"],
+            input_non_manifold_edges=edge_statistics(original.faces)["non_manifold_edges"],
+            non_finite_points=non_finite,
+            faces=_flagged_sources(result, {"self_intersecting": ours.crossing, "self_intersecting_kept": kept_hits,
+                                            "folded_edges": _edge_faces(result, ours.folded), "slivers": ours.slivers}),
         )
+
+
+# The defects an input or a target can already have, judged where the edit adds them.
+DEFECTS = ("self_intersecting", "folded_edges", "slivers")
+
+
+@dataclass
+class _Defects:
+    """Where a surface's region crosses itself (faces), folds (edges) and slivers (faces)."""
+
+    vertices: torch.Tensor
+    faces: torch.Tensor
+    region: torch.Tensor
+    pairs: tuple[torch.Tensor, torch.Tensor]
+    crossing: torch.Tensor
+    angles: torch.Tensor
+    edges: torch.Tensor
+    edge_region: torch.Tensor
+    folded: torch.Tensor
+    slivers: torch.Tensor
+
+    def flags(self, name: str) -> tuple[torch.Tensor, torch.Tensor]:
+        """(flagged (K,) bool over the figure's elements, their positions (K, 3), the region's (K,) bool)."""
+        if name == "folded_edges":
+            return self.folded, self.vertices[self.edges].mean(dim=1), self.edge_region
+        flagged = self.crossing if name == "self_intersecting" else self.slivers
+        return flagged, self.vertices[self.faces].mean(dim=1), self.region
+
+    def fractions(self, prefix: str) -> dict[str, float]:
+        out = {}
+        for name in DEFECTS:
+            flagged, _, region = self.flags(name)
+            out[prefix + name] = _fraction(flagged[region])
+        return out
+
+    def median_edge(self) -> float:
+        ends = self.edges[self.edge_region]
+        return float((self.vertices[ends[:, 0]] - self.vertices[ends[:, 1]]).norm(dim=-1).median()) if len(ends) else 0.0
+
+    def unexcused(self, name: str, baselines: list["_Defects"], radius: float) -> float:
+        """The share of the region's elements flagged for `name` farther than `radius` from every
+        element the baselines (the input's, a target's) flag for it: what the edit added, not the
+        lips that already touched or the crease the target has where it has it."""
+        from scipy.spatial import cKDTree
+
+        flagged, positions, region = self.flags(name)
+        if not region.any():
+            return 0.0
+        found = positions[flagged & region].cpu().numpy()
+        known = np.concatenate([p[f & r].cpu().numpy() for f, p, r in (b.flags(name) for b in baselines)])
+        if len(found) and len(known):
+            found = found[cKDTree(known).query(found)[0] > radius]
+        return len(found) / int(region.sum())
+
+
+def _defects(vertices: torch.Tensor, faces: torch.Tensor, region: torch.Tensor) -> _Defects:
+    first, second = intersecting_pairs(vertices, faces, region)
+    angles, edges, edge_region = dihedral_angles(vertices, faces, region)
+    return _Defects(vertices, faces, region, (first, second), _flags(first, second, len(faces)) & region, angles, edges,
+                    edge_region, edge_region & (angles > FOLD_ANGLE_DEG), region & (min_corner_angles(vertices, faces) < SLIVER_ANGLE_DEG))
+
+
+def _edge_faces(mesh: SurfaceMesh, flagged: torch.Tensor) -> torch.Tensor:
+    """(F,) bool: the faces on the flagged edges (E,) of `build_adjacency(mesh.faces)`."""
+    pairs = build_adjacency(mesh.faces, mesh.num_vertices).edge_faces[flagged].reshape(-1)
+    faces = torch.zeros(mesh.num_faces, dtype=torch.bool, device=mesh.device)
+    faces[pairs[pairs >= 0]] = True
+    return faces
+
+
+def _flagged_sources(mesh: SurfaceMesh, flags: dict[str, torch.Tensor]) -> dict[str, list[int]]:
+    """figure -> the sorted source triangles of the faces it flags (the face ids where none are kept)."""
+    source = mesh.face_attrs.get(SOURCE_TRIANGLE, torch.arange(mesh.num_faces, device=mesh.device))
+    return {name: torch.unique(source[flag]).tolist() for name, flag in flags.items() if flag.any()}
 
 
 def _flags(first: torch.Tensor, second: torch.Tensor, count: int) -> torch.Tensor:
@@ -116,15 +207,15 @@ def _flags(first: torch.Tensor, second: torch.Tensor, count: int) -> torch.Tenso
 
 
 def _kept_crossings(result: SurfaceMesh, original: SurfaceMesh, region: torch.Tensor, first: torch.Tensor, second: torch.Tensor,
-                    input_crossing: torch.Tensor) -> float:
-    """The share of region faces that cross a kept face away from where the input already
+                    input_crossing: torch.Tensor) -> torch.Tensor:
+    """(F,) bool: the region faces that cross a kept face away from where the input already
     crossed itself: beyond CONTACT_RINGS of the input's crossing faces (touching lips stay in
     contact a few faces along when both sides move). Kept faces are the input's own, found by
     their source triangle."""
     source = result.face_attrs.get(SOURCE_TRIANGLE)
     original_source = original.face_attrs.get(SOURCE_TRIANGLE)
     if source is None or original_source is None or not region.any():
-        return 0.0
+        return torch.zeros_like(region)
     edges = build_adjacency(original.faces, original.num_vertices).edges
     contact = torch.zeros(original.num_vertices, dtype=torch.bool, device=original.device)
     contact[original.faces[input_crossing].reshape(-1)] = True
@@ -135,21 +226,17 @@ def _kept_crossings(result: SurfaceMesh, original: SurfaceMesh, region: torch.Te
     for a, b in ((first, second), (second, first)):
         new = region[a] & ~region[b] & ~was_crossing[source[b]]
         hits[a[new]] = True
-    return float(hits[region].double().mean())
+    return hits
 
 
-def target_self_intersecting(vertices: torch.Tensor, faces: torch.Tensor, original: SurfaceMesh) -> float:
-    """The share of a target's region faces (those whose corners' nearest input vertices are all
-    editable: the part of the target the selection is meant to become) that cross another face."""
+def target_region(vertices: torch.Tensor, faces: torch.Tensor, original: SurfaceMesh) -> torch.Tensor:
+    """(M,) bool: a target's faces whose corners' nearest input vertices are all editable (the
+    part of the target the selection is meant to become)."""
     from scipy.spatial import cKDTree
 
-    points = vertices.detach().cpu().double().numpy()
-    _, nearest = cKDTree(original.vertices.detach().cpu().double().numpy()).query(points)
+    _, nearest = cKDTree(original.vertices.detach().cpu().double().numpy()).query(vertices.detach().cpu().double().numpy())
     editable = torch.from_numpy(~original.frozen.cpu().numpy()[nearest]).to(faces.device)
-    region = editable[faces].all(dim=1)
-    if not region.any():
-        return 0.0
-    return float(self_intersecting_faces(vertices.detach().double(), faces, region)[region].double().mean())
+    return editable[faces].all(dim=1)
 
 
 def near_region(mesh: SurfaceMesh) -> tuple[SurfaceMesh, torch.Tensor]:

@@ -405,11 +405,28 @@ def bake_textured(stage: Usd.Stage, edit_input: EditInput, layout: OutputLayout,
         texcoords = extended_texcoords(primvar, edit_input, layout, charts, new_tile)
         corners, uv = _painted(edit_input, layout, charts, texcoords, udim_offset(new_tile))
         result.figures = {**charts.figures(_unwrapped_points(edit_input, layout)),
-                          "texel_density_ratio": texel_density(uv, corners, charts.size) / density}
+                          "texel_density_ratio": texel_density(uv, corners, charts.size) / density,
+                          "input_charts_per_1000_faces": kept_chart_rate(primvar, edit_input)}
         texels = _bake_surface(_transferred(appearance, edit_input), corners, uv, charts.size)
         result.textures.append(TextureFile(name=tile_name.replace(UDIM_PATTERN, str(new_tile)), format=fmt, texels=texels))
         result.primvars[binding.primvar] = texcoords
     return result
+
+
+def kept_chart_rate(primvar: PrimvarData, edit_input: EditInput) -> float:
+    """Charts per 1000 faces of the input's own texcoords on its kept faces: the faces joined
+    through the texcoord values their corners share (a low-poly game asset's layout has charts of
+    a few faces each, which new charts may match)."""
+    kept = ~edit_input.selected_faces
+    if not kept.any():
+        return 0.0
+    ids = corner_value_ids(primvar, edit_input)
+    face = np.repeat(np.arange(len(edit_input.counts)), edit_input.counts)
+    first = (np.cumsum(edit_input.counts) - edit_input.counts)[face]
+    corner = kept[face]
+    links = coo_matrix((np.ones(int(corner.sum())), (ids[first[corner]], ids[corner])), shape=(len(primvar.values),) * 2)
+    count, labels = connected_components(links, directed=False)
+    return 1000.0 * len(np.unique(labels[ids[corner]])) / int(kept.sum())
 
 
 def _unwrapped_points(edit_input: EditInput, layout: OutputLayout) -> np.ndarray:

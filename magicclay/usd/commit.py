@@ -63,15 +63,18 @@ def commit_edit(
     output: Path | None = None,
     appearance: Appearance | None = None,
     quality: dict | None = None,
-    gate: Callable[[dict], list[str]] | None = None,
+    gate: Callable[[dict], dict[str, str]] | None = None,
+    quality_faces: dict[str, list[int]] | None = None,
 ) -> CommittedEdit:
     """Write `mesh` as the next edit of `stage` (the open stage the input was read from, or its
     path), or of a new shot layer `output`.
 
     With `appearance`, baked textures are written beside the edit layer before it is saved.
     `quality` (the geometry figures) joins the bake's texture figures in the layer's provenance;
-    `gate` (e.g. `QualityConfig.failures`) maps the figures to one line per figure out of bounds;
-    any line raises QualityGateError before anything is written.
+    `gate` (e.g. `QualityConfig.judge`) maps the figures to {figure: line} for the figures out of
+    bounds; any raises QualityGateError before anything is written, naming the input polygons
+    that hold the faces `quality_faces` (figure -> triangles of the input's surface, as
+    `MeshQuality.faces`) flags for the failed figures.
     """
     stage = stage if isinstance(stage, Usd.Stage) else open_stage(stage)
     check_root_can_take_history(stage, edit_input.prim_path, output)
@@ -84,10 +87,12 @@ def commit_edit(
     bake = plan_bake(composed, edit_input, layout, appearance, edit_id) if appearance is not None else None
     summary = author_edit(composed, edit_input, mesh, layout, bake=bake)
     figures = {**(quality or {}), **(bake.figures if bake is not None else {}), **_cage_figures(edit_input, layout)}
-    failures = gate(figures) if gate is not None else []
+    failures = gate(figures) if gate is not None else {}
     if failures:
-        raise QualityGateError(f"{edit_input.prim_path}: the edit fails the quality gate: {'; '.join(failures)} "
-                               f"(nothing written; bounds in [quality], gate = false turns the gate off)", figures)
+        faces = {name: _polygons(edit_input, ids) for name, ids in (quality_faces or {}).items() if name in failures}
+        where = "".join(f"; {name} faces {_listed(ids)}" for name, ids in faces.items())
+        raise QualityGateError(f"{edit_input.prim_path}: the edit fails the quality gate: {'; '.join(failures.values())} "
+                               f"(nothing written; bounds in [quality], gate = false turns the gate off{where})", figures, faces)
     record_counts(edit_layer, {"faces_after": summary.faces, "points_after": summary.points, "quality": figures})
     apply_edit_api(composed.GetPrimAtPath(edit_input.prim_path), edit_id, number, provenance)
     problems = check_mesh(composed, edit_input.prim_path, baseline_errors=validation_errors(stage))
@@ -99,6 +104,20 @@ def commit_edit(
     layer_path, root_path = save_edit(stage, edit_layer, edit_id, output, comment=f"magicclay-usd {edit_id}")
     return CommittedEdit(edit_id=edit_id, number=number, layer_path=layer_path, root_path=root_path, summary=summary,
                          quality=figures, frozen_max_abs_change=frozen_change)
+
+
+# Polygon ids a gate refusal names in its one line (all of them go to the --json report).
+LISTED_FACES = 8
+
+
+def _polygons(edit_input: EditInput, triangles: list[int]) -> list[int]:
+    """The input polygons holding the given triangles of its surface."""
+    return np.unique(edit_input.surface.tri_face[np.asarray(triangles, dtype=np.int64)]).tolist()
+
+
+def _listed(ids: list[int]) -> str:
+    shown = ", ".join(str(i) for i in ids[:LISTED_FACES])
+    return shown + (f" and {len(ids) - LISTED_FACES} more" if len(ids) > LISTED_FACES else "")
 
 
 def _cage_figures(edit_input: EditInput, layout) -> dict:
