@@ -278,14 +278,17 @@ class QualityConfig:
         return failed
 
     def _chart_failures(self, figures: dict) -> dict[str, str]:
-        """Charts per 1000 faces past the bound and the kept faces' own rate, beyond a few charts."""
+        """Charts per 1000 faces past the bound and the kept faces' own rate, with more charts than
+        a few and than the input's own region takes (input_uv_charts)."""
         charts, rate = figures.get("uv_charts"), figures.get("charts_per_1000_faces")
         allowed = max(self.max_charts_per_1000_faces, figures.get("input_charts_per_1000_faces") or 0.0)
-        if charts is None or charts <= self.min_charts_allowed or rate <= allowed:
+        few = max(self.min_charts_allowed, figures.get("input_uv_charts") or 0)
+        if charts is None or charts <= few or rate <= allowed:
             return {}
         kept = figures.get("input_charts_per_1000_faces")
         baseline = "" if kept is None else f", the kept faces' {kept:.4g}"
-        return {"charts_per_1000_faces": f"charts_per_1000_faces {rate:.4g} > {allowed:.4g} ({charts} charts{baseline})"}
+        return {"charts_per_1000_faces": f"charts_per_1000_faces {rate:.4g} > {allowed:.4g} ({charts} charts, the input's "
+                                         f"region {figures.get('input_uv_charts')}{baseline})"}
 
     def _cage_failures(self, figures: dict) -> dict[str, str]:
         """The quad share is held where the input's region had it, the extraordinary points at

@@ -32,6 +32,7 @@ from magicclay.mesh import SurfaceMesh
 from magicclay.mesh.adjacency import build_adjacency, ring_distance
 from magicclay.mesh.cleanup import smooth_folds
 from magicclay.mesh.optim import MeshAdamConfig, SmoothingSystem, adam_step, init_state, smoothing_system, strip_state
+from magicclay.mesh.quality import FOLD_ANGLE_DEG, dihedral_angles
 from magicclay.mesh.roar import RoarConfig, cleanup_flipped_faces, roar_round
 from magicclay.render.camera import CameraRanges, Cameras, sample_cameras, sample_cone_cameras
 from magicclay.render.mesh_renderer import MeshTexture, texture_colors
@@ -514,6 +515,15 @@ def _finish(state: _State, plan: EditPlan, config: EditConfig, started: float, d
     )
 
 
+def input_folds(start: SurfaceMesh) -> tuple[torch.Tensor, float]:
+    """(the midpoints (K, 3) of the folds the input already has in its region, the region's
+    median edge length): the clean-up leaves folds that close to them alone."""
+    angles, edges, edge_region = dihedral_angles(start.vertices, start.faces, ~start.fully_frozen_faces())
+    ends = start.vertices[edges[edge_region]]
+    median = float((ends[:, 0] - ends[:, 1]).norm(dim=-1).median()) if len(ends) else 0.0
+    return start.vertices[edges[edge_region & (angles > FOLD_ANGLE_DEG)]].mean(dim=1), median
+
+
 def _finished_mesh(state: _State, plan: EditPlan, config: EditConfig) -> SurfaceMesh:
     """The edited mesh in input coordinates, folds relaxed, whole (the crop merged back)."""
     mesh = strip_state(state.mesh)
@@ -525,7 +535,9 @@ def _finished_mesh(state: _State, plan: EditPlan, config: EditConfig) -> Surface
     unmoved = known.clone()
     unmoved[known] = (mesh.vertices[known] == frame.to_frame(original.vertices[source[known]])).all(dim=1)
     restore = (mesh.frozen & known) | unmoved
-    cleaned = smooth_folds(mesh.vertices, mesh.faces, ~mesh.frozen & ~unmoved, config.mesh_optim.fold_cleanup_rounds)
+    designed, radius = input_folds(plan.working)
+    cleaned = smooth_folds(mesh.vertices, mesh.faces, ~mesh.frozen & ~unmoved, config.mesh_optim.fold_cleanup_rounds,
+                           designed=designed, designed_radius=radius)
     local = frame.to_local(cleaned)
     local[restore] = original.vertices[source[restore]]
     return plan.merged(replace(mesh, vertices=local))

@@ -75,8 +75,11 @@ def frame_edit(mesh: SurfaceMesh, config: EditConfig, target: torch.Tensor | Non
     of the whole mesh's bounding sphere."""
     whole = Normalization.fit(mesh.vertices)
     framing = config.region.framing
-    editable = mesh.vertices[~mesh.frozen]
-    points = editable if target is None or not len(target) else torch.cat([editable, target.to(editable)])
+    # The region's faces, not only its editable vertices: a low-poly asset's selected faces reach
+    # far past them (RiggedSimple's 4.6-long side triangles hang off its editable cap, and framed
+    # on the cap they left the field's box and collapsed).
+    region = mesh.vertices[torch.unique(mesh.faces[~mesh.frozen[mesh.faces].all(dim=1)])]
+    points = region if target is None or not len(target) else torch.cat([region, target.to(region)])
     grown = Normalization.fit(points, margin=config.region.context_margin)
     if framing == AUTO and guidance_framing is not None and bool(mesh.frozen.any()):
         framing = guidance_framing

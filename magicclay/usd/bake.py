@@ -24,6 +24,7 @@ from scipy.sparse.csgraph import connected_components
 from pxr import Sdf, Tf, Usd, UsdGeom, UsdShade
 
 from magicclay.mesh.charts import patch_charts, uv_stretch
+from magicclay.mesh.weld import weld
 from magicclay.render.raster import interpolate, rasterize
 from magicclay.usd.assets import define_textured_material
 from magicclay.usd.atomic import write_bytes
@@ -401,16 +402,30 @@ def bake_textured(stage: Usd.Stage, edit_input: EditInput, layout: OutputLayout,
     if layout.fresh_face.any():
         surface = edit_input.surface
         density = texel_density(edit_input.surface_corner_values(primvar), surface.points[surface.triangles], (width, height))
-        charts = _fresh_charts(edit_input, layout, appearance.texture_resolution, float(np.sqrt(density)))
+        charts, points = _fresh_charts(edit_input, layout, appearance.texture_resolution, float(np.sqrt(density)))
         texcoords = extended_texcoords(primvar, edit_input, layout, charts, new_tile)
-        corners, uv = _painted(edit_input, layout, charts, texcoords, udim_offset(new_tile))
-        result.figures = {**charts.figures(_unwrapped_points(edit_input, layout)),
+        corners, uv = _painted(edit_input, layout, charts, points, texcoords, udim_offset(new_tile))
+        result.figures = {**charts.figures(points),
                           "texel_density_ratio": texel_density(uv, corners, charts.size) / density,
-                          "input_charts_per_1000_faces": kept_chart_rate(primvar, edit_input)}
+                          "input_charts_per_1000_faces": kept_chart_rate(primvar, edit_input),
+                          "input_uv_charts": input_region_charts(edit_input)}
         texels = _bake_surface(_transferred(appearance, edit_input), corners, uv, charts.size)
         result.textures.append(TextureFile(name=tile_name.replace(UDIM_PATTERN, str(new_tile)), format=fmt, texels=texels))
         result.primvars[binding.primvar] = texcoords
     return result
+
+
+def input_region_charts(edit_input: EditInput) -> int:
+    """How many charts the input's own selected polygons take when unwrapped as the bake unwraps
+    fresh ones (welded, cut at creases, seamed, split): what the region needs before any edit (a
+    low-poly cylinder's cap and its sides are pieces of their own)."""
+    selected = edit_input.selected_faces
+    corner = np.repeat(selected, edit_input.counts)
+    welded = edit_input.point_to_welded[edit_input.indices[corner]]
+    triangles, tri_face, _ = triangulate(edit_input.counts[selected], welded)
+    points = edit_input.surface.points[: len(edit_input.points)] if edit_input.subdivided else edit_input.welded_points
+    chart, _ = patch_charts(points, triangles, tri_face)
+    return int(len(np.unique(chart)))
 
 
 def kept_chart_rate(primvar: PrimvarData, edit_input: EditInput) -> float:
@@ -429,30 +444,38 @@ def kept_chart_rate(primvar: PrimvarData, edit_input: EditInput) -> float:
     return 1000.0 * len(np.unique(labels[ids[corner]])) / int(kept.sum())
 
 
-def _unwrapped_points(edit_input: EditInput, layout: OutputLayout) -> np.ndarray:
-    """The points the fresh polygons are unwrapped on: the output's, or for a subdivision cage the
-    limit positions of its points (the surface a renderer textures, whose area sets the density)."""
-    if not edit_input.subdivided:
-        return layout.points
-    return (edit_input.surface.refinement.stencil @ layout.points.astype(np.float64))[: len(layout.points)].astype(np.float32)
+def _unwrapped_points(edit_input: EditInput, layout: OutputLayout) -> tuple[np.ndarray, np.ndarray]:
+    """(the points the fresh polygons are unwrapped on, the id among them of each output point):
+    the output's, welded where they coincide (the new surface is whole: a new triangle keeps its
+    parent's authored point at an old UV seam, which would cut the patch along seams the fresh
+    charts do not have; RiggedSimple's cap came out in 9 charts instead of 1), or for a
+    subdivision cage the limit positions of its points (the surface a renderer textures, whose
+    area sets the density)."""
+    if edit_input.subdivided:
+        limit = (edit_input.surface.refinement.stencil @ layout.points.astype(np.float64))[: len(layout.points)]
+        return limit.astype(np.float32), np.arange(len(layout.points))
+    welded, _, point_to_welded = weld(torch.from_numpy(layout.points), torch.zeros((0, 3), dtype=torch.long))
+    return welded.numpy(), point_to_welded.numpy()
 
 
-def _fresh_charts(edit_input: EditInput, layout: OutputLayout, resolution: int | None, texels_per_unit: float | None) -> Charts:
-    """Charts of the fresh faces: into a `resolution`² tile, else at `texels_per_unit`."""
+def _fresh_charts(edit_input: EditInput, layout: OutputLayout, resolution: int | None,
+                  texels_per_unit: float | None) -> tuple[Charts, np.ndarray]:
+    """(charts of the fresh faces, into a `resolution`² tile, else at `texels_per_unit`; the
+    points they lie on, which `Charts.point` indexes)."""
     counts, indices = layout.fresh_polygons()
-    points = _unwrapped_points(edit_input, layout)
+    points, ids = _unwrapped_points(edit_input, layout)
     if resolution is not None:
-        return unwrap(points, counts, indices, resolution=resolution)
-    return unwrap(points, counts, indices, texels_per_unit=texels_per_unit)
+        return unwrap(points, counts, ids[indices], resolution=resolution), points
+    return unwrap(points, counts, ids[indices], texels_per_unit=texels_per_unit), points
 
 
-def _painted(edit_input: EditInput, layout: OutputLayout, charts: Charts, texcoords: PrimvarData,
+def _painted(edit_input: EditInput, layout: OutputLayout, charts: Charts, points: np.ndarray, texcoords: PrimvarData,
              offset: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
     """(corners (T, 3, 3), uv (T, 3, 2) in the tile's [0, 1]²) of the triangles the bake paints: the
-    charts' fan triangles on the output points, or on a subdivision cage its limit surface's
+    charts' fan triangles on their `points`, or on a subdivision cage its limit surface's
     triangles inside the fresh polygons with their texcoords refined as a renderer refines them."""
     if not edit_input.subdivided:
-        return layout.points[charts.point][charts.indices], charts.values[charts.indices]
+        return points[charts.point][charts.indices], charts.values[charts.indices]
     output = replace(edit_input, points=layout.points, counts=layout.counts, indices=layout.indices)
     surface = output.surface
     fresh = layout.fresh_face[surface.tri_face]
@@ -526,7 +549,7 @@ def _new_atlas_with_neutral(appearance: Appearance, edit_input: EditInput, layou
     if not layout.fresh_face.any():
         image = np.full((resolution, NEUTRAL_TEXELS, 3), UNTEXTURED_GREY, dtype=np.float32)
         return np.array([[0.5, 0.5]], dtype=np.float32), np.zeros(0, dtype=np.int64), _Baked(image, {})
-    charts = _fresh_charts(edit_input, layout, resolution, None)
+    charts, points = _fresh_charts(edit_input, layout, resolution, None)
     width, height = charts.size
     squeeze = np.array([width / (width + NEUTRAL_TEXELS), 1.0], dtype=np.float32)
     squeezed = replace(charts, values=charts.values * squeeze, size=(width + NEUTRAL_TEXELS, height))
@@ -535,10 +558,11 @@ def _new_atlas_with_neutral(appearance: Appearance, edit_input: EditInput, layou
     texcoord = PrimvarData(BAKED_TEXCOORD, Sdf.ValueTypeNames.TexCoord2fArray, UsdGeom.Tokens.faceVarying, 1, values,
                            np.where(layout.fresh_corner, 0, len(values) - 1).astype(np.int64))
     texcoord.indices[layout.fresh_corner] = charts.corner_ids
-    corners, uv = _painted(edit_input, layout, squeezed, texcoord, (0, 0))
+    corners, uv = _painted(edit_input, layout, squeezed, points, texcoord, (0, 0))
     image = _bake_surface(appearance, corners, uv, squeezed.size)
     image[:, width:] = UNTEXTURED_GREY
-    return values, charts.corner_ids, _Baked(image, charts.figures(_unwrapped_points(edit_input, layout)))
+    figures = {**charts.figures(points), "input_uv_charts": input_region_charts(edit_input)}
+    return values, charts.corner_ids, _Baked(image, figures)
 
 
 def _material_path(mesh_path: str, stem: str) -> str:
