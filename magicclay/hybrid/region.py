@@ -67,7 +67,7 @@ def frame_edit(mesh: SurfaceMesh, config: EditConfig, target: torch.Tensor | Non
     """The frame of an edit of `mesh` (input coordinates). `target` (N, 3) are the points of the
     guidance's target that belong to the region (reference guidance), framed with it.
 
-    region: the bounding sphere of the selected vertices and the target, grown by
+    region: the bounding sphere of the region's faces (those with an editable vertex) and the target, grown by
     `region.context_margin` of its radius, maps to the normalised radius. object: the whole
     mesh does (the paper's frame). auto: the guidance's own framing when it has one
     (`guidance_framing`: a prior trained on region-framed views) and the selection leaves

@@ -32,7 +32,8 @@ def test_auto_frames_a_small_selection_and_not_a_large_one():
     region = frame_edit(small, config)
     assert region.cropped and region.axis is not None
     assert torch.allclose(region.axis, torch.tensor([0.0, 1.0, 0.0]), atol=1e-3)
-    framed = region.normalization.to_frame(small.vertices[~small.frozen])
+    region_faces = small.faces[~small.fully_frozen_faces()]
+    framed = region.normalization.to_frame(small.vertices[torch.unique(region_faces)])
     margin = config.region.context_margin
     assert framed.norm(dim=1).max() == pytest.approx(0.7 / (1 + margin), rel=1e-4)
     assert not frame_edit(large, config).cropped
