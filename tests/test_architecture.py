@@ -12,15 +12,16 @@ from pathlib import Path
 from tests.conftest import REPO_ROOT
 
 PACKAGE = REPO_ROOT / "magicclay"
-BENCHMARKS = "benchmarks"
-# Timing drivers, grouped as one unit: they reach across the packages they time.
-BENCHMARK_FILES = {"bench.py", "edit_bench.py", "region_bench.py", "region_cases.py", "sds_bench.py"}
+BENCHMARKS = "bench"
+# A package's own micro-benchmark (`<package>/bench.py`) belongs with the benchmarks: it may time
+# what the package's layer must not import (the field's bench renders through `render`).
+MICRO_BENCHMARK = "bench.py"
 ROW = re.compile(r"^\| `([\w/.]+)` \|.*\| (.*) \| (.*) \|$")
 
 
 def unit_of(path: Path) -> str:
     relative = path.relative_to(PACKAGE)
-    if relative.name in BENCHMARK_FILES:
+    if relative.name == MICRO_BENCHMARK:
         return BENCHMARKS
     return relative.parts[0] if len(relative.parts) > 1 else relative.stem
 

@@ -29,7 +29,7 @@ from pathlib import Path
 
 import torch
 
-from magicclay.sds_bench import layouts_folder
+from magicclay.bench.sds import layouts_folder
 
 CONFIGS = Path(__file__).parent / "configs"
 # Where `magicclay-usd bench --only sds` looks for them.

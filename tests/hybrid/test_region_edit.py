@@ -10,7 +10,7 @@ import json
 import pytest
 
 from magicclay.cli import main
-from magicclay.region_cases import build_cheek_case, region_chamfer
+from magicclay.bench.region_cases import build_cheek_case, region_chamfer
 from magicclay.usd.read import read_edit_input, triangulate
 from magicclay.usd.validate import check_mesh
 

@@ -53,7 +53,7 @@ def run_benchmarks(quick: bool, device: str) -> dict:
 def time_layouts(folders: dict[str, Path], iterations: int, device: str) -> dict:
     """The suite's keys for each named model folder."""
     from magicclay.demo import build_demo_stage
-    from magicclay.region_bench import timed_edit
+    from magicclay.bench.region import timed_edit
 
     results: dict = {}
     with tempfile.TemporaryDirectory() as scratch:

@@ -12,12 +12,15 @@ import platform
 import torch
 
 SUITES = {
+    # Micro-benchmarks of one package's kernels live beside them (`<package>/bench.py`): they time
+    # that package's own functions and change with them.
     "mesh": "magicclay.mesh.bench",
     "render": "magicclay.render.bench",
     "field": "magicclay.field.bench",
-    "hybrid": "magicclay.edit_bench",  # the whole optimisation on Spot, so it lives beside the api
-    "region": "magicclay.region_bench",  # a small selection on a large asset against the same on a small one
-    "sds": "magicclay.sds_bench",  # prompt edits with real-size diffusion models
+    # The suites that run whole edits live here: they reach across every stage.
+    "hybrid": "magicclay.bench.hybrid",  # the whole optimisation on Spot
+    "region": "magicclay.bench.region",  # a small selection on a large asset against the same on a small one
+    "sds": "magicclay.bench.sds",  # prompt edits with real-size diffusion models
 }
 # Suites that run only when named (`--only sds`): they need model folders built beforehand and
 # take tens of minutes on a CPU.

@@ -1,7 +1,7 @@
 """Region benchmark for `magicclay-usd bench` (suite "region"): does a small selection on a
 large asset cost what the selection costs, not what the asset costs?
 
-Two edits of the same selection size on Spot (magicclay.region_cases), each run as its own
+Two edits of the same selection size on Spot (magicclay.bench.region_cases), each run as its own
 `magicclay-usd edit` process so its peak memory is its own: one on Spot subdivided to
 1,499,136 faces, one on the bundled 5,856-face Spot, both with the draft preset at 64² for
 EDIT_ITERATIONS iterations and one thread. Keys:
@@ -43,7 +43,7 @@ GRID_PATCH_RADIUS = 0.01
 
 
 def run_benchmarks(quick: bool, device: str) -> dict:
-    from magicclay.region_cases import build_cheek_case
+    from magicclay.bench.region_cases import build_cheek_case
 
     selected = QUICK_SELECTED_FACES if quick else SELECTED_FACES
     with tempfile.TemporaryDirectory() as folder:

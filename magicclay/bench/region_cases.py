@@ -1,6 +1,6 @@
 """Small selections on large assets: the bundled Spot subdivided, a ball on its cheek selected,
 and a reference that pushes a bump out of the cheek. Shared by the region benchmark
-(`magicclay.region_bench`), its tests and docs/experiments.md.
+(`magicclay.bench.region`), its tests and docs/experiments.md.
 """
 
 from __future__ import annotations
