@@ -21,6 +21,7 @@ SUITES = {
     "hybrid": "magicclay.bench.hybrid",  # the whole optimisation on Spot
     "region": "magicclay.bench.region",  # a small selection on a large asset against the same on a small one
     "sds": "magicclay.bench.sds",  # prompt edits with real-size diffusion models
+    "reach": "magicclay.bench.reach",  # how close a draft edit comes to a reference that moves a feature
 }
 # Suites that run only when named (`--only sds`): they need model folders built beforehand and
 # take tens of minutes on a CPU.

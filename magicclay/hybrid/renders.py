@@ -16,7 +16,11 @@ from magicclay.render.volume import DEFAULT_PRUNE_WEIGHT, MeshGuidedConfig, rend
 # The context (magicclay.hybrid.region) is drawn in this flat grey: it has no appearance of its own.
 CONTEXT_GREY = 0.5
 # Images that take the context behind or in front of them.
-COMPOSITED = ("rgb", "normal", "opacity")
+# The renders' premultiplied ray distance (B, H, W, 1): the volume renders' composited depth, a
+# mesh render's hit distance times its coverage; what reference guidance compares as depth (a
+# normal map pins a surface's orientation, not how far it is).
+COVERAGE_DEPTH = "coverage_depth"
+COMPOSITED = ("rgb", "normal", "opacity", COVERAGE_DEPTH)
 # The key of a composited mesh render's (B, H, W) bool image of the pixels that show the context.
 CONTEXT_SHOWN = "context_shown"
 
@@ -36,20 +40,20 @@ def render_all(vertices: torch.Tensor, faces: torch.Tensor, field: SDFField, cam
     (magicclay.hybrid.region.ContextMesh) is the uneditable rest of a cropped edit: every
     render shows it, without gradients, in front of or behind what it renders, so pixels where
     it occludes the edit are the same in all of them."""
-    mesh = render_mesh(vertices, faces, cameras, config.mesh_resolution, color_fn=field.rgb, texture=texture)
+    mesh = with_coverage_depth(render_mesh(vertices, faces, cameras, config.mesh_resolution, color_fn=field.rgb, texture=texture))
     high = low = None
     if context is not None:
         high = render_context(context, cameras, config.mesh_resolution)
         low = render_context(context, cameras, config.sdf_resolution)
         mesh = depth_composite(mesh, high)
     covered = mesh["face_id"] >= 0
-    sdf_low = render_volume(
+    sdf_low = with_coverage_depth(render_volume(
         field, cameras, config.sdf_resolution, samples_per_ray=config.volume_samples,
         bound_radius=config.volume_bound_radius, prune_weight=DEFAULT_PRUNE_WEIGHT if config.volume_prune else None,
         max_depth=None if low is None else _stop_before(low, config.guided_spread),
-    )
+    ), premultiplied=True)
     guided = MeshGuidedConfig(intervals=config.guided_intervals, spread=config.guided_spread)
-    sdf_high = render_mesh_guided(field, cameras, mesh["depth"].detach(), covered, guided)
+    sdf_high = with_coverage_depth(render_mesh_guided(field, cameras, mesh["depth"].detach(), covered, guided), premultiplied=True)
     if context is not None:
         sdf_low, sdf_high = over(sdf_low, low), over(sdf_high, high)
     _, directions = cameras.rays(config.sdf_resolution, config.sdf_resolution)
@@ -73,7 +77,14 @@ def render_context(context, cameras: Cameras, resolution: int) -> dict[str, torc
             images[key] = torch.where(broken[..., None] if images[key].dim() == 4 else broken, 0.0, images[key])
         images["face_id"] = torch.where(broken, -1, images["face_id"])
     images["rgb"] = CONTEXT_GREY * images["opacity"].expand(*images["opacity"].shape[:-1], 3)
-    return images
+    return with_coverage_depth(images)
+
+
+def with_coverage_depth(images: dict[str, torch.Tensor], premultiplied: bool = False) -> dict[str, torch.Tensor]:
+    """`images` with COVERAGE_DEPTH: their depth (B, H, W) times their coverage, or as it is when
+    already `premultiplied` (volume renders)."""
+    depth = images["depth"] if premultiplied else images["depth"] * images["opacity"][..., 0]
+    return {**images, COVERAGE_DEPTH: depth[..., None]}
 
 
 def _stop_before(context: dict[str, torch.Tensor], margin: float) -> torch.Tensor:
@@ -122,7 +133,7 @@ def mesh_target_fn(vertices: torch.Tensor, faces: torch.Tensor, context=None):
 
     def target_fn(cameras: Cameras, resolution: int) -> dict[str, torch.Tensor]:
         device = cameras.eye.device
-        images = render_mesh(vertices.to(device), faces.to(device), cameras, resolution)
+        images = with_coverage_depth(render_mesh(vertices.to(device), faces.to(device), cameras, resolution))
         if context is None:
             return images
         return depth_composite(images, render_context(context.to(device), cameras, resolution))

@@ -50,22 +50,53 @@ def region_curvature(curvature: torch.Tensor, area: torch.Tensor, region: torch.
     return mean, float((w * (h - mean).square()).sum().sqrt())
 
 
-def surface_agreement(vertices: torch.Tensor, faces: torch.Tensor, target_vertices: torch.Tensor,
-                      target_faces: torch.Tensor) -> dict[str, float]:
-    """How closely a surface follows a target, both given as triangles: each face's centroid
-    against the other surface's nearest centroid, weighted by face area, in the surfaces' units.
+def surface_agreement(vertices: torch.Tensor, faces: torch.Tensor, target_vertices: torch.Tensor, target_faces: torch.Tensor,
+                      region: torch.Tensor | None = None, target_region: torch.Tensor | None = None) -> dict[str, float]:
+    """How closely a surface's region follows a target's, both given as triangles with (F,) bool
+    regions (all faces by default): each region face's centroid against the closest point of the
+    other whole surface (exact, whatever the two triangulations), weighted by face area, in the
+    surfaces' units.
 
-    chamfer_to_target: from the surface to the target; chamfer_from_target: the other way (a
-    target feature the surface misses shows only here); chamfer: their mean; normal_angle_deg:
-    the mean angle between each face's normal and its nearest target face's, weighted by area."""
+    chamfer_to_target: from the region to the target; chamfer_from_target: from the target's
+    region to the surface (a target feature the surface misses shows only here); chamfer: their
+    mean; normal_angle_deg: the mean angle between each region face's normal and the normal of
+    the target face closest to its centroid, weighted by area."""
     ours, theirs = _faces(vertices, faces), _faces(target_vertices, target_faces)
-    to_target, nearest_target = _nearest_index(ours[0], theirs[0])
-    from_target, _ = _nearest_index(theirs[0], ours[0])
-    cosine = (ours[1] * theirs[1][nearest_target]).sum(-1).clamp(-1.0, 1.0)
-    forward = float((ours[2] * to_target).sum() / ours[2].sum())
-    backward = float((theirs[2] * from_target).sum() / theirs[2].sum())
+    region = torch.ones(len(faces), dtype=torch.bool, device=faces.device) if region is None else region
+    target_region = torch.ones(len(target_faces), dtype=torch.bool, device=target_faces.device) if target_region is None else target_region
+    to_target, closest = _closest(ours[0][region], target_vertices, target_faces)
+    from_target, _ = _closest(theirs[0][target_region], vertices, faces)
+    cosine = (ours[1][region] * theirs[1][closest]).sum(-1).clamp(-1.0, 1.0)
+    area, target_area = ours[2][region], theirs[2][target_region]
+    forward = float((area * to_target).sum() / area.sum())
+    backward = float((target_area * from_target).sum() / target_area.sum())
     return {"chamfer_to_target": forward, "chamfer_from_target": backward, "chamfer": 0.5 * (forward + backward),
-            "normal_angle_deg": float((ours[2] * torch.rad2deg(torch.arccos(cosine))).sum() / ours[2].sum())}
+            "normal_angle_deg": float((area * torch.rad2deg(torch.arccos(cosine))).sum() / area.sum())}
+
+
+# Candidate triangles per point for the closest point on a surface: the nearest centroids hold the
+# closest triangle unless neighbouring triangles differ in size by far more than a mesh's do.
+CLOSEST_CANDIDATES = 8
+
+
+def _closest(points: torch.Tensor, vertices: torch.Tensor, faces: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(distance (N,) float64, triangle (N,)) of each point (N, 3) to its closest point on the
+    triangles `faces` of `vertices`."""
+    from scipy.spatial import cKDTree
+
+    from magicclay.mesh.geometry import closest_points_on_triangles
+
+    corners = vertices.detach().double().cpu()[faces.long().cpu()]
+    candidates = min(CLOSEST_CANDIDATES, len(corners))
+    _, ids = cKDTree(corners.mean(dim=1).numpy()).query(points.detach().double().cpu().numpy(), k=candidates)
+    ids = torch.from_numpy(ids.reshape(len(points), candidates))
+    repeated = points.detach().double().cpu().repeat_interleave(candidates, dim=0)
+    near = corners[ids.reshape(-1)]
+    bary = closest_points_on_triangles(repeated, near)
+    distance = ((bary[:, :, None] * near).sum(dim=1) - repeated).norm(dim=-1).reshape(len(points), candidates)
+    best = distance.argmin(dim=1)
+    rows = torch.arange(len(points))
+    return distance[rows, best].to(points.device), ids[rows, best].to(faces.device)
 
 
 def _faces(vertices: torch.Tensor, faces: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -74,9 +105,3 @@ def _faces(vertices: torch.Tensor, faces: torch.Tensor) -> tuple[torch.Tensor, t
     normal = torch.linalg.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0], dim=-1)
     length = normal.norm(dim=-1)
     return corners.mean(dim=1), normal / length.clamp(min=torch.finfo(torch.float64).tiny)[:, None], 0.5 * length
-
-
-def _nearest_index(a: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """(distance (N,), index (N,)) of each point of a (N, 3) to its nearest point of b (M, 3)."""
-    parts = [torch.cdist(part.double(), b.double()).min(dim=1) for part in a.split(CHAMFER_CHUNK)]
-    return torch.cat([p.values for p in parts]), torch.cat([p.indices for p in parts])

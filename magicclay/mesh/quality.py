@@ -230,13 +230,14 @@ def _kept_crossings(result: SurfaceMesh, original: SurfaceMesh, region: torch.Te
 
 
 def target_region(vertices: torch.Tensor, faces: torch.Tensor, original: SurfaceMesh) -> torch.Tensor:
-    """(M,) bool: a target's faces whose corners' nearest input vertices are all editable (the
-    part of the target the selection is meant to become)."""
+    """(M,) bool: a target's faces with a corner whose nearest input vertex is editable (the
+    part of the target the selection is meant to become, as the region is the faces with an
+    editable vertex)."""
     from scipy.spatial import cKDTree
 
     _, nearest = cKDTree(original.vertices.detach().cpu().double().numpy()).query(vertices.detach().cpu().double().numpy())
     editable = torch.from_numpy(~original.frozen.cpu().numpy()[nearest]).to(faces.device)
-    return editable[faces].all(dim=1)
+    return editable[faces].any(dim=1)
 
 
 def near_region(mesh: SurfaceMesh) -> tuple[SurfaceMesh, torch.Tensor]:

@@ -20,7 +20,8 @@ from magicclay.usd.read import read_edit_input
 from tests.conftest import shared_data
 from tests.hybrid.helpers import TINY_SETTINGS, settings_toml
 from tests.interop.test_blender_import import RIGGED_PRIM, RIGGED_TOP, shot_over
-from tests.usd.helpers import CESIUM_MAN, RIGGED_SIMPLE, SMILE, lips_mesh, quad_sphere
+from magicclay.bench.reach import SMILE, lips_mesh
+from tests.usd.helpers import CESIUM_MAN, RIGGED_SIMPLE, quad_sphere
 
 CESIUM_PRIM = "/CesiumMan/Geom/Z_UP/Armature/Skeleton_torso_joint_1_3/Cesium_Man_2"
 # CesiumMan's head, in the mesh's local space (Z up, about 1.5 tall).

@@ -210,36 +210,3 @@ def cage_stage(folder: Path, n: int = 4, name: str = "Cage", texture: Path | Non
     asset.GetRootLayer().Save()
     return path, prim
 
-
-LIPS_GRID = 20
-MOUTH_ROW = 7  # y = -0.3 on the grid
-MOUTH_CORNERS = (5, 15)  # x = -0.5 and 0.5
-LIPS_OVERLAP = 0.01
-SMILE = 0.12
-
-
-def lips_mesh(smile: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
-    """(points, triangles) of an open face: a dome over [-1, 1]² (disk topology, one boundary)
-    with a mouth slit whose lips overlap a little (they touch and cross, as a real head's do).
-    `smile` raises the mouth's corners, lips and all, by that much."""
-    n = LIPS_GRID
-    xs, ys = np.meshgrid(np.linspace(-1, 1, n + 1), np.linspace(-1, 1, n + 1))
-    points = np.stack([xs.ravel(), ys.ravel(), 0.5 * (1 - 0.3 * (xs.ravel() ** 2 + ys.ravel() ** 2))], axis=1)
-    grid = np.arange((n + 1) ** 2).reshape(n + 1, n + 1)
-    left, right = MOUTH_CORNERS
-    slit = grid[MOUTH_ROW, left + 1: right]
-    lower = len(points) + np.arange(len(slit))
-    points = np.concatenate([points, points[slit]])
-    below = grid.copy()  # the points the faces under the slit use: its lower lip's own
-    below[MOUTH_ROW, left + 1: right] = lower
-    quads = np.asarray([[grid[r, c], grid[r, c + 1], top[r + 1, c + 1], top[r + 1, c]]
-                        for r in range(n) for c in range(n) for top in [below if r + 1 == MOUTH_ROW else grid]])
-    triangles = np.concatenate([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]])
-    bump = np.sin(np.pi * (np.arange(left + 1, right) - left) / (right - left))
-    # Each lip reaches past the other, the upper one sunk behind the lower's edge: they cross.
-    points[slit] += np.array([0.0, -2.0, -1.5]) * LIPS_OVERLAP * bump[:, None]
-    points[lower] += np.array([0.0, 2.0, -1.0]) * LIPS_OVERLAP * bump[:, None]
-    mouth_y = -1 + 2 * MOUTH_ROW / n
-    reach = np.exp(-((points[:, 1] - mouth_y) / 0.2) ** 2) * (np.abs(points[:, 0]) < 0.65)
-    points[:, 1] += smile * (points[:, 0] / 0.5) ** 2 * reach
-    return points.astype(np.float32), triangles
