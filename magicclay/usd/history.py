@@ -106,21 +106,29 @@ def record_counts(layer: Sdf.Layer, counts: dict) -> None:
 
 
 def apply_edit_api(prim: Usd.Prim, edit_id: str, number: int, provenance: dict) -> None:
-    """Provenance of the edit on the prim (authored into the stage's current edit target)."""
-    prim.ApplyAPI(EDIT_API)
+    """Provenance of the edit on the prim (authored into the stage's current edit target).
+
+    Written without the schema registry: the `apiSchemas` list op and the schema's attributes
+    (non-custom, its types) directly, the same layer content `ApplyAPI` and the schema's
+    attributes write. A DCC's Python (Houdini, Maya, usdview) builds the registry before
+    `magicclay` is imported, and a codeless schema registered after that is not seen."""
+    schemas = prim.GetMetadata("apiSchemas") or Sdf.TokenListOp()
+    if EDIT_API not in schemas.GetAddedOrExplicitItems():
+        schemas.prependedItems = [*schemas.prependedItems, EDIT_API]
+        prim.SetMetadata("apiSchemas", schemas)
     values = {
-        "magicclay:editId": edit_id,
-        "magicclay:editNumber": number,
-        "magicclay:guidance": provenance.get("guidance", ""),
-        "magicclay:prompt": provenance.get("prompt") or "",
-        "magicclay:seed": int(provenance.get("seed", 0)),
-        "magicclay:date": provenance.get("date", ""),
-        "magicclay:toolVersion": magicclay.__version__,
+        "magicclay:editId": (Sdf.ValueTypeNames.String, edit_id),
+        "magicclay:editNumber": (Sdf.ValueTypeNames.Int, number),
+        "magicclay:guidance": (Sdf.ValueTypeNames.String, provenance.get("guidance", "")),
+        "magicclay:prompt": (Sdf.ValueTypeNames.String, provenance.get("prompt") or ""),
+        "magicclay:seed": (Sdf.ValueTypeNames.Int, int(provenance.get("seed", 0))),
+        "magicclay:date": (Sdf.ValueTypeNames.String, provenance.get("date", "")),
+        "magicclay:toolVersion": (Sdf.ValueTypeNames.String, magicclay.__version__),
     }
-    for name, value in values.items():
-        prim.GetAttribute(name).Set(value)
     if provenance.get("reference"):
-        prim.GetAttribute("magicclay:reference").Set(Sdf.AssetPath(provenance["reference"]))
+        values["magicclay:reference"] = (Sdf.ValueTypeNames.Asset, Sdf.AssetPath(provenance["reference"]))
+    for name, (type_name, value) in values.items():
+        prim.CreateAttribute(name, type_name, custom=False).Set(value)
 
 
 def utc_now() -> str:

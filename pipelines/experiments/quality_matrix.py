@@ -48,11 +48,11 @@ def command(name: str, folder: Path) -> list[str]:
 
 
 def run(name: str, out: Path) -> dict:
-    folder = out / name
-    folder.mkdir(parents=True, exist_ok=True)
+    folder = out / name  # the demo wants a new or empty folder: the log goes beside it
+    out.mkdir(parents=True, exist_ok=True)
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}"}
     started = time.monotonic()
-    with open(folder / "log.txt", "w") as log:
+    with open(out / f"{name}.log", "w") as log:
         code = subprocess.run(command(name, folder), stdout=log, stderr=subprocess.STDOUT, env=env).returncode
     report = json.loads((folder / "report.json").read_text())
     result = {"name": name, "exit_code": code, "seconds": round(time.monotonic() - started, 1),

@@ -41,9 +41,10 @@ def spot(tmp_path):
     return stage, write_target(tmp_path / "target.obj"), tiny
 
 
-def _child(*args: str, pythonpath: list[Path] = ()) -> subprocess.CompletedProcess:
+def _child(*args: str, pythonpath: list[Path] = (), without: tuple[str, ...] = ()) -> subprocess.CompletedProcess:
     env = {**os.environ, "OMP_NUM_THREADS": "1",
            "PYTHONPATH": os.pathsep.join(map(str, [*pythonpath, REPO_ROOT, os.environ.get("PYTHONPATH", "")]))}
+    env = {name: value for name, value in env.items() if name not in without}
     return subprocess.run([sys.executable, *args], capture_output=True, text=True, env=env, timeout=CHILD_SECONDS)
 
 
@@ -157,6 +158,33 @@ def test_an_edit_opens_and_reads_its_stage_once(spot, monkeypatch):
     report = magicclay.edit(stage_path, reference(target), config=tiny_config())
     assert opened == [str(stage_path)] and len(read) == 1
     assert report.frozen_max_abs_change == 0.0
+
+
+# A DCC session: USD is in use (its schema registry built) before magicclay is imported.
+HOST_FIRST = """
+import sys
+from pxr import Usd, UsdGeom
+stage = Usd.Stage.Open(sys.argv[1])
+assert UsdGeom.Mesh(stage.GetPrimAtPath("/Spot/Mesh"))
+import magicclay
+from magicclay.hybrid.config import load_config
+report = magicclay.edit(sys.argv[1], magicclay.guidance.reference(sys.argv[2]), config=load_config(sys.argv[3]))
+print(report.edit_id)
+"""
+
+
+def test_an_edit_works_when_the_host_loaded_usd_first(spot):
+    """The edit record is authored without the schema registry, which a host built before
+    magicclay could register its codeless schema (it failed at the commit, after the whole run)."""
+    stage, target, tiny = spot
+    # This process registered the schema through the environment; a host's has not.
+    result = _child("-c", HOST_FIRST, str(stage), str(target), str(tiny), without=("PXR_PLUGINPATH_NAME",))
+    assert result.returncode == 0, result.stderr[-3000:]
+    opened = Usd.Stage.Open(str(stage))
+    [record] = list_edits(opened.GetRootLayer())
+    assert record.edit_id == result.stdout.strip().splitlines()[-1]
+    prim = opened.GetPrimAtPath("/Spot/Mesh")
+    assert "MagicClayEditAPI" in prim.GetAppliedSchemas() and prim.GetAttribute("magicclay:editId").Get() == record.edit_id
 
 
 def test_importing_magicclay_stays_light():
