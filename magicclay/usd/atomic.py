@@ -103,17 +103,36 @@ def stage_lock_path(root_layer_path: Path) -> Path:
 
 @contextlib.contextmanager
 def stage_lock(root_layer_path: Path, wait: bool = True):
-    """Advisory lock on a stage's root layer for the whole read-optimise-write of an edit."""
+    """Advisory lock on a stage's root layer for the whole read-optimise-write of an edit.
+
+    The lock file goes away with the lock, whether the edit landed, failed or was refused: the
+    holder removes it before it unlocks, and a waiter that then gets the lock finds its file no
+    longer at the path (another inode, or none) and starts over on the path's current file."""
     lock_path = stage_lock_path(root_layer_path)
     check_writable_folder(lock_path.parent, "stage")
     lock_path.parent.mkdir(parents=True, exist_ok=True)
-    with open(lock_path, "a+") as handle:
-        flags = fcntl.LOCK_EX if wait else fcntl.LOCK_EX | fcntl.LOCK_NB
+    flags = fcntl.LOCK_EX if wait else fcntl.LOCK_EX | fcntl.LOCK_NB
+    while True:
+        handle = open(lock_path, "a+")
         try:
             fcntl.flock(handle, flags)
         except BlockingIOError:
+            handle.close()
             raise InputError(f"{root_layer_path}: another magicclay-usd edit holds the lock") from None
-        try:
-            yield
-        finally:
-            fcntl.flock(handle, fcntl.LOCK_UN)
+        if _same_file(handle, lock_path):
+            break
+        handle.close()
+    try:
+        yield
+    finally:
+        lock_path.unlink(missing_ok=True)
+        fcntl.flock(handle, fcntl.LOCK_UN)
+        handle.close()
+
+
+def _same_file(handle, path: Path) -> bool:
+    """The open lock file is still the one at `path` (a holder that finished removed it)."""
+    try:
+        return os.fstat(handle.fileno()).st_ino == os.stat(path).st_ino
+    except FileNotFoundError:
+        return False

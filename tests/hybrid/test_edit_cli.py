@@ -116,6 +116,18 @@ def test_a_flat_stage_is_edited_into_a_shot_beside_it(tmp_path, tiny_toml, demo_
     assert check_mesh(shot, prim) == []
 
 
+def test_a_refused_edit_of_a_flat_stage_leaves_no_lock_behind(tmp_path, tiny_toml, demo_stage, capsys):
+    """Refused under the lock (the named selection is nowhere): exit 2, and nothing new beside
+    the user's file, the shot's lock included."""
+    stage_path, prim, target = demo_stage
+    flat = stage_path.with_name("flat.usda")
+    Usd.Stage.Open(str(stage_path)).Flatten().Export(str(flat))
+    before = sorted(p.name for p in flat.parent.iterdir())
+    assert main(["edit", str(flat), "--reference", str(target), "--config", str(tiny_toml), "--selection", "nowhere"]) == 2
+    assert "nowhere" in capsys.readouterr().err
+    assert sorted(p.name for p in flat.parent.iterdir()) == before
+
+
 def test_output_leaves_the_input_untouched(tmp_path, tiny_toml, demo_stage):
     from tests.usd.helpers import folder_digest
 
