@@ -18,9 +18,14 @@ from dataclasses import dataclass, fields
 import torch
 from torch import Tensor
 
-UP_AXES = ("Y", "Z")
-# Y-up -> Z-up: (x, y, z) -> (x, -z, y), a +90 deg rotation about X.
-_Y_TO_Z_UP = ((1.0, 0.0, 0.0), (0.0, 0.0, -1.0), (0.0, 1.0, 0.0))
+UP_AXES = ("Y", "Z", "-Y", "-Z")
+# The rotations about X that take the Y-up rig's up onto each axis: to Z, (x, y, z) -> (x, -z, y);
+# to -Y (a prim turned upside down), half a turn; to -Z, a quarter turn the other way.
+_UP_ROTATIONS = {
+    "Z": ((1.0, 0.0, 0.0), (0.0, 0.0, -1.0), (0.0, 1.0, 0.0)),
+    "-Y": ((1.0, 0.0, 0.0), (0.0, -1.0, 0.0), (0.0, 0.0, -1.0)),
+    "-Z": ((1.0, 0.0, 0.0), (0.0, 0.0, 1.0), (0.0, -1.0, 0.0)),
+}
 
 
 @dataclass
@@ -124,9 +129,9 @@ def _orbit_frame(elevation: Tensor, azimuth: Tensor, up_axis: str) -> tuple[Tens
     backward = torch.stack([ce * sa, se, ce * ca], dim=-1)
     right = torch.stack([ca, zero, -sa], dim=-1)
     up = torch.cross(backward, right, dim=-1)
-    if up_axis == "Z":
-        to_z = torch.tensor(_Y_TO_Z_UP, device=elevation.device, dtype=elevation.dtype)
-        backward, right, up = (vec @ to_z.T for vec in (backward, right, up))
+    if up_axis in _UP_ROTATIONS:
+        turn = torch.tensor(_UP_ROTATIONS[up_axis], device=elevation.device, dtype=elevation.dtype)
+        backward, right, up = (vec @ turn.T for vec in (backward, right, up))
     return backward, right, up
 
 
@@ -219,9 +224,9 @@ def cone_directions(axis: Tensor, theta: Tensor, phi: Tensor) -> Tensor:
 def cameras_along(directions: Tensor, distance, fov_y, near: float = 0.1, far: float = 100.0,
                   up_axis: str = "Y") -> Cameras:
     """`orbit_cameras` looking at the origin from `distance` along the unit `directions` (B, 3)."""
-    if up_axis == "Z":
-        to_z = torch.tensor(_Y_TO_Z_UP, device=directions.device, dtype=directions.dtype)
-        directions = directions @ to_z  # the inverse rotation: back to the Y-up rig
+    if up_axis in _UP_ROTATIONS:
+        turn = torch.tensor(_UP_ROTATIONS[up_axis], device=directions.device, dtype=directions.dtype)
+        directions = directions @ turn  # the inverse rotation: back to the Y-up rig
     elevation = torch.asin(directions[:, 1].clamp(-1.0, 1.0))
     azimuth = torch.remainder(torch.atan2(directions[:, 0], directions[:, 2]), 2.0 * math.pi)
     return orbit_cameras(elevation, azimuth, distance, fov_y, near, far, up_axis, device=directions.device)

@@ -199,13 +199,16 @@ class EditInput:
 
     @property
     def local_up_axis(self) -> str:
-        """The axis of the mesh's local space ("Y" or "Z") that its transform turns up in the
-        world, where the cameras stand: a Z-up asset turned into a Y-up shot is Z up in its own
-        points. The stage's `up_axis` where the transform turns neither onto it."""
+        """The axis of the mesh's local space ("Y", "Z", or "-Y", "-Z" for a prim turned upside
+        down) that its transform turns up in the world, where the cameras stand: a Z-up asset
+        turned into a Y-up shot is Z up in its own points. The stage's `up_axis` where the
+        transform turns an X axis onto it."""
         world_up = Gf.Vec3d(0.0, 1.0, 0.0) if self.up_axis == "Y" else Gf.Vec3d(0.0, 0.0, 1.0)
         local = np.asarray(self.local_to_world.GetInverse().TransformDir(world_up))
         axis = int(np.argmax(np.abs(local)))
-        return {1: "Y", 2: "Z"}.get(axis, self.up_axis) if local[axis] > 0 else self.up_axis
+        if axis == 0:
+            return self.up_axis
+        return ("" if local[axis] > 0 else "-") + {1: "Y", 2: "Z"}[axis]
 
     def surface_mesh(self, device: str | torch.device = "cpu") -> SurfaceMesh:
         """The welded triangle mesh with every per-vertex quantity in its attribute table; for a

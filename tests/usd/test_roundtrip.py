@@ -116,3 +116,23 @@ def test_cameras_stand_on_the_local_axis_the_transform_turns_up():
     assert local_up("Y", quarter) == "Z" and local_up("Z", quarter.GetInverse()) == "Y"
     assert local_up("Y", Gf.Matrix4d().SetRotate(Gf.Rotation(Gf.Vec3d(0, 1, 0), 40)) * Gf.Matrix4d().SetScale(3.0)) == "Y"
     assert local_up("Y", Gf.Matrix4d().SetRotate(Gf.Rotation(Gf.Vec3d(0, 0, 1), 90))) == "Y", "X up: the stage's"
+    half = Gf.Matrix4d().SetRotate(Gf.Rotation(Gf.Vec3d(1, 0, 0), 180))
+    assert local_up("Y", half) == "-Y" and local_up("Z", half) == "-Z", "upside down: its own axis, negative"
+    assert local_up("Y", quarter.GetInverse()) == "-Z"
+
+
+def test_cameras_stand_upside_down_on_a_negative_up_axis():
+    """Cameras of a prim turned upside down have the world's up: along its own negative axis."""
+    import math
+
+    import torch
+
+    from magicclay.render.camera import cameras_along, orbit_cameras
+
+    for axis, up in (("-Y", (0.0, -1.0, 0.0)), ("-Z", (0.0, 0.0, -1.0)), ("Z", (0.0, 0.0, 1.0))):
+        camera = orbit_cameras(torch.tensor([0.0]), torch.tensor([0.0]), 2.0, math.radians(50.0), up_axis=axis)
+        view_up = camera.world_to_cam[0, 1, :3]  # the camera's up row, in world coordinates
+        assert torch.allclose(view_up, torch.tensor(up), atol=1e-6), (axis, view_up)
+        eye = camera.eye[0] / camera.eye[0].norm()
+        again = cameras_along(eye[None], 2.0, math.radians(50.0), up_axis=axis)
+        assert torch.allclose(again.world_to_cam, camera.world_to_cam, atol=1e-5)
