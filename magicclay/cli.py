@@ -207,6 +207,7 @@ def _add_edit_options(p) -> None:
     p.add_argument("--prompt-embeddings", type=Path, metavar="FILE",
                    help="the prompt as `embed-prompt` wrote it, with --model (its text encoder is then never loaded)")
     p.add_argument("--reference", type=Path, help="target mesh or USD stage to sculpt toward (reference guidance)")
+    p.add_argument("--reference-prim", metavar="PATH", help="the mesh of a --reference stage that holds several")
     p.add_argument("--noise", type=float, default=0.0, help="Gaussian pixel noise sigma on reference renders")
     p.add_argument("--guidance", metavar="NAME",
                    help="a guidance registered under the 'magicclay.guidance' entry points (or a built-in: reference, sds)")
@@ -262,10 +263,12 @@ def _recipe(args):
         return guidance.from_name(args.guidance, **options)
     if args.guidance_option:
         raise InputError("--guidance-option needs --guidance NAME")
+    if args.reference_prim is not None and args.reference is None:
+        raise InputError("--reference-prim needs --reference STAGE")
     if args.reference is not None:
         if args.prompt is not None or args.prompt_embeddings is not None:
             raise InputError("pass either --reference or --prompt, not both")
-        return guidance.reference(args.reference, noise_sigma=args.noise)
+        return guidance.reference(args.reference, noise_sigma=args.noise, prim=args.reference_prim)
     if args.prompt_embeddings is not None:
         return guidance.sds(args.model, args.prompt, embeddings=args.prompt_embeddings)
     if args.prompt is None:

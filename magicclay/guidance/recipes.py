@@ -24,16 +24,22 @@ ENTRY_POINT_GROUP = "magicclay.guidance"
 REFERENCE_WEIGHTS = {"normal": 1.0, "opacity": 1.0}
 
 
-def reference(path: str | Path, *, noise_sigma: float = 0.0, weights: dict[str, float] | None = None) -> "ReferenceRecipe":
-    """Sculpt toward a target shape: a USD stage (its one mesh, placed by its world transform) or a
-    mesh file (.obj, .ply, .stl, .off, .glb, .gltf; taken to be in the edited prim's local space).
-    `noise_sigma` adds per-view Gaussian pixel noise to the target renders (a robustness test)."""
+def reference(path: str | Path, *, noise_sigma: float = 0.0, weights: dict[str, float] | None = None,
+              prim: str | None = None) -> "ReferenceRecipe":
+    """Sculpt toward a target shape: a USD stage (its one mesh, or the mesh `prim` names, placed
+    by its world transform) or a mesh file (.obj, .ply, .stl, .off, .glb, .gltf; taken to be in the
+    edited prim's local space). `noise_sigma` adds per-view Gaussian pixel noise to the target
+    renders (a robustness test)."""
     path = Path(path)
     if not path.exists():
         raise InputError(f"reference {path}: no such file")
     if noise_sigma < 0:
         raise InputError(f"reference noise {noise_sigma}: must be >= 0")
-    return ReferenceRecipe(path, float(noise_sigma), dict(REFERENCE_WEIGHTS if weights is None else weights))
+    from magicclay.usd.read import MESH_SUFFIXES
+
+    if prim is not None and path.suffix.lower() in MESH_SUFFIXES:
+        raise InputError(f"reference {path}: a mesh file has no prims; --reference-prim names a mesh of a USD stage")
+    return ReferenceRecipe(path, float(noise_sigma), dict(REFERENCE_WEIGHTS if weights is None else weights), prim)
 
 
 def sds(model: str | Path | None = None, prompt: str | None = None, *,
@@ -70,19 +76,21 @@ class ReferenceRecipe:
     path: Path
     noise_sigma: float
     weights: dict[str, float]
+    prim: str | None = None
     name: str = "reference"
     # The last target read, with the input it was placed for: framing and building share one read.
     _loaded: tuple[object, tuple[np.ndarray, np.ndarray]] | None = field(default=None, repr=False, compare=False)
 
     def describe(self) -> dict[str, Any]:
-        return {"reference": str(self.path.resolve()), "noise_sigma": self.noise_sigma}
+        described = {"reference": str(self.path.resolve()), "noise_sigma": self.noise_sigma}
+        return described if self.prim is None else {**described, "reference_prim": self.prim}
 
     def target(self, edit_input) -> tuple[np.ndarray, np.ndarray]:
         """(vertices (N, 3) float32 in the prim's local space, faces (M, 3) int64)."""
         if self._loaded is None or self._loaded[0] is not edit_input:
             from magicclay.usd.read import read_reference_mesh
 
-            self._loaded = (edit_input, read_reference_mesh(self.path, edit_input))
+            self._loaded = (edit_input, read_reference_mesh(self.path, edit_input, self.prim))
         return self._loaded[1]
 
     def target_points(self, edit_input) -> np.ndarray:

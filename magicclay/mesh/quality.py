@@ -179,7 +179,8 @@ class _Defects:
 
 
 def _defects(vertices: torch.Tensor, faces: torch.Tensor, region: torch.Tensor) -> _Defects:
-    first, second = intersecting_pairs(vertices, faces, region)
+    none = torch.zeros(0, dtype=torch.long, device=faces.device)
+    first, second = intersecting_pairs(vertices, faces, region) if region.any() else (none, none)
     angles, edges, edge_region = dihedral_angles(vertices, faces, region)
     return _Defects(vertices, faces, region, (first, second), _flags(first, second, len(faces)) & region, angles, edges,
                     edge_region, edge_region & (angles > FOLD_ANGLE_DEG), region & (min_corner_angles(vertices, faces) < SLIVER_ANGLE_DEG))

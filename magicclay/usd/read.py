@@ -292,13 +292,14 @@ def triangulate(counts: np.ndarray, indices: np.ndarray) -> tuple[np.ndarray, np
 
 
 def read_edit_input(stage_or_path, prim_path: str | None = None, selection: str | None = None, require_selection: bool = True,
-                    with_texture: bool = False, levels: int = DEFAULT_LEVELS, limit: bool = True) -> EditInput:
+                    with_texture: bool = False, levels: int = DEFAULT_LEVELS, limit: bool = True,
+                    prim_option: str = "--prim") -> EditInput:
     """Read the mesh to edit from a stage (path or opened Usd.Stage); `with_texture` also reads
     the texels of its bound diffuse texture (an edit needs them, a selection does not). A
     subdivision surface is refined `levels` times (at its limit when `limit`) wherever its
-    surface is looked at (`EditInput.surface`)."""
+    surface is looked at (`EditInput.surface`). Errors about which mesh name `prim_option`."""
     stage = stage_or_path if isinstance(stage_or_path, Usd.Stage) else open_stage(stage_or_path)
-    mesh = find_mesh(stage, prim_path)
+    mesh = find_mesh(stage, prim_path, prim_option)
     where = str(mesh.GetPath())
     points = np.asarray(mesh.GetPointsAttr().Get(STATIC_TIME) or [], dtype=np.float32)
     counts = np.asarray(mesh.GetFaceVertexCountsAttr().Get(STATIC_TIME) or [], dtype=np.int64)
@@ -356,9 +357,9 @@ def read_edit_input(stage_or_path, prim_path: str | None = None, selection: str 
     return edit_input
 
 
-def read_reference_mesh(path: Path, edit_input: EditInput | None) -> tuple[np.ndarray, np.ndarray]:
-    """Target triangles in the edited prim's local space: a USD stage (its one mesh, placed by its
-    world transform; in world space when `edit_input` is None; a subdivision surface's limit
+def read_reference_mesh(path: Path, edit_input: EditInput | None, prim: str | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Target triangles in the edited prim's local space: a USD stage (its one mesh or the mesh
+    `prim`, placed by its world transform; in world space when `edit_input` is None; a subdivision surface's limit
     surface, refined as the edited input is) or a mesh file (taken to be in the prim's local space
     already). (vertices (N, 3) float32, faces (M, 3) int64)."""
     if path.suffix.lower() in MESH_SUFFIXES:
@@ -370,7 +371,7 @@ def read_reference_mesh(path: Path, edit_input: EditInput | None) -> tuple[np.nd
             raise InputError(f"--reference {path}: cannot read mesh ({exc})") from None
         return np.asarray(mesh.vertices, dtype=np.float32), np.asarray(mesh.faces, dtype=np.int64)
     levels, limit = (edit_input.levels, edit_input.limit) if edit_input is not None else (DEFAULT_LEVELS, True)
-    target = read_edit_input(path, None, require_selection=False, levels=levels, limit=limit)
+    target = read_edit_input(path, prim, require_selection=False, levels=levels, limit=limit, prim_option="--reference-prim")
     to_local = target.local_to_world
     if edit_input is not None:
         to_local = to_local * world_to_world(target, edit_input) * edit_input.local_to_world.GetInverse()

@@ -40,11 +40,12 @@ def list_meshes(stage: Usd.Stage) -> list[Usd.Prim]:
     return [prim for prim in stage.Traverse() if prim.IsA(UsdGeom.Mesh)]
 
 
-def find_mesh(stage: Usd.Stage, prim_path: str | None = None) -> UsdGeom.Mesh:
-    """The mesh to edit: `prim_path`, else the only mesh (under the default prim if there is one)."""
+def find_mesh(stage: Usd.Stage, prim_path: str | None = None, option: str = "--prim") -> UsdGeom.Mesh:
+    """The mesh to edit: `prim_path`, else the only mesh (under the default prim if there is one);
+    errors name the `option` that picks it."""
     where = stage.GetRootLayer().identifier
     if prim_path:
-        return _mesh_at(stage, prim_path, where)
+        return _mesh_at(stage, prim_path, where, option)
     meshes = list_meshes(stage)
     default_prim = stage.GetDefaultPrim()
     if len(meshes) > 1 and default_prim:
@@ -54,13 +55,13 @@ def find_mesh(stage: Usd.Stage, prim_path: str | None = None) -> UsdGeom.Mesh:
         raise InputError(f"{where}: no mesh prim on the stage")
     if len(meshes) > 1:
         names = ", ".join(str(m.GetPath()) for m in meshes[:10])
-        raise InputError(f"{where}: {len(meshes)} meshes, pass --prim with one of: {names}")
+        raise InputError(f"{where}: {len(meshes)} meshes, pass {option} with one of: {names}")
     return UsdGeom.Mesh(meshes[0])
 
 
-def _mesh_at(stage: Usd.Stage, prim_path: str, where: str) -> UsdGeom.Mesh:
+def _mesh_at(stage: Usd.Stage, prim_path: str, where: str, option: str) -> UsdGeom.Mesh:
     if not Sdf.Path.IsValidPathString(prim_path) or not Sdf.Path(prim_path).IsAbsolutePath():
-        raise InputError(f"--prim {prim_path!r}: not an absolute prim path")
+        raise InputError(f"{option} {prim_path!r}: not an absolute prim path")
     prim = stage.GetPrimAtPath(prim_path)
     if not prim:
         raise InputError(f"{where}: no prim at {prim_path}")

@@ -234,3 +234,25 @@ def test_previews_that_cannot_be_written_leave_the_root_layer_alone(tmp_path, ti
         main(["edit", str(stage), "--reference", str(target), "--config", str(tiny_toml), "--preview", str(tmp_path / "previews")])
     assert list_edits(Usd.Stage.Open(str(stage)).GetRootLayer()) == []
     assert not (tmp_path / "previews").exists() and not list(tmp_path.glob(".previews.*"))
+
+
+def test_a_mesh_of_a_multi_mesh_reference_stage_is_named(tmp_path, tiny_toml, demo_stage, capsys):
+    """A reference stage of several meshes: refused with the candidates and the option to name
+    one, then edited toward the one named."""
+    from magicclay.usd.assets import define_mesh, load_obj
+
+    stage_path, prim, target = demo_stage
+    points, faces, _ = load_obj(target)
+    kit = Usd.Stage.CreateNew(str(tmp_path / "kit.usda"))
+    UsdGeom.SetStageUpAxis(kit, UsdGeom.Tokens.y)
+    UsdGeom.SetStageMetersPerUnit(kit, 1.0)
+    for name in ("Horn", "Spare"):
+        define_mesh(kit, f"/Kit/{name}", points, faces, None)
+    kit.GetRootLayer().Save()
+    edit = ["edit", str(stage_path), "--reference", str(tmp_path / "kit.usda"), "--config", str(tiny_toml)]
+    assert main(edit) == 2
+    err = capsys.readouterr().err
+    assert "2 meshes, pass --reference-prim with one of: /Kit/Horn, /Kit/Spare" in err, err
+    report = tmp_path / "report.json"
+    assert main(edit + ["--reference-prim", "/Kit/Horn", "--json", str(report)]) == 0
+    assert json.loads(report.read_text())["reference_prim"] == "/Kit/Horn"
