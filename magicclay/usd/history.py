@@ -112,7 +112,10 @@ def apply_edit_api(prim: Usd.Prim, edit_id: str, number: int, provenance: dict) 
     (non-custom, its types) directly, the same layer content `ApplyAPI` and the schema's
     attributes write. A DCC's Python (Houdini, Maya, usdview) builds the registry before
     `magicclay` is imported, and a codeless schema registered after that is not seen."""
-    schemas = prim.GetMetadata("apiSchemas") or Sdf.TokenListOp()
+    # The edit target's own list op, not the composed one: that reads back as an explicit list,
+    # and re-authoring it would drop what this layer already prepends (a baked material's binding).
+    spec = prim.GetStage().GetEditTarget().GetPrimSpecForScenePath(prim.GetPath())
+    schemas = (spec.GetInfo("apiSchemas") if spec is not None else None) or Sdf.TokenListOp()
     if EDIT_API not in schemas.GetAddedOrExplicitItems():
         schemas.prependedItems = [*schemas.prependedItems, EDIT_API]
         prim.SetMetadata("apiSchemas", schemas)

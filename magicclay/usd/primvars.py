@@ -44,6 +44,9 @@ class MeshSizes:
 class PrimvarData:
     """A primvar as plain arrays: values (M, elementSize·width…) and optional indices (K,).
 
+    As USD has it, an index picks an element: with elementSize n, index i stands for values
+    i·n … i·n + n − 1, and there is one index per element (point, corner, face).
+
     `values` keeps the exact numpy dtype read from USD so frozen data is re-authored bit-for-bit.
     """
 
@@ -63,9 +66,13 @@ class PrimvarData:
         return self.type_name.isArray and self.values.dtype.kind in TRANSFERABLE_KINDS
 
     def num_elements(self) -> int:
-        """Elements this primvar addresses: indices if indexed, else values / elementSize."""
+        """Elements this primvar addresses: its indices if indexed, else values / elementSize."""
         if self.indices is not None:
-            return int(self.indices.shape[0]) // self.element_size
+            return int(self.indices.shape[0])
+        return int(self.values.shape[0]) // self.element_size
+
+    def num_value_elements(self) -> int:
+        """Elements its value array holds (groups of elementSize values)."""
         return int(self.values.shape[0]) // self.element_size
 
     def check(self, sizes: MeshSizes) -> list[str]:
@@ -76,16 +83,17 @@ class PrimvarData:
         if self.element_size < 1:
             return [f"{self.name}: elementSize {self.element_size} < 1"]
         expected = sizes.expected(self.interpolation)
-        addressed = self.indices.shape[0] if self.indices is not None else self.values.shape[0]
-        if self.interpolation != UsdGeom.Tokens.constant and addressed != expected * self.element_size:
-            problems.append(
-                f"{self.name}: {self.interpolation} with elementSize {self.element_size} needs "
-                f"{expected * self.element_size} {'indices' if self.indices is not None else 'values'}, has {addressed}"
-            )
+        if self.indices is not None:
+            addressed, needed, what = self.indices.shape[0], expected, "indices"
+        else:
+            addressed, needed, what = self.values.shape[0], expected * self.element_size, "values"
+        if self.interpolation != UsdGeom.Tokens.constant and addressed != needed:
+            problems.append(f"{self.name}: {self.interpolation} with elementSize {self.element_size} needs {needed} {what}, has {addressed}")
         if self.indices is not None and self.indices.size:
             low, high = int(self.indices.min()), int(self.indices.max())
-            if low < 0 or high >= self.values.shape[0]:
-                problems.append(f"{self.name}: indices span [{low}, {high}] but there are {self.values.shape[0]} values")
+            if low < 0 or high >= self.num_value_elements():
+                problems.append(f"{self.name}: indices span [{low}, {high}] but there are {self.num_value_elements()} elements "
+                                f"of {self.element_size} values")
         return problems
 
 def read_primvar(primvar: UsdGeom.Primvar, time=STATIC_TIME) -> PrimvarData:

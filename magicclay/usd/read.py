@@ -272,8 +272,12 @@ def first_points(point_to_welded: np.ndarray, num_welded: int) -> np.ndarray:
 
 
 def flattened(primvar: PrimvarData) -> np.ndarray:
-    """Values per addressed element (indices resolved)."""
-    return primvar.values[primvar.indices] if primvar.indices is not None else primvar.values
+    """Values per addressed element (indices resolved), elementSize rows per element."""
+    if primvar.indices is None:
+        return primvar.values
+    size = primvar.element_size
+    grouped = primvar.values[: primvar.num_value_elements() * size].reshape(-1, size, *primvar.values.shape[1:])
+    return grouped[primvar.indices].reshape(-1, *primvar.values.shape[1:])
 
 
 # A triangle's corners in the other winding, its first corner first.

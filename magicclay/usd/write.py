@@ -164,21 +164,22 @@ class _TransferContext:
 def _move_elements(primvar: PrimvarData, element_source: np.ndarray, new_values) -> PrimvarData:
     """Re-lay `primvar` over output elements: source >= 0 copies that input element, -1 takes new rows in order.
 
-    Indexed primvars keep their value array as a prefix and their indices on copied elements.
+    Indexed primvars keep their value array as a prefix and their indices on copied elements
+    (one index per element, each picking elementSize values); new elements' values are appended.
     """
     size = primvar.element_size
     keep = element_source >= 0
     block = element_source[keep, None] * size + np.arange(size)
     new_count = int((~keep).sum())
     if primvar.indices is not None:
-        indices = np.empty((len(element_source), size), dtype=np.int64)
-        indices[keep] = primvar.indices[block]
-        values = primvar.values
+        indices = np.empty(len(element_source), dtype=np.int64)
+        indices[keep] = primvar.indices[element_source[keep]]
+        values = primvar.values[: primvar.num_value_elements() * size]
         if new_count:
             new_rows = np.asarray(new_values).reshape(new_count * size, *primvar.values.shape[1:])
-            indices[~keep] = len(values) + np.arange(new_count * size).reshape(new_count, size)
+            indices[~keep] = primvar.num_value_elements() + np.arange(new_count)
             values = np.concatenate([values, new_rows.astype(values.dtype)])
-        return _replaced(primvar, values, indices.ravel())
+        return _replaced(primvar, values, indices)
     trailing = primvar.values.shape[1:]
     values = np.empty((len(element_source), size, *trailing), dtype=primvar.values.dtype)
     values[keep] = primvar.values[block]

@@ -6,7 +6,7 @@ import numpy as np
 import OpenImageIO as oiio
 import pytest
 import torch
-from pxr import Sdf, Usd, UsdGeom, UsdShade, UsdSkel, Vt
+from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade, UsdSkel, Vt
 
 from magicclay.mesh.charts import uv_stretch
 from magicclay.render.raster import texture
@@ -383,6 +383,62 @@ def test_indexed_influences_are_flattened_with_their_indices_blocked(tmp_path):
     assert set(before.tolist()) == {0, 1} and np.array_equal(after[: len(before)], before)
     assert np.asarray(binding.GetJointWeightsPrimvar().ComputeFlattened()).tolist() == [1.0] * len(after)
     assert check_mesh(stage, prim) == []
+
+
+def test_indexed_primvars_of_two_values_an_element_are_carried(tmp_path):
+    """USD's indexed primvar with elementSize n has one index per element, picking n values: a
+    vertex and a faceVarying pair, and a two-influence skin binding stored that way, go through an
+    edit valid and with every kept element's values as they were."""
+    from pxr import Sdf, UsdGeom
+
+    from magicclay.usd.transfer import layout_output
+    from tests.usd.helpers import quad_stage
+
+    stage_path, prim = quad_stage(tmp_path)
+    asset = Usd.Stage.Open(str(stage_path.with_name("grid.asset.usdc")))
+    mesh = UsdGeom.Mesh(asset.GetPrimAtPath(prim))
+    rest = np.asarray(mesh.GetPointsAttr().Get())
+    points, corners = len(rest), sum(mesh.GetFaceVertexCountsAttr().Get())
+    api = UsdGeom.PrimvarsAPI(mesh)
+    pair = api.CreatePrimvar("pair", Sdf.ValueTypeNames.FloatArray, UsdGeom.Tokens.vertex, 2)
+    pair.Set(Vt.FloatArray([0.0, 1.0, 10.0, 11.0, 20.0, 21.0]))
+    pair.SetIndices(Vt.IntArray([i % 3 for i in range(points)]))
+    corner_pair = api.CreatePrimvar("cornerPair", Sdf.ValueTypeNames.FloatArray, UsdGeom.Tokens.faceVarying, 2)
+    corner_pair.Set(Vt.FloatArray([5.0, 6.0, 7.0, 8.0]))
+    corner_pair.SetIndices(Vt.IntArray([i % 2 for i in range(corners)]))
+    asset.DefinePrim("/Grid", "SkelRoot")
+    skeleton = UsdSkel.Skeleton.Define(asset, "/Grid/Skel")
+    skeleton.CreateJointsAttr(["root", "root/tip"])
+    skeleton.CreateBindTransformsAttr(Vt.Matrix4dArray([Gf.Matrix4d(1.0)] * 2))
+    skeleton.CreateRestTransformsAttr(Vt.Matrix4dArray([Gf.Matrix4d(1.0)] * 2))
+    binding = UsdSkel.BindingAPI.Apply(mesh.GetPrim())
+    binding.CreateSkeletonRel().AddTarget(skeleton.GetPath())
+    joints = binding.CreateJointIndicesPrimvar(constant=False, elementSize=2)
+    joints.Set(Vt.IntArray([0, 1, 1, 0]))
+    joints.SetIndices(Vt.IntArray([i % 2 for i in range(points)]))
+    weights = binding.CreateJointWeightsPrimvar(constant=False, elementSize=2)
+    weights.Set(Vt.FloatArray([0.75, 0.25]))
+    weights.SetIndices(Vt.IntArray([0] * points))
+    asset.GetRootLayer().Save()
+    source = Usd.Stage.Open(str(stage_path))
+    flat = {name: np.asarray(UsdGeom.PrimvarsAPI(source.GetPrimAtPath(prim)).GetPrimvar(name).ComputeFlattened())
+            for name in ("pair", "cornerPair")}
+    edit_input = read_edit_input(stage_path, prim, require_selection=False)
+    assert not [p for pv in edit_input.primvars.values() for p in pv.check(edit_input.sizes)]
+    edit_input.selected_faces[:] = False
+    edit_input.selected_faces[[0, 5]] = True
+    edited = split_selected(edit_input.surface_mesh(), edit_input.selected_triangles)
+    committed = commit_edit(stage_path, edit_input, edited, {}, "split")
+    stage = Usd.Stage.Open(str(committed.root_path))
+    api = UsdGeom.PrimvarsAPI(stage.GetPrimAtPath(prim))
+    after = np.asarray(api.GetPrimvar("pair").ComputeFlattened())
+    assert np.array_equal(after[: len(flat["pair"])], flat["pair"]), "every surviving point keeps its pair"
+    corner_source = layout_output(edit_input, edited).corner_source
+    kept = corner_source >= 0
+    corners_after = np.asarray(api.GetPrimvar("cornerPair").ComputeFlattened()).reshape(-1, 2)
+    assert np.array_equal(corners_after[kept], flat["cornerPair"].reshape(-1, 2)[corner_source[kept]])
+    assert check_mesh(stage, prim) == []
+    np.testing.assert_allclose(skinned_points(stage, prim, [0.0])[0][:points], rest, atol=1e-6)
 
 
 def test_udim_tiles_run_ten_to_a_row():
