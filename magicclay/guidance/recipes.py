@@ -78,8 +78,10 @@ class ReferenceRecipe:
     weights: dict[str, float]
     prim: str | None = None
     name: str = "reference"
-    # The last target read, with the input it was placed for: framing and building share one read.
-    _loaded: tuple[object, tuple[np.ndarray, np.ndarray]] | None = field(default=None, repr=False, compare=False)
+    # The target as read (framing, building and generate's bounds share one read of the file),
+    # and its last placement with the input it was placed for.
+    _read: object | None = field(default=None, repr=False, compare=False)
+    _placed: tuple[object, tuple[np.ndarray, np.ndarray]] | None = field(default=None, repr=False, compare=False)
 
     def describe(self) -> dict[str, Any]:
         described = {"reference": str(self.path.resolve()), "noise_sigma": self.noise_sigma}
@@ -87,11 +89,13 @@ class ReferenceRecipe:
 
     def target(self, edit_input) -> tuple[np.ndarray, np.ndarray]:
         """(vertices (N, 3) float32 in the prim's local space, faces (M, 3) int64)."""
-        if self._loaded is None or self._loaded[0] is not edit_input:
+        if self._read is None:
             from magicclay.usd.read import read_reference_mesh
 
-            self._loaded = (edit_input, read_reference_mesh(self.path, edit_input, self.prim))
-        return self._loaded[1]
+            self._read = read_reference_mesh(self.path, self.prim)
+        if self._placed is None or self._placed[0] is not edit_input:
+            self._placed = (edit_input, self._read.placed(edit_input))
+        return self._placed[1]
 
     def target_points(self, edit_input) -> np.ndarray:
         return self.target(edit_input)[0]

@@ -28,17 +28,18 @@ from magicclay.mesh.weld import weld
 from magicclay.render.raster import interpolate, rasterize
 from magicclay.usd.assets import define_textured_material
 from magicclay.usd.atomic import write_bytes
-from magicclay.usd.images import FORMAT_ENCODING, LINEAR, SOURCE_COLOR_SPACE, TEXTURE_FORMATS, asset_bytes, stored_texels, write_texture
+from magicclay.usd.images import FORMAT_ENCODING, LINEAR, SOURCE_COLOR_SPACE, TEXTURE_FORMATS, write_texture
 from magicclay.usd.primvars import PrimvarData, vt_array, vt_int_array
 from magicclay.usd.read import EditInput, flattened, triangulate
 from magicclay.usd.shading import (
     UDIM_ORIGINAL,
     UDIM_PATTERN,
+    StoredTile,
     TextureBinding,
     corner_value_ids,
-    existing_tiles,
     find_diffuse_texture,
     other_textures,
+    read_tiles,
     udim_offset,
 )
 from magicclay.usd.transfer import OutputLayout
@@ -341,19 +342,13 @@ def _frozen_outside_tile(primvar: PrimvarData, edit_input: EditInput, layout: Ou
     return int(((uv < low) | (uv > high)).any(axis=1).sum())
 
 
-def _original_tile(binding: TextureBinding, name: str, texture_format: str,
-                   resolved_file: str | None = None) -> tuple[TextureFile, tuple[int, int]]:
-    """A tile of the original texture (`resolved_file`, default the binding's file): its bytes
-    when it already has the target format and encoding, else its texels converted (never
-    resampled). Also returns the tile's (height, width)."""
-    data = asset_bytes(resolved_file or binding.resolved_file)
+def _original_tile(binding: TextureBinding, stored: StoredTile, name: str, texture_format: str) -> TextureFile:
+    """A tile of the original texture: its bytes when it already has the target format and
+    encoding, else its texels converted (never resampled)."""
     suffix = Path(binding.authored_file).suffix
-    texels, encoding = stored_texels(data, suffix, binding.source_color_space)
-    size = texels.shape[:2]
-    same_format = suffix.lower().lstrip(".") == texture_format and encoding == FORMAT_ENCODING[texture_format]
-    if same_format:
-        return TextureFile(name=name, format=texture_format, data=data), size
-    return TextureFile(name=name, format=texture_format, texels=texels[..., :3], encoding=encoding), size
+    if suffix.lower().lstrip(".") == texture_format and stored.encoding == FORMAT_ENCODING[texture_format]:
+        return TextureFile(name=name, format=texture_format, data=stored.data)
+    return TextureFile(name=name, format=texture_format, texels=stored.texels[..., :3], encoding=stored.encoding)
 
 
 def texel_density(uv: np.ndarray, corners: np.ndarray, size: tuple[int, int]) -> float:
@@ -381,15 +376,14 @@ def bake_textured(stage: Usd.Stage, edit_input: EditInput, layout: OutputLayout,
     result = BakeResult(texture_shader=binding.shader_path, texture_file=f"./{tile_name}",
                         source_color_space=SOURCE_COLOR_SPACE[FORMAT_ENCODING[fmt]])
     is_udim = UDIM_PATTERN in binding.authored_file
-    sources = existing_tiles(stage, binding) if is_udim else {UDIM_ORIGINAL: binding.resolved_file}
-    sizes = {}
-    for tile, source in sorted(sources.items()):
-        copied, sizes[tile] = _original_tile(binding, tile_name.replace(UDIM_PATTERN, str(tile)), fmt, source)
+    tiles = edit_input.texture.tiles if edit_input.texture is not None else read_tiles(stage, binding)
+    for tile, stored in tiles.items():
+        copied = _original_tile(binding, stored, tile_name.replace(UDIM_PATTERN, str(tile)), fmt)
         if copied.data is None:
-            result.warnings.append(f"tile {tile} is {source} converted texel for texel to {fmt}")
+            result.warnings.append(f"tile {tile} is {stored.path} converted texel for texel to {fmt}")
         result.textures.append(copied)
-    height, width = sizes[UDIM_ORIGINAL] if UDIM_ORIGINAL in sizes else next(iter(sizes.values()))
-    new_tile = max(sources) + 1
+    height, width = tiles[UDIM_ORIGINAL if UDIM_ORIGINAL in tiles else min(tiles)].texels.shape[:2]
+    new_tile = max(tiles) + 1
     outside = 0 if is_udim else _frozen_outside_tile(primvar, edit_input, layout)
     if outside:
         result.warnings.append(f"{outside} kept corners of {binding.primvar} lie outside [0,1]²; under UDIM they sample no tile")

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import cached_property
 from pathlib import Path
 
@@ -361,11 +361,36 @@ def read_edit_input(stage_or_path, prim_path: str | None = None, selection: str 
     return edit_input
 
 
-def read_reference_mesh(path: Path, edit_input: EditInput | None, prim: str | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Target triangles in the edited prim's local space: a USD stage (its one mesh or the mesh
-    `prim`, placed by its world transform; in world space when `edit_input` is None; a subdivision surface's limit
-    surface, refined as the edited input is) or a mesh file (taken to be in the prim's local space
-    already). (vertices (N, 3) float32, faces (M, 3) int64)."""
+@dataclass
+class ReferenceMesh:
+    """A target shape as read, once: a mesh file's triangles (taken to be in the edited prim's
+    local space already), or a stage's mesh prim, placed per edited input by `placed`."""
+
+    path: Path
+    file_mesh: tuple[np.ndarray, np.ndarray] | None = None
+    prim_input: EditInput | None = None
+
+    def placed(self, edit_input: EditInput | None) -> tuple[np.ndarray, np.ndarray]:
+        """Target triangles in `edit_input`'s prim-local space (the reference's world when None);
+        a subdivision surface's limit surface, refined as the edited input is.
+        (vertices (N, 3) float32, faces (M, 3) int64)."""
+        if self.file_mesh is not None:
+            return self.file_mesh
+        target = self.prim_input
+        to_local = target.local_to_world
+        if edit_input is not None:
+            target = replace(target, levels=edit_input.levels, limit=edit_input.limit)
+            to_local = to_local * world_to_world(target, edit_input) * edit_input.local_to_world.GetInverse()
+        # A subdivision surface's target is the surface it renders as.
+        points, triangles = ((target.surface.points, target.surface.triangles) if target.subdivided
+                             else (target.welded_points, target.point_to_welded[target.triangles]))
+        homogeneous = np.concatenate([points.astype(np.float64), np.ones((len(points), 1))], axis=1)
+        placed = homogeneous @ np.asarray(to_local)
+        return placed[:, :3].astype(np.float32), triangles
+
+
+def read_reference_mesh(path: Path, prim: str | None = None) -> ReferenceMesh:
+    """A target shape: a USD stage (its one mesh, or the mesh `prim`) or a mesh file."""
     if path.suffix.lower() in MESH_SUFFIXES:
         import trimesh
 
@@ -373,18 +398,8 @@ def read_reference_mesh(path: Path, edit_input: EditInput | None, prim: str | No
             mesh = trimesh.load(str(path), force="mesh", process=True)
         except (ValueError, OSError) as exc:
             raise InputError(f"--reference {path}: cannot read mesh ({exc})") from None
-        return np.asarray(mesh.vertices, dtype=np.float32), np.asarray(mesh.faces, dtype=np.int64)
-    levels, limit = (edit_input.levels, edit_input.limit) if edit_input is not None else (DEFAULT_LEVELS, True)
-    target = read_edit_input(path, prim, require_selection=False, levels=levels, limit=limit, prim_option="--reference-prim")
-    to_local = target.local_to_world
-    if edit_input is not None:
-        to_local = to_local * world_to_world(target, edit_input) * edit_input.local_to_world.GetInverse()
-    # A subdivision surface's target is the surface it renders as.
-    points, triangles = ((target.surface.points, target.surface.triangles) if target.subdivided
-                         else (target.welded_points, target.point_to_welded[target.triangles]))
-    homogeneous = np.concatenate([points.astype(np.float64), np.ones((len(points), 1))], axis=1)
-    placed = homogeneous @ np.asarray(to_local)
-    return placed[:, :3].astype(np.float32), triangles
+        return ReferenceMesh(path, file_mesh=(np.asarray(mesh.vertices, dtype=np.float32), np.asarray(mesh.faces, dtype=np.int64)))
+    return ReferenceMesh(path, prim_input=read_edit_input(path, prim, require_selection=False, prim_option="--reference-prim"))
 
 
 # Row vectors: a Z-up world turned a quarter about X has its up along +Y, and back.

@@ -112,20 +112,50 @@ def existing_tiles(stage: Usd.Stage, binding: TextureBinding) -> dict[int, str]:
     return tiles
 
 
+@dataclass(frozen=True)
+class StoredTile:
+    """One texture file as read: its bytes, texels (H, W, C) float32 as stored (row 0 at v = 0)
+    and the encoding its UsdUVTexture decodes them with."""
+
+    path: str
+    data: bytes
+    texels: np.ndarray
+    encoding: str
+
+
+def read_tiles(stage: Usd.Stage, binding: TextureBinding) -> dict[int, StoredTile]:
+    """Every tile of the bound texture by UDIM number (a plain texture is tile 1001), each file
+    read once: the optimisation draws them and the bake copies them."""
+    is_udim = UDIM_PATTERN in binding.authored_file
+    sources = existing_tiles(stage, binding) if is_udim else {UDIM_ORIGINAL: binding.resolved_file}
+    tiles = {}
+    for tile, source in sorted(sources.items()):
+        if not source:
+            raise InputError(f"{binding.shader_path}: texture {binding.authored_file} does not resolve to a file")
+        try:
+            data = asset_bytes(source)
+            tiles[tile] = StoredTile(source, data, *stored_texels(data, Path(binding.authored_file).suffix, binding.source_color_space))
+        except OSError:
+            raise InputError(f"{binding.shader_path}: texture {source}: OpenImageIO cannot read it") from None
+    return tiles
+
+
 @dataclass
 class FrozenTexture:
     """The input's diffuse texture, for drawing kept faces during the optimisation so that the
     appearance field learns the colours around the selection (the new faces are baked from it).
 
-    uv (T, 3, 2) float32 texcoords of every corner of the input's surface triangles (v up;
-    `EditInput.surface`: a subdivision surface's refined ones); image (H, W, 3) float32 linear,
-    row 0 = top; usable (T,) bool: triangles whose corners address `image` (for a UDIM texture,
-    tile 1001 only).
+    uv (T, 3, 2) float32 coordinates into `image` of every corner of the input's surface
+    triangles (v up; `EditInput.surface`: a subdivision surface's refined ones); image (H, W, 3)
+    float32 linear, row 0 = top: the texture itself, or for a UDIM texture every tile side by
+    side (an atlas); usable (T,) bool: triangles whose corners address it (within one existing
+    tile); tiles: the files as read, by UDIM number.
     """
 
     uv: np.ndarray
     image: np.ndarray
     usable: np.ndarray
+    tiles: dict[int, StoredTile]
 
 
 def frozen_texture(stage: Usd.Stage, edit_input: EditInput) -> FrozenTexture | None:
@@ -133,18 +163,43 @@ def frozen_texture(stage: Usd.Stage, edit_input: EditInput) -> FrozenTexture | N
     binding = find_diffuse_texture(stage, edit_input.material_binding)
     if binding is None or binding.primvar not in edit_input.primvars:
         return None
-    primvar = edit_input.primvars[binding.primvar]
-    uv = edit_input.surface_corner_values(primvar).astype(np.float32)
-    is_udim = UDIM_PATTERN in binding.authored_file
-    source = existing_tiles(stage, binding).get(UDIM_ORIGINAL) if is_udim else binding.resolved_file
-    if source is None:
-        return None
-    if not source:
-        raise InputError(f"{binding.shader_path}: texture {binding.authored_file} does not resolve to a file")
-    try:
-        texels = linear_texels(*stored_texels(asset_bytes(source), Path(binding.authored_file).suffix, binding.source_color_space))
-    except OSError:
-        raise InputError(f"{binding.shader_path}: texture {source}: OpenImageIO cannot read it") from None
-    usable = ((uv >= 0.0) & (uv <= 1.0)).all(axis=(1, 2)) if is_udim else np.ones(len(uv), dtype=bool)
-    # read_texels puts v = 0 in row 0; the renderer's images have row 0 at the top.
-    return FrozenTexture(uv=uv, image=np.ascontiguousarray(texels[::-1, :, :3], dtype=np.float32), usable=usable)
+    uv = edit_input.surface_corner_values(edit_input.primvars[binding.primvar]).astype(np.float32)
+    tiles = read_tiles(stage, binding)
+    linear = {tile: linear_texels(stored.texels, stored.encoding)[..., :3] for tile, stored in tiles.items()}
+    if UDIM_PATTERN not in binding.authored_file:
+        # read_texels puts v = 0 in row 0; the renderer's images have row 0 at the top.
+        image = np.ascontiguousarray(linear[UDIM_ORIGINAL][::-1], dtype=np.float32)
+        return FrozenTexture(uv=uv, image=image, usable=np.ones(len(uv), dtype=bool), tiles=tiles)
+    image, atlas_uv, usable = udim_atlas(linear, uv)
+    return FrozenTexture(uv=atlas_uv, image=image, usable=usable, tiles=tiles)
+
+
+# Texels of edge copy around each tile of an atlas, so bilinear lookups never reach a neighbour.
+ATLAS_PADDING = 1
+# How far (in UV units) a corner may stand outside its triangle's tile and still be in it.
+TILE_TOLERANCE = 1e-6
+
+
+def udim_atlas(tiles: dict[int, np.ndarray], uv: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """UDIM tiles (H, W, 3 linear, row 0 at v = 0) side by side in one image, and corner
+    coordinates `uv` (T, 3, 2) moved into it: (image (H', W', 3) row 0 = top, uv (T, 3, 2) v up,
+    usable (T,) bool: the triangles inside one tile that exists)."""
+    numbers = sorted(tiles)
+    heights = [tiles[n].shape[0] + 2 * ATLAS_PADDING for n in numbers]
+    widths = [tiles[n].shape[1] + 2 * ATLAS_PADDING for n in numbers]
+    image = np.zeros((max(heights), sum(widths), 3), dtype=np.float32)
+    lefts = np.cumsum([0, *widths[:-1]])
+    for number, left, height, width in zip(numbers, lefts, heights, widths):
+        padded = np.pad(tiles[number][::-1], ((ATLAS_PADDING,) * 2, (ATLAS_PADDING,) * 2, (0, 0)), mode="edge")
+        image[:height, left:left + width] = padded
+    cell = np.floor(uv.mean(axis=1)).astype(np.int64)
+    local = uv - cell[:, None, :]
+    inside = ((local >= -TILE_TOLERANCE) & (local <= 1.0 + TILE_TOLERANCE)).all(axis=(1, 2))
+    number = UDIM_ORIGINAL + cell[:, 0] + UDIM_ROW * cell[:, 1]
+    slot = np.searchsorted(numbers, number).clip(max=len(numbers) - 1)
+    usable = inside & (cell[:, 0] >= 0) & (cell[:, 0] < UDIM_ROW) & (cell[:, 1] >= 0) & (np.asarray(numbers)[slot] == number)
+    size = np.array([[tiles[n].shape[1], tiles[n].shape[0]] for n in numbers], dtype=np.float64)[slot][:, None, :]
+    columns = lefts[slot][:, None] + ATLAS_PADDING + local[..., 0] * size[..., 0]
+    rows = ATLAS_PADDING + (1.0 - local[..., 1]) * size[..., 1]  # from the top
+    atlas = np.stack([columns / image.shape[1], 1.0 - rows / image.shape[0]], axis=-1).astype(np.float32)
+    return image, np.where(usable[:, None, None], atlas, 0.0).astype(np.float32), usable

@@ -30,6 +30,9 @@ MIN_FIELD_PSNR_DB = 30.0
 # A field with another phase must score far below the bar, or the PSNR test proves nothing.
 MAX_WRONG_FIELD_PSNR_DB = 20.0
 SPOT_REGION_RADIUS = 0.2
+# A point on Spot's snout, and how near a transferred flat colour comes back (8-bit tiles).
+SPOT_NOSE = np.array([0.0, 0.3, 0.6])
+RED_TOLERANCE = 0.05
 FIELD_FREQUENCY = 3.0
 FIELD_PHASE = (0.0, 1.0, 2.0)
 SKIN_TIMES = (1.0, 24.0, 48.0)
@@ -481,6 +484,32 @@ def test_new_faces_on_the_old_surface_keep_the_input_texture(tmp_path):
         texels, _ = linear_texels(tile_paths(stage, "/Spot/Materials/Surface/DiffuseTexture")["1002"])
         scores[transfer] = input_texture_psnr(stage, prim, edit_input, texture, texels)
     assert scores[True] >= MIN_FIELD_PSNR_DB and scores[False] < MAX_WRONG_FIELD_PSNR_DB
+
+
+def test_a_stacked_edit_transfers_from_the_earlier_edit_s_tile(tmp_path):
+    """The second edit's faces lie on the first edit's, textured by its tile 1002 (a flat red
+    here): tile 1003 takes that red from tile 1002, not the field's grey."""
+    stage_path, prim = spot_stage(tmp_path)
+    first = select(read_edit_input(stage_path, prim, require_selection=False), SPOT_NOSE, SPOT_REGION_RADIUS)
+    red = lambda points: torch.tensor([[0.9, 0.1, 0.1]]).expand(len(points), 3)  # noqa: E731
+    commit_edit(stage_path, first, split_selected(first.surface_mesh(), first.selected_triangles), {}, "red",
+                appearance=Appearance(red))
+    second = read_edit_input(stage_path, prim, require_selection=False, with_texture=True)
+    _, values, indices, _ = texcoords(Usd.Stage.Open(str(stage_path)), prim)
+    corner_u = values[indices][:, 0]
+    second.selected_faces[:] = np.minimum.reduceat(corner_u, np.cumsum(second.counts) - second.counts) >= 1.0
+    assert second.texture.usable[second.selected_triangles].all(), "the first edit's faces address its tile"
+    grey = lambda points: torch.full((len(points), 3), 0.5)  # noqa: E731
+    committed = commit_edit(stage_path, second, split_selected(second.surface_mesh(), second.selected_triangles), {}, "grey",
+                            appearance=Appearance(grey, transfer_from=second.texture))
+    stage = Usd.Stage.Open(str(committed.root_path))
+    texels, _ = linear_texels(tile_paths(stage, "/Spot/Materials/Surface/DiffuseTexture")["1003"])
+    mesh, values, indices, _ = texcoords(stage, prim)
+    uv_corners = values[indices.reshape(-1, 3)]
+    new_faces = uv_corners[..., 0].min(axis=1) >= 2.0
+    weights = random_barycentrics(int(new_faces.sum()), np.random.default_rng(0))
+    uv = np.einsum("fsk,fkc->fsc", weights, uv_corners[new_faces] - np.array([2.0, 0.0], dtype=np.float32)).reshape(-1, 2)
+    assert np.abs(sample(texels, uv) - [0.9, 0.1, 0.1]).max(axis=1).mean() < RED_TOLERANCE
 
 
 def input_texture_psnr(stage, prim, edit_input, texture, texels) -> float:

@@ -95,7 +95,7 @@ def test_a_usd_reference_is_placed_in_the_edited_stage_s_units_and_up_axis(tmp_p
     shot = Usd.Stage.Open(str(reference))
     UsdGeom.SetStageMetersPerUnit(shot, UsdGeom.LinearUnits.centimeters)
     shot.GetRootLayer().Save()
-    points, _ = read_reference_mesh(reference, read_edit_input(stage_path, prim, require_selection=False))
+    points, _ = read_reference_mesh(reference).placed(read_edit_input(stage_path, prim, require_selection=False))
     np.testing.assert_allclose(points.max(axis=0), [1.0, 1.0, 0.0], atol=1e-6)
     np.testing.assert_allclose(points.min(axis=0), [0.0, 0.0, 0.0], atol=1e-6)
 
