@@ -155,9 +155,38 @@ def test_an_edit_opens_and_reads_its_stage_once(spot, monkeypatch):
     monkeypatch.setattr(Usd.Stage, "Open", lambda *args, **kw: (isinstance(args[0], str) and opened.append(args[0]))
                         or open_stage(*args, **kw))
     monkeypatch.setattr(magicclay.api, "read_edit_input", lambda *args, **kw: read.append(args[1]) or read_edit_input(*args, **kw))
+    texels = _count_calls(monkeypatch, "stored_texels")
     report = magicclay.edit(stage_path, reference(target), config=tiny_config())
     assert opened == [str(stage_path)] and len(read) == 1
+    assert len(texels) == 1, "the texture is read once: the optimisation draws it and the bake copies it"
     assert report.frozen_max_abs_change == 0.0
+
+
+def test_generate_reads_its_reference_once(spot, tmp_path, monkeypatch):
+    """A USD reference sizes the primitive and guides the edit from one read."""
+    import trimesh
+
+    from magicclay.usd.assets import build_stage
+
+    _, target, _ = spot
+    mesh = trimesh.load(str(target), force="mesh")
+    reference_stage, _ = build_stage(tmp_path / "ref" / "target.usda", np.asarray(mesh.vertices, dtype=np.float32),
+                                     np.asarray(mesh.faces))
+    reads = _count_calls(monkeypatch, "read_edit_input")
+    magicclay.generate(tmp_path / "out" / "ball.usda", reference(reference_stage), config=tiny_config())
+    assert [args[0] for args in reads].count(reference_stage) == 1
+
+
+def _count_calls(monkeypatch, name: str) -> list[tuple]:
+    """The positional arguments of every call of `name`, wherever a magicclay module imported it."""
+    import magicclay.usd.bake  # noqa: F401  (the modules that read files, imported before they are patched)
+    import magicclay.usd.shading  # noqa: F401
+
+    calls = []
+    for module in [m for key, m in sys.modules.items() if key.startswith("magicclay.") and hasattr(m, name)]:
+        original = getattr(module, name)
+        monkeypatch.setattr(module, name, lambda *args, _original=original, **kw: calls.append(args) or _original(*args, **kw))
+    return calls
 
 
 # A DCC session: USD is in use (its schema registry built) before magicclay is imported.
