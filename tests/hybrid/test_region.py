@@ -13,7 +13,7 @@ from magicclay.errors import InputError
 from magicclay.hybrid.config import apply_overrides, build_config, load_config
 from magicclay.hybrid.loop import run
 from magicclay.hybrid.region import ContextMesh, crop_mesh, decimate, frame_edit, grow_rings, merge_crop, plan_edit, region_axis
-from magicclay.hybrid.renders import CONTEXT_SHOWN, depth_composite, render_context
+from magicclay.hybrid.renders import CONTEXT_SHOWN, depth_composite, render_context, with_coverage_depth
 from magicclay.mesh.weld import edge_statistics
 from magicclay.render.camera import CameraRanges, orbit_cameras, sample_cone_cameras
 from magicclay.render.mesh_renderer import render_mesh
@@ -124,7 +124,7 @@ def test_context_in_front_hides_the_mesh_behind_it():
     far_quad[:, 2] = -0.5
     faces = torch.tensor([[0, 1, 2], [0, 2, 3]])
     cameras = orbit_cameras(0.0, 0.0, 3.0, math.radians(20.0))
-    mesh = render_mesh(far_quad, faces, cameras, 16, color_fn=lambda p: torch.ones_like(p))
+    mesh = with_coverage_depth(render_mesh(far_quad, faces, cameras, 16, color_fn=lambda p: torch.ones_like(p)))
 
     context = render_context(ContextMesh(near_quad * torch.tensor([0.3, 0.3, 1.0]), faces, torch.ones(2, dtype=torch.bool)),
                              cameras, 16)
