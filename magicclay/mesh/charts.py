@@ -43,9 +43,9 @@ def patch_charts(points: np.ndarray, triangles: np.ndarray, groups: np.ndarray |
     count = 0
     while pending:
         faces = pending.pop()
-        mapped = _seamed_map(points, triangles[faces], inner[faces]) if len(faces) else None
+        mapped = _seamed_map(points, triangles[faces], inner[faces])[0] if len(faces) else None
         if mapped is None and len(faces) > MIN_SPLIT_FACES:
-            halves = _split(points, triangles, faces, groups)
+            halves = _split(points, triangles, faces, groups, inner)
             if len(halves) > 1:
                 pending.extend(halves)
                 continue
@@ -159,18 +159,19 @@ def _is_disk(triangles: np.ndarray) -> bool:
     return len(np.unique(triangles)) - len(_unique_edges(triangles)[0]) + len(triangles) == 1
 
 
-def _seamed_map(points: np.ndarray, triangles: np.ndarray, inner: np.ndarray) -> np.ndarray | None:
+def _seamed_map(points: np.ndarray, triangles: np.ndarray, inner: np.ndarray) -> tuple[np.ndarray | None, float]:
     """LSCM corner uv (T, 3, 2) of a disk patch, with up to MAX_SEAMS seams cut into it until its
-    map passes the distortion test (never along an `inner` (T, 3) edge); None where it does not."""
+    map passes the distortion test (never along an `inner` (T, 3) edge), and that map's
+    distortion; no uv, and the least distortion any map reached, where none passes."""
+    reached = np.inf
     for seams in range(MAX_SEAMS + 1):
         corners, distortion = _mapped(points, triangles)
         if distortion <= MAX_AREA_DISTORTION:
-            return corners
-        if corners is None or seams == MAX_SEAMS:
-            return None
-        seamed = _cut_seam(points, triangles, corners, inner)
+            return corners, distortion
+        reached = min(reached, distortion)
+        seamed = None if corners is None or seams == MAX_SEAMS else _cut_seam(points, triangles, corners, inner)
         if seamed is None:
-            return None
+            return None, reached
         points, triangles = seamed
 
 
@@ -304,11 +305,13 @@ def _far_pair(points: np.ndarray) -> np.ndarray:
     return np.array([first, second] if first != second else [0, 1 % len(points)])
 
 
-def _split(points: np.ndarray, triangles: np.ndarray, faces: np.ndarray, groups: np.ndarray) -> list[np.ndarray]:
+def _split(points: np.ndarray, triangles: np.ndarray, faces: np.ndarray, groups: np.ndarray,
+           inner: np.ndarray) -> list[np.ndarray]:
     """The pieces of `faces` on either side of a plane through their area centroid, across one
-    of their principal axes: the cut that leaves the fewest pieces whose map still fails, then
-    the fewest pieces, then the lowest worst distortion. A horn is cut lengthwise into two half
-    tubes that map well, where a cut across it would leave a tube to cut again; a plane cut
+    of their principal axes: the cut that leaves the fewest pieces whose map still fails, seams
+    allowed (as each piece will be mapped), then the fewest pieces, then the lowest worst
+    distortion. A grown horn is cut from the head around it, and each seamed, where ranking the
+    cuts by their seamless maps left pieces to split again (four charts, not two); a plane cut
     leaves contiguous halves, which noisy normals would not. A group's triangles go to the side
     of the group's centroid."""
     corners = points[triangles[faces]].astype(np.float64)
@@ -323,7 +326,7 @@ def _split(points: np.ndarray, triangles: np.ndarray, faces: np.ndarray, groups:
         if not side.any() or side.all():
             continue
         pieces = _components(triangles, faces[side]) + _components(triangles, faces[~side])
-        distortion = [_mapped(points, triangles[piece])[1] for piece in pieces]
+        distortion = [_seamed_map(points, triangles[piece], inner[piece])[1] for piece in pieces]
         key = (sum(d > MAX_AREA_DISTORTION for d in distortion), len(pieces), max(distortion))
         if best_key is None or key < best_key:
             best, best_key = pieces, key

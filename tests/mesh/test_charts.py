@@ -74,6 +74,33 @@ def test_a_horn_is_one_chart_seamed_along_its_side():
     assert uv_stretch(points[triangles], uv, percentile=100) < 1.05, "a seamed cone develops flat"
 
 
+def horn_on_a_dome(sections: int = 32, dome_rings: int = 8, horn_rings: int = 12, radius: float = 0.15,
+                   height: float = 1.5, lean: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+    """A unit dome (z = 1 - r²) with a thin horn grown from its top, leaning `lean` sideways
+    per unit of height: a head's edited region after a horn grew on it."""
+    angle = 2 * np.pi * np.arange(sections) / sections
+    ring = np.stack([np.cos(angle), np.sin(angle), np.zeros(sections)], axis=1)
+    rings = [ring * [r, r, 0] + [0, 0, 1 - r * r] for r in np.linspace(1.0, radius, dome_rings)]
+    base = 1 - radius * radius
+    steps = np.linspace(0.0, 1.0, horn_rings + 1)[1:-1]
+    rings += [ring * [radius * (1 - s), radius * (1 - s), 0] + [lean * height * s, 0, base + height * s] for s in steps]
+    points = np.concatenate(rings + [[[lean * height, 0.0, base + height]]])
+    a = np.arange(len(rings) - 1)[:, None] * sections + np.arange(sections)
+    b = np.arange(len(rings) - 1)[:, None] * sections + (np.arange(sections) + 1) % sections
+    last = (len(rings) - 1) * sections + np.arange(sections)
+    apex = np.full(sections, len(points) - 1)
+    triangles = np.concatenate([np.stack([a, b, b + sections], -1).reshape(-1, 3), np.stack([a, b + sections, a + sections], -1).reshape(-1, 3),
+                                np.stack([last, (last + 1 - last[0]) % sections + last[0], apex], -1)])
+    return points, triangles
+
+
+def test_a_horn_grown_on_a_dome_is_cut_where_the_seamed_pieces_map():
+    """The plane cuts are ranked by the maps their pieces get once seamed: ranked by their
+    seamless maps, this patch broke into 7 charts."""
+    chart = check_charts(*horn_on_a_dome())
+    assert len(np.unique(chart)) <= 3
+
+
 def test_a_closed_surface_pinched_to_pass_the_disk_test_still_maps():
     """A horn torus (tube radius = ring radius) meets itself at its centre: one vertex there
     gives a closed surface with the Euler characteristic of a disk and no boundary to seam to."""
