@@ -24,10 +24,15 @@ if TYPE_CHECKING:
 
 DEFAULT_WEIGHTS = {"rgb": 1.0, "normal": 1.0, "opacity": 1.0}
 DEFAULT_RESOLUTION = 128
-# "mean": mean over every pixel and channel. "image_sum": summed over each image's pixels and
-# channels, mean over the batch — the scale of the SDS target loss (0.5‖g‖²/B), so the two
-# kinds of guidance weigh alike against the Eikonal and consistency terms.
+# "mean": mean over every pixel and channel. "image_sum": summed over each image's channels and
+# pixels, counted as GUIDED_IMAGE_PIXELS whatever the render's size, mean over the batch: the
+# scale of the SDS target loss (0.5‖g‖²/B over 64² latents or pixels), so the two kinds of
+# guidance weigh alike against the Eikonal, consistency and smoothing terms at every resolution
+# (summed over the render's own pixels, a 128² render pulled four times as hard as a 64² one and
+# roughened the seam).
 MEAN, IMAGE_SUM = "mean", "image_sum"
+# Stable Diffusion's latents and DeepFloyd IF's stage I are 64 × 64.
+GUIDED_IMAGE_PIXELS = 64 * 64
 REDUCTIONS = (MEAN, IMAGE_SUM)
 # Views whose matrices agree to this many decimals share a noise pattern, so float
 # round-off in re-created cameras does not change the target.
@@ -159,7 +164,7 @@ class ReferenceGuidance:
         terms, total = {}, 0.0
         for key, weight in self.weights.items():
             squared = (renders[key] - targets[key].to(renders[key])).square()
-            error = squared.mean() if self.reduction == MEAN else squared.sum() / squared.shape[0]
+            error = squared.mean() if self.reduction == MEAN else squared.mean() * GUIDED_IMAGE_PIXELS * squared.shape[-1]
             terms[f"reference_{key}"] = float(squared.detach().mean())
             total = total + weight * error
         terms["reference"] = float(total.detach())
