@@ -16,6 +16,10 @@ degrees):
   endpoint: the seam itself and the first ring inside it), the 95th percentile of how much
   sharper each is than the sharpest edge the input had into R at its kept endpoint (kept
   vertices never move, so the comparison is with the same place);
+* border_crease_deg: the sharpest dihedral among R's edges within BORDER_RINGS rings of a kept
+  vertex, input_border_crease_deg the same on the input (reported, not yet gated: a crease two
+  or three rings inside the border is a crack along it in a close-up, while the seam's own
+  edges stay smooth);
 * input_folded_edges, input_slivers: the same two fractions on the input's region, the
   baseline of assets that are sharp or thin by design (a cylinder's rim, its long side
   triangles); the gate judges what an edit adds to them; target_folded_edges, target_slivers
@@ -49,6 +53,8 @@ SOURCE_TRIANGLE = "source_triangle"
 FOLD_ANGLE_DEG = 60.0
 SLIVER_ANGLE_DEG = 10.0
 RIDGE_PERCENTILE = 0.95
+# The band inside the selection border that border_crease_deg watches.
+BORDER_RINGS = 3
 # Gaps and parameters within this fraction of a pair's size count as touching.
 OVERLAP_TOLERANCE = 1e-6
 # Broad-phase cells are this many times the median bounding-box size of the region's faces.
@@ -73,6 +79,8 @@ class MeshQuality:
     input_folded_edges: float
     input_slivers: float
     input_self_intersecting: float = 0.0
+    border_crease_deg: float = 0.0
+    input_border_crease_deg: float = 0.0
     self_intersecting_unexcused: float = 0.0
     folded_edges_unexcused: float = 0.0
     slivers_unexcused: float = 0.0
@@ -113,6 +121,8 @@ def measure_quality(result: SurfaceMesh, original: SurfaceMesh,
             region_faces=int(ours.region.sum()),
             **ours.fractions(""),
             seam_ridge_p95_deg=seam_ridge(result, ours.angles, ours.edges, ours.edge_region, original),
+            border_crease_deg=border_crease(ours, result.frozen),
+            input_border_crease_deg=border_crease(own, original.frozen),
             **own.fractions("input_"),
             **({} if goal is None else goal.fractions("target_")),
             **{f"{name}_unexcused": ours.unexcused(name, baselines, radius) for name in DEFECTS},
@@ -324,6 +334,14 @@ def seam_ridge(result: SurfaceMesh, angles: torch.Tensor, edges: torch.Tensor, e
     reference = torch.where(kept, sharpest_in[source[ends].clamp(min=0)], torch.zeros_like(angles[border])[:, None]).amax(dim=1)
     increase = (angles[border] - reference).clamp(min=0.0)
     return float(torch.quantile(increase, RIDGE_PERCENTILE))
+
+
+def border_crease(defects: "_Defects", frozen: torch.Tensor) -> float:
+    """The largest dihedral (degrees) among the region edges with an end within BORDER_RINGS
+    edge hops of a `frozen` (V,) vertex; 0 without any."""
+    hops = ring_distance(defects.edges, frozen, BORDER_RINGS)
+    band = defects.edge_region & (hops[defects.edges].amin(dim=1) <= BORDER_RINGS)
+    return float(defects.angles[band].max()) if band.any() else 0.0
 
 
 # --------------------------------------------------------------------------- self-intersections

@@ -109,3 +109,21 @@ def test_far_geometry_does_not_change_the_figures():
                            torch.cat([mesh.frozen, torch.ones(3, dtype=torch.bool)]), {}, {})
 
     assert measure_quality(with_blade(result), with_blade(original)).self_intersecting > 0
+
+
+def _plateau(rings_in: int):
+    """A flat 16 x 16 grid whose region (the middle 12 x 12 vertices) holds a raised plateau from
+    `rings_in` rings inside the selection border: the seam is flat, the plateau's rim creased."""
+    original = grid_mesh(16, dtype=torch.float64)
+    step = original.vertices[:, :2].sub(0.5).abs().amax(dim=1).mul(16).round()
+    original.frozen = step > 5
+    result = SurfaceMesh(original.vertices.clone(), original.faces, original.frozen.clone(), {}, {})
+    result.vertices[step <= 5 - rings_in, 2] = 0.1
+    return measure_quality(result, original)
+
+
+def test_a_crease_a_few_rings_inside_the_border_is_reported():
+    near = _plateau(rings_in=2)
+    assert near.seam_ridge_p95_deg == 0, "the seam's own edges are flat"
+    assert near.border_crease_deg > 30 and near.input_border_crease_deg == 0
+    assert _plateau(rings_in=5).border_crease_deg == 0, "a crease deep inside the region is the edit's shape"
