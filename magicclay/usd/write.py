@@ -20,13 +20,18 @@ from pxr import Sdf, Usd, UsdGeom, UsdSkel, Vt
 from magicclay.mesh import SurfaceMesh
 from magicclay.mesh.attributes import resparsify_weights
 from magicclay.mesh.subdivision import edge_ids, polygon_edges
+from magicclay.mesh.tangents import corner_tangents
 from magicclay.usd.bake import BakeResult
 from magicclay.usd.primvars import PrimvarData, vt_array, vt_int_array
-from magicclay.usd.read import PRIMVAR_PREFIX, SKIN_WEIGHTS, EditInput, flattened
+from magicclay.usd.read import OTHER_WINDING, PRIMVAR_PREFIX, SKIN_WEIGHTS, EditInput, flattened, triangulate
 from magicclay.usd.skin import JOINT_INDICES, JOINT_WEIGHTS
 from magicclay.usd.transfer import OutputLayout, face_normals, layout_output, parent_barycentrics, vertex_normals
 
 NORMALS = "normals"
+# Tangent frames (docs/usd.md): `tangents` float3, or float4 with the bitangent sign in w (glTF's
+# layout), and `bitangents` float3, per point or per corner, on the texture's uv set.
+TANGENTS, BITANGENTS = "tangents", "bitangents"
+TANGENT_UV_SET = "st"
 POINT_INTERPOLATIONS = (UsdGeom.Tokens.vertex, UsdGeom.Tokens.varying)
 # A new point of a rigidly bound mesh blends dense weight rows that are all the same: its row
 # matches theirs up to float32 rounding of the blend.
@@ -77,11 +82,16 @@ def author_edit(
         new_faces=len(layout.new_triangles),
     )
     context = _TransferContext(edit_input, mesh, layout)
-    _author_normals(usd_mesh, context, summary)
+    corner_normals = _author_normals(usd_mesh, context, summary)
     baked = set(bake.primvars) if bake is not None else set()
     api = UsdGeom.PrimvarsAPI(prim)
+    frames = _tangent_frames(context, bake, corner_normals)
     for name, primvar in edit_input.primvars.items():
         if name in (JOINT_INDICES, JOINT_WEIGHTS, NORMALS, *baked) or primvar.interpolation == UsdGeom.Tokens.constant:
+            continue
+        if frames is not None and _is_tangent_frame(primvar):
+            _set_primvar(api.GetPrimvar(name), _rebuilt_frame(primvar, context, *frames))
+            summary.transferred.append(f"{name} (rebuilt, MikkTSpace)")
             continue
         target = api.GetPrimvar(name)
         if not primvar.is_transferable:
@@ -114,6 +124,10 @@ class _TransferContext:
         row_of_point[layout.vertex_point] = np.arange(len(layout.vertex_point))
         self.new_point_rows = row_of_point[self.new_points]
         self.corner_source = layout.corner_source
+        # Output points that are frozen input points: they keep every per-point value.
+        self.frozen_points = np.zeros(len(layout.points), dtype=bool)
+        frozen_input = edit_input.frozen_welded()[edit_input.point_to_welded]
+        self.frozen_points[: len(frozen_input)] = frozen_input & (layout.point_source[: len(frozen_input)] >= 0)
         self._weights = None
 
     @property
@@ -208,13 +222,14 @@ def _block(target: UsdGeom.Primvar, summary: WriteSummary, message: str) -> None
     summary.warnings.append(message)
 
 
-def _author_normals(usd_mesh: UsdGeom.Mesh, context: _TransferContext, summary: WriteSummary) -> None:
-    """Normals keep their input values on frozen elements and are recomputed everywhere else."""
+def _author_normals(usd_mesh: UsdGeom.Mesh, context: _TransferContext, summary: WriteSummary) -> np.ndarray:
+    """Normals keep their input values on frozen elements and are recomputed everywhere else.
+    Returns the (C', 3) corner normals a renderer shades the output with: the first authored
+    normals, or the recomputed ones where none are."""
     layout, edit_input = context.layout, context.edit_input
     fresh = vertex_normals(layout.points, layout.counts, layout.indices, edit_input.left_handed)
-    frozen_points = np.zeros(len(layout.points), dtype=bool)
-    frozen_input = edit_input.frozen_welded()[edit_input.point_to_welded]
-    frozen_points[: len(frozen_input)] = frozen_input & (layout.point_source[: len(frozen_input)] >= 0)
+    shaded = None
+    frozen_points = context.frozen_points
     sources = []
     if edit_input.normals is not None:
         sources.append((usd_mesh.GetNormalsAttr(), edit_input.normals, edit_input.normals_interpolation, None))
@@ -236,6 +251,8 @@ def _author_normals(usd_mesh: UsdGeom.Mesh, context: _TransferContext, summary: 
         else:
             summary.warnings.append(f"normals with {interpolation} interpolation are kept as authored")
             continue
+        if shaded is None:
+            shaded = _per_corner(out, interpolation, layout)
         array = Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(out, dtype=np.float32))
         if attr is not None:
             attr.Set(array)
@@ -245,6 +262,86 @@ def _author_normals(usd_mesh: UsdGeom.Mesh, context: _TransferContext, summary: 
             if target.IsIndexed():
                 target.BlockIndices()
         summary.transferred.append("normals" if attr is not None else "primvars:normals")
+    return fresh[layout.indices] if shaded is None else shaded
+
+
+def _per_corner(values: np.ndarray, interpolation: str, layout: OutputLayout) -> np.ndarray:
+    """(C', …) per-point, per-corner or per-face `values` of the output, spread over its corners."""
+    if interpolation in POINT_INTERPOLATIONS:
+        return values[layout.indices]
+    if interpolation == UsdGeom.Tokens.uniform:
+        return np.repeat(values, layout.counts, axis=0)
+    return values
+
+
+def _is_tangent_frame(primvar: PrimvarData) -> bool:
+    width = primvar.values.shape[1] if primvar.values.ndim == 2 else 1
+    shaped = (width in (3, 4)) if primvar.name == TANGENTS else (width == 3)
+    return (primvar.name in (TANGENTS, BITANGENTS) and shaped and primvar.values.dtype.kind == "f"
+            and primvar.element_size == 1 and primvar.interpolation in (*POINT_INTERPOLATIONS, UsdGeom.Tokens.faceVarying))
+
+
+def _tangent_frames(context: _TransferContext, bake: BakeResult | None, corner_normals: np.ndarray):
+    """(tangents (C', 3), bitangent signs (C',), normals (C', 3)) of every output corner on the
+    texture's uv set as it is written (baked or transferred), or None where the input carries
+    no tangent frame or no uv set to build one on."""
+    edit_input, layout = context.edit_input, context.layout
+    if not any(_is_tangent_frame(p) for p in edit_input.primvars.values()):
+        return None
+    uv_set = _tangent_uv_set(edit_input)
+    if uv_set is None:
+        return None
+    texcoords = bake.primvars[uv_set] if bake is not None and uv_set in bake.primvars else context.transfer(edit_input.primvars[uv_set])
+    uv = _per_corner(flattened(texcoords).reshape(-1, 2), texcoords.interpolation, layout)
+    triangles, _, tri_corner = triangulate(layout.counts, layout.indices)
+    if edit_input.left_handed:
+        triangles, tri_corner = triangles[:, OTHER_WINDING], tri_corner[:, OTHER_WINDING]
+    tangents, signs = corner_tangents(layout.points, triangles, tri_corner, uv, corner_normals)
+    return tangents, signs, corner_normals
+
+
+def _tangent_uv_set(edit_input: EditInput) -> str | None:
+    """TANGENT_UV_SET, or else the first texture-coordinate primvar of two values an element."""
+    candidates = [name for name, p in edit_input.primvars.items()
+                  if p.type_name.role == Sdf.ValueRoleNames.TextureCoordinate and p.values.ndim == 2 and p.values.shape[1] == 2
+                  and p.element_size == 1 and p.interpolation in (*POINT_INTERPOLATIONS, UsdGeom.Tokens.faceVarying)]
+    return TANGENT_UV_SET if TANGENT_UV_SET in candidates else next(iter(candidates), None)
+
+
+def _rebuilt_frame(primvar: PrimvarData, context: _TransferContext, tangents: np.ndarray, signs: np.ndarray,
+                   normals: np.ndarray) -> PrimvarData:
+    """`primvar` (a tangent frame) with its input values on kept elements, as every primvar, and
+    rebuilt ones where the surface or its uv changed: per corner as MikkTSpace has them, per
+    point their normalised sum over the point's corners and the sign most of them have."""
+    layout = context.layout
+    if primvar.interpolation == UsdGeom.Tokens.faceVarying:
+        source = np.where(layout.fresh_corner, -1, context.corner_source)
+        t, sign, n = tangents[layout.fresh_corner], signs[layout.fresh_corner], normals[layout.fresh_corner]
+    else:
+        source = np.where(context.frozen_points, layout.point_source, -1)
+        rows = source < 0
+        n = _unit_rows(_point_sums(normals, layout)[rows])
+        t = _point_sums(tangents, layout)[rows]
+        t = _unit_rows(t - (t * n).sum(1, keepdims=True) * n)
+        sign = np.where(_point_sums(signs[:, None], layout)[rows, 0] < 0, -1.0, 1.0)
+    if primvar.name == BITANGENTS:
+        new_values = sign[:, None] * np.cross(n, t)
+    elif primvar.values.shape[1] == 4:
+        new_values = np.column_stack([t, sign])
+    else:
+        new_values = t
+    return _move_elements(primvar, source, new_values)
+
+
+def _point_sums(values: np.ndarray, layout: OutputLayout) -> np.ndarray:
+    sums = np.zeros((len(layout.points), values.shape[1]))
+    np.add.at(sums, layout.indices, values)
+    return sums
+
+
+def _unit_rows(vectors: np.ndarray) -> np.ndarray:
+    length = np.linalg.norm(vectors, axis=1, keepdims=True)
+    return np.divide(vectors, length, out=np.zeros_like(vectors), where=length > 0)
 
 
 def _author_skin(prim: Usd.Prim, context: _TransferContext) -> None:

@@ -167,3 +167,73 @@ def test_triangle_ids_agree_with_and_without_flat_keys(monkeypatch):
     monkeypatch.setattr(transfer, "MAX_FLAT_KEY_POINTS", 0)
     assert np.array_equal(flat, pairs(transfer._triangle_ids(first, second, 60)))
     assert flat[np.arange(200), np.arange(200)].all()
+
+
+def _tangent_grid(tmp_path, left_handed: bool = False):
+    """The quad grid with a bent st, a per-corner `tangents` float4 and a per-point `bitangents`
+    (arbitrary values: the kept ones must come back as they were), and vertex normals."""
+    from pxr import Sdf, Vt
+
+    stage_path, prim = quad_stage(tmp_path)
+    asset = Usd.Stage.Open(str(stage_path.with_name("grid.asset.usdc")))
+    grid = UsdGeom.Mesh(asset.GetPrimAtPath(prim))
+    points = np.asarray(grid.GetPointsAttr().Get())
+    indices = np.asarray(grid.GetFaceVertexIndicesAttr().Get())
+    if left_handed:
+        grid.GetFaceVertexIndicesAttr().Set(Vt.IntArray(indices.reshape(-1, 4)[:, ::-1].ravel().tolist()))
+        grid.CreateOrientationAttr(UsdGeom.Tokens.leftHanded)
+        indices = indices.reshape(-1, 4)[:, ::-1].ravel()
+    corner = points[indices]
+    st = np.stack([corner[:, 0] / 4 + 0.05 * corner[:, 1] ** 2, corner[:, 1] / 4], axis=1).astype(np.float32)
+    api = UsdGeom.PrimvarsAPI(grid)
+    api.CreatePrimvar("st", Sdf.ValueTypeNames.TexCoord2fArray, UsdGeom.Tokens.faceVarying).Set(Vt.Vec2fArray.FromNumpy(st))
+    rng = np.random.default_rng(0)
+    api.CreatePrimvar("tangents", Sdf.ValueTypeNames.Float4Array, UsdGeom.Tokens.faceVarying).Set(
+        Vt.Vec4fArray.FromNumpy(rng.standard_normal((len(indices), 4)).astype(np.float32)))
+    api.CreatePrimvar("bitangents", Sdf.ValueTypeNames.Float3Array, UsdGeom.Tokens.vertex).Set(
+        Vt.Vec3fArray.FromNumpy(rng.standard_normal((len(points), 3)).astype(np.float32)))
+    grid.CreateNormalsAttr(Vt.Vec3fArray([(0.0, 0.0, 1.0)] * len(points)))
+    grid.SetNormalsInterpolation(UsdGeom.Tokens.vertex)
+    asset.GetRootLayer().Save()
+    source = Usd.Stage.Open(str(stage_path))
+    api = UsdGeom.PrimvarsAPI(source.GetPrimAtPath(prim))
+    authored = {name: np.asarray(api.GetPrimvar(name).Get()) for name in ("tangents", "bitangents")}
+    return stage_path, prim, authored
+
+
+@pytest.mark.parametrize("left_handed", [False, True])
+def test_tangent_frames_are_rebuilt_on_new_faces_and_kept_on_the_rest(tmp_path, left_handed):
+    """New corners' tangents are MikkTSpace's on the written points, st and normals, and new
+    points' bitangents unit and normal to the surface (blended, they were averages of whatever
+    the parents held); kept corners' and frozen points' values are bit-identical."""
+    from magicclay.mesh.tangents import corner_tangents
+    from magicclay.usd.read import OTHER_WINDING, triangulate
+
+    stage_path, prim, authored = _tangent_grid(tmp_path, left_handed)
+    edit_input, committed = commit_split(stage_path, prim, [5, 6])
+    stage = Usd.Stage.Open(str(committed.root_path))
+    mesh = UsdGeom.Mesh(stage.GetPrimAtPath(prim))
+    api = UsdGeom.PrimvarsAPI(mesh)
+    points = np.asarray(mesh.GetPointsAttr().Get())
+    counts, indices = np.asarray(mesh.GetFaceVertexCountsAttr().Get()), np.asarray(mesh.GetFaceVertexIndicesAttr().Get())
+    st = np.asarray(api.GetPrimvar("st").ComputeFlattened())
+    normals = np.asarray(mesh.GetNormalsAttr().Get())[indices]
+    triangles, _, tri_corner = triangulate(counts, indices)
+    if left_handed:
+        triangles, tri_corner = triangles[:, OTHER_WINDING], tri_corner[:, OTHER_WINDING]
+    expected, signs = corner_tangents(points, triangles, tri_corner, st, normals)
+    tangents = np.asarray(api.GetPrimvar("tangents").ComputeFlattened())
+    fresh = np.repeat(counts == 3, counts)
+    kept_quads = np.delete(authored["tangents"].reshape(16, 4, 4), [5, 6], axis=0).reshape(-1, 4)
+    assert np.array_equal(tangents[~fresh], kept_quads), "kept quads, in their order, keep their corners' tangents"
+    np.testing.assert_allclose(tangents[fresh, :3], expected[fresh], atol=1e-5)
+    np.testing.assert_array_equal(tangents[fresh, 3], signs[fresh])
+    bitangents = np.asarray(api.GetPrimvar("bitangents").ComputeFlattened())
+    frozen = edit_input.frozen_welded()[edit_input.point_to_welded]
+    assert np.array_equal(bitangents[: len(frozen)][frozen], authored["bitangents"][frozen])
+    rebuilt = np.ones(len(points), dtype=bool)
+    rebuilt[: len(frozen)] = ~frozen
+    point_normals = np.asarray(mesh.GetNormalsAttr().Get())[rebuilt]
+    np.testing.assert_allclose(np.linalg.norm(bitangents[rebuilt], axis=1), 1.0, atol=1e-6)
+    np.testing.assert_allclose((bitangents[rebuilt] * point_normals).sum(1), 0.0, atol=1e-6)
+    assert check_mesh(stage, prim) == []
