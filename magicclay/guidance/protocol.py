@@ -43,7 +43,11 @@ class Guidance(Protocol):
     of the image, on the guidance's device: "rgb" (C=3, in [0, 1]), "normal" (C=3),
     "opacity" (C=1, in [0, 1]); backends read only the keys they need. An edit also passes
     "guidance_mask" (C=1, in [0, 1]): 0 where the pixel shows the kept surface, which the edit
-    must not move; a backend whose pull is per pixel confines it to the rest. `cameras` holds the
+    must not move; a backend whose pull is per pixel may confine it to the rest (score
+    distillation does). Reference guidance does not: its target agrees with the kept surface
+    there, and that pull holds the seam (confined, and the mesh's guidance faded near the border
+    besides, the demo's seam ridge at 400 iterations rose from 10.8° to 14.2°, and at 800 it
+    folded 0.3% of its edges where it had none). `cameras` holds the
     B views the renders were made from; `step` is the optimisation iteration (schedules
     such as timestep annealing depend on it).
     """

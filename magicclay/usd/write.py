@@ -85,7 +85,7 @@ def author_edit(
     corner_normals = _author_normals(usd_mesh, context, summary)
     baked = set(bake.primvars) if bake is not None else set()
     api = UsdGeom.PrimvarsAPI(prim)
-    frames = _tangent_frames(context, bake, corner_normals)
+    frames = _tangent_frames(context, bake, corner_normals, summary)
     for name, primvar in edit_input.primvars.items():
         if name in (JOINT_INDICES, JOINT_WEIGHTS, NORMALS, *baked) or primvar.interpolation == UsdGeom.Tokens.constant:
             continue
@@ -281,15 +281,17 @@ def _is_tangent_frame(primvar: PrimvarData) -> bool:
             and primvar.element_size == 1 and primvar.interpolation in (*POINT_INTERPOLATIONS, UsdGeom.Tokens.faceVarying))
 
 
-def _tangent_frames(context: _TransferContext, bake: BakeResult | None, corner_normals: np.ndarray):
+def _tangent_frames(context: _TransferContext, bake: BakeResult | None, corner_normals: np.ndarray,
+                    summary: WriteSummary):
     """(tangents (C', 3), bitangent signs (C',), normals (C', 3)) of every output corner on the
     texture's uv set as it is written (baked or transferred), or None where the input carries
-    no tangent frame or no uv set to build one on."""
+    no tangent frame or no uv set to build one on (then they are transferred, with a warning)."""
     edit_input, layout = context.edit_input, context.layout
     if not any(_is_tangent_frame(p) for p in edit_input.primvars.values()):
         return None
     uv_set = _tangent_uv_set(edit_input)
     if uv_set is None:
+        summary.warnings.append("tangent frames without a texture-coordinate primvar to rebuild them on: interpolated")
         return None
     texcoords = bake.primvars[uv_set] if bake is not None and uv_set in bake.primvars else context.transfer(edit_input.primvars[uv_set])
     uv = _per_corner(flattened(texcoords).reshape(-1, 2), texcoords.interpolation, layout)
