@@ -126,14 +126,13 @@ class LossConfig:
     guidance_low_res: float = 1.0
     guidance_high_res: float = 1.0
     # Guidance on the mesh render too. The paper's generative setting guides the SDF only (0);
-    # its noise-robustness experiment reconstructs from "both SDF and mesh renderings".
-    # None: 1 with reference guidance, 0 with score distillation. A reference is an exact answer,
-    # known in every view: guiding the mesh render toward it too (the paper's reconstruction
-    # setting) keeps the mesh from following the SDF's lumps. Measured (docs/experiments.md): an
-    # open face's mouth edit left the region's normals 16.9° off the target without it, 3.0° with;
-    # Suzanne's lengthened nose came 5.2x closer without, 8.7x with; the demo's horn 62% closer
-    # without, 61% with at 200 iterations, and 73% against 70% at 800.
-    guidance_mesh: float | None = None
+    # its noise-robustness experiment reconstructs from "both SDF and mesh renderings". With a
+    # reference (an exact answer in every view) 1 reaches further (docs/experiments.md): an open
+    # face's mouth edit left the region's normals 3.0° off the target against 16.9°, Suzanne's
+    # nose came 8.7x closer against 5.2x. But the mesh then creases near the selection border:
+    # the demo at 400 iterations was refused for a 10.7° seam ridge at 1, 8.6° at 0.3, 3.2° at 0
+    # (at 200 and 800 all pass). Clean seams first: 0 unless asked for.
+    guidance_mesh: float = 0.0
     eikonal: float = 1000.0
     # The authors' 1000 does not hold the kept surface under a prompt's pull: on a sphere's
     # top-cap edit through the shape prior the SDF left it by 0.07 (40 times its error without

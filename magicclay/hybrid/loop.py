@@ -21,7 +21,6 @@ from magicclay.field.fit import FitConfig, fit_sdf, sample_barycentrics
 from magicclay.field.hashgrid import HashGridConfig
 from magicclay.field.sdf import FieldConfig, ResidualWeight, SDFField, SDFNetwork, SDFOf
 from magicclay.guidance.protocol import GUIDANCE_MASK, Guidance, distinct_guidances
-from magicclay.guidance.target_renders import ReferenceGuidance
 from magicclay.hybrid import losses
 from magicclay.hybrid.cage import CageState, limit_surface
 from magicclay.hybrid.checkpoint import load_checkpoint, save_checkpoint
@@ -38,8 +37,6 @@ from magicclay.mesh.roar import RoarConfig, cleanup_flipped_faces, roar_round
 from magicclay.render.camera import CameraRanges, Cameras, sample_cameras, sample_cone_cameras
 from magicclay.render.mesh_renderer import MeshTexture, texture_colors
 
-# loss.guidance_mesh's weight, left unset, with reference guidance.
-REFERENCE_MESH_GUIDANCE = 1.0
 # Per-iteration subset of the freeze point pool: the pool is drawn once, each step samples
 # this many (the paper's 100k points per step do not fit a CPU budget).
 FREEZE_POINTS_PER_STEP = 8192
@@ -437,17 +434,9 @@ def _loss_terms(state, renders: RenderSet, smoothed, cameras, guidance, config: 
         high_loss = high.loss(sdf_high, cameras, state.iteration).loss
         terms["guidance_low"] = (w.guidance_low_res, low.loss(sdf_low, cameras, state.iteration).loss)
         terms["guidance_high"] = (w.guidance_high_res, high_loss)
-        mesh_weight = mesh_guidance_weight(w.guidance_mesh, high)
-        if mesh_weight > 0:
-            terms["guidance_mesh"] = (mesh_weight, high.loss(mesh, cameras, state.iteration).loss)
+        if w.guidance_mesh > 0:
+            terms["guidance_mesh"] = (w.guidance_mesh, high.loss(mesh, cameras, state.iteration).loss)
     return terms
-
-
-def mesh_guidance_weight(setting: float | None, guidance: Guidance) -> float:
-    """`loss.guidance_mesh`, or where it is None 1 for reference guidance and 0 for any other."""
-    if setting is not None:
-        return setting
-    return REFERENCE_MESH_GUIDANCE if guidance.name == ReferenceGuidance.name else 0.0
 
 
 def _masked(renders: RenderSet, kept_faces: torch.Tensor) -> tuple[dict, dict, dict]:
