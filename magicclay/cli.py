@@ -215,9 +215,9 @@ def _add_edit_options(p) -> None:
                    help="keyword argument of the --guidance constructor; VALUE is read as TOML (1.5, true, \"text\") "
                         "or else taken as text; repeatable")
     p.add_argument("--iterations", type=int)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, help="random seed (default: the --config file's, else 0)")
     p.add_argument("--resolution", type=int, help="mesh render size (the SDF volume render is capped at 128)")
-    p.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
+    p.add_argument("--device", choices=("auto", "cpu", "cuda"), help="default: the --config file's, else auto")
     p.add_argument("--subdivision-levels", type=int, metavar="N",
                    help="a subdivision surface is optimised and judged on its cage refined N times (default 2, 1 to 4)")
     _add_threads(p)

@@ -431,12 +431,13 @@ def load_config(path: Path | None, preset: str | None = None, **overrides: Any) 
     return config
 
 
-def build_config(config_file: Path | None = None, seed: int = 0, device: str = "auto", iterations: int | None = None,
+def build_config(config_file: Path | None = None, seed: int | None = None, device: str | None = None, iterations: int | None = None,
                  resolution: int | None = None, quality_gate: bool = True, preset: str | None = None,
                  subdivision_levels: int | None = None) -> EditConfig:
     """The edit CLI's settings: the `preset` (PRESETS), then the TOML `config_file`, then the
     flags on top. `resolution` sets the mesh render size and caps the low-resolution SDF render
-    at it; `quality_gate=False` turns the gate off; `subdivision_levels` sets subdivision.levels."""
+    at it; `quality_gate=False` turns the gate off; `subdivision_levels` sets subdivision.levels.
+    A `seed` or `device` of None leaves the file's (a flag's default used to override it)."""
     config = load_config(config_file, preset=preset, seed=seed, device=device)
     nested: dict = {}
     if iterations is not None:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from magicclay.errors import InputError
-from magicclay.hybrid.config import EditConfig, load_config
+from magicclay.hybrid.config import EditConfig, build_config, load_config
 
 
 def test_defaults_follow_the_design_card():
@@ -26,6 +26,19 @@ def test_toml_then_flags(tmp_path):
     path.write_text("seed = 3\n[schedule]\niterations = 50\n[cameras]\nfov_deg = [30, 60]\n")
     config = load_config(path, seed=7)
     assert config.seed == 7 and config.schedule.iterations == 50 and config.cameras.fov_deg == (30.0, 60.0)
+
+
+def test_a_file_s_seed_and_device_hold_unless_a_flag_names_them(tmp_path):
+    """The edit's flags left out leave the --config file's seed and device (the CLI passed its
+    defaults, 0 and auto, over them)."""
+    from magicclay.cli import build_parser
+
+    path = tmp_path / "edit.toml"
+    path.write_text('seed = 3\ndevice = "cpu"\n')
+    args = build_parser().parse_args(["edit", "shot.usda", "--reference", "t.obj", "--config", str(path)])
+    config = build_config(args.config, args.seed, args.device)
+    assert config.seed == 3 and config.device == "cpu"
+    assert build_config(path, 7, "auto").seed == 7
 
 
 def test_presets_sit_under_the_file_and_the_flags(tmp_path):
