@@ -8,6 +8,10 @@ import torch
 NORMAL_EPS = 1e-12
 # circumradius / (2 * inradius) = a b c (a + b + c) / (16 A^2); 16 comes from Heron's formula.
 SLIVER_DENOMINATOR = 16.0
+# Candidate triangles per point of `closest_triangles`: the nearest centroids hold the closest
+# triangle unless neighbouring triangles differ in size by far more than a mesh's do (Spot's,
+# CesiumMan's).
+CLOSEST_CANDIDATES = 8
 
 
 def triangle_corners(vertices: torch.Tensor, faces: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -98,3 +102,19 @@ def closest_points_on_triangles(points: torch.Tensor, corners: torch.Tensor) -> 
         best = torch.where(closer[:, None], weights, best)
         best_distance = torch.where(closer, distance, best_distance)
     return best
+
+
+def closest_triangles(centroid_tree, corners: torch.Tensor, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(N,) int64 id of the triangle of `corners` (T, 3, 3) float64 closest to each of `points`
+    (N, 3) float64, among its CLOSEST_CANDIDATES nearest by centroid (`centroid_tree`: a scipy
+    cKDTree of the corners' centroids, built once by the caller), and (N,) the distance to it."""
+    candidates = min(CLOSEST_CANDIDATES, len(corners))
+    _, ids = centroid_tree.query(points.numpy(), k=candidates)
+    ids = torch.from_numpy(ids.reshape(len(points), candidates))
+    near = corners[ids.reshape(-1)]
+    repeated = points.repeat_interleave(candidates, dim=0)
+    bary = closest_points_on_triangles(repeated, near)
+    distance = ((bary[:, :, None] * near).sum(dim=1) - repeated).norm(dim=-1).reshape(len(points), candidates)
+    best = distance.argmin(dim=1)
+    rows = torch.arange(len(points))
+    return ids[rows, best], distance[rows, best]

@@ -74,29 +74,16 @@ def surface_agreement(vertices: torch.Tensor, faces: torch.Tensor, target_vertic
             "normal_angle_deg": float((area * torch.rad2deg(torch.arccos(cosine))).sum() / area.sum())}
 
 
-# Candidate triangles per point for the closest point on a surface: the nearest centroids hold the
-# closest triangle unless neighbouring triangles differ in size by far more than a mesh's do.
-CLOSEST_CANDIDATES = 8
-
-
 def _closest(points: torch.Tensor, vertices: torch.Tensor, faces: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """(distance (N,) float64, triangle (N,)) of each point (N, 3) to its closest point on the
     triangles `faces` of `vertices`."""
     from scipy.spatial import cKDTree
 
-    from magicclay.mesh.geometry import closest_points_on_triangles
+    from magicclay.mesh.geometry import closest_triangles
 
     corners = vertices.detach().double().cpu()[faces.long().cpu()]
-    candidates = min(CLOSEST_CANDIDATES, len(corners))
-    _, ids = cKDTree(corners.mean(dim=1).numpy()).query(points.detach().double().cpu().numpy(), k=candidates)
-    ids = torch.from_numpy(ids.reshape(len(points), candidates))
-    repeated = points.detach().double().cpu().repeat_interleave(candidates, dim=0)
-    near = corners[ids.reshape(-1)]
-    bary = closest_points_on_triangles(repeated, near)
-    distance = ((bary[:, :, None] * near).sum(dim=1) - repeated).norm(dim=-1).reshape(len(points), candidates)
-    best = distance.argmin(dim=1)
-    rows = torch.arange(len(points))
-    return distance[rows, best].to(points.device), ids[rows, best].to(faces.device)
+    triangle, distance = closest_triangles(cKDTree(corners.mean(dim=1).numpy()), corners, points.detach().double().cpu())
+    return distance.to(points.device), triangle.to(faces.device)
 
 
 def _faces(vertices: torch.Tensor, faces: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

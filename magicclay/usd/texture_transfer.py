@@ -15,12 +15,9 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
-from magicclay.mesh.geometry import closest_points_on_triangles
+from magicclay.mesh.geometry import closest_points_on_triangles, closest_triangles
 from magicclay.render.mesh_renderer import MeshTexture, texture_colors
 
-# Candidate triangles per point: the nearest centroids hold the closest triangle unless the
-# input's triangles differ in size by far more than Spot's or CesiumMan's do.
-CANDIDATE_TRIANGLES = 8
 # Blend distances in units of the median edge of the input's selected triangles.
 NEAR_EDGES = 0.5
 FAR_EDGES = 2.0
@@ -52,13 +49,12 @@ class TextureSource:
 
     def blend(self, color_fn):
         """A colour function: the input texture near the input surface, `color_fn` far from it."""
-        centroids = self.corners.mean(axis=1)
-        tree = cKDTree(centroids)
-        candidates = min(CANDIDATE_TRIANGLES, len(centroids))
+        tree = cKDTree(self.corners.mean(axis=1))
+        corners = torch.from_numpy(self.corners)
 
         def colors(points: torch.Tensor) -> torch.Tensor:
             field = color_fn(points).float().clamp(0.0, 1.0)
-            triangle, distance = self.closest(tree, points.detach().cpu().double().numpy(), candidates)
+            triangle, distance = (t.numpy() for t in closest_triangles(tree, corners, points.detach().cpu().double()))
             weight = torch.from_numpy(np.clip((self.far - distance) / (self.far - self.near), 0.0, 1.0))
             weight = (weight * weight * (3.0 - 2.0 * weight)).to(field)[:, None]
             near = weight[:, 0] > 0
@@ -68,18 +64,6 @@ class TextureSource:
             return weight * kept + (1.0 - weight) * field
 
         return colors
-
-    def closest(self, tree: cKDTree, points: np.ndarray, candidates: int) -> tuple[np.ndarray, np.ndarray]:
-        """(N,) triangle id and (N,) distance of the closest of each point's candidate triangles."""
-        _, ids = tree.query(points, k=candidates)
-        ids = ids.reshape(len(points), candidates)
-        corners = torch.from_numpy(self.corners[ids.reshape(-1)])
-        repeated = torch.from_numpy(np.repeat(points, candidates, axis=0))
-        bary = closest_points_on_triangles(repeated, corners)
-        distance = ((bary[:, :, None] * corners).sum(dim=1) - repeated).norm(dim=-1).reshape(len(points), candidates)
-        pick = distance.argmin(dim=1).numpy()
-        rows = np.arange(len(points))
-        return ids[rows, pick], distance.numpy()[rows, pick]
 
     def sample(self, triangle: np.ndarray, points: torch.Tensor) -> torch.Tensor:
         """(N, 3) input texture colours at the closest points of `triangle` (N,) to `points`."""
