@@ -45,6 +45,22 @@ def corner_tangents(points: np.ndarray, triangles: np.ndarray, tri_corner: np.nd
     return tangents, sign
 
 
+def point_tangents(tangents: np.ndarray, signs: np.ndarray, normals: np.ndarray, indices: np.ndarray,
+                   num_points: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per-point frames from the corner frames of `corner_tangents` (tangents (C, 3), signs (C,),
+    normals (C, 3), `indices` (C,) each corner's point): (tangents, signs, normals) (N, …) with
+    the point's normal the normalised sum of its corners', its tangent the normalised sum of its
+    corners' projected into that normal's plane, and its sign the one most of them have."""
+    def summed(values: np.ndarray) -> np.ndarray:
+        out = np.zeros((num_points, values.shape[1]))
+        np.add.at(out, indices, values)
+        return out
+
+    n = _unit(summed(normals))
+    t = _unit(_in_plane(summed(tangents), n))
+    return t, np.where(summed(signs[:, None])[:, 0] < 0, -1.0, 1.0), n
+
+
 def _unit(vectors: np.ndarray) -> np.ndarray:
     length = np.linalg.norm(vectors, axis=-1, keepdims=True)
     return np.divide(vectors, length, out=np.zeros_like(vectors), where=length > 0)

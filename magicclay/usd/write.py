@@ -20,7 +20,7 @@ from pxr import Sdf, Usd, UsdGeom, UsdSkel, Vt
 from magicclay.mesh import SurfaceMesh
 from magicclay.mesh.attributes import resparsify_weights
 from magicclay.mesh.subdivision import edge_ids, polygon_edges
-from magicclay.mesh.tangents import corner_tangents
+from magicclay.mesh.tangents import corner_tangents, point_tangents
 from magicclay.usd.bake import BakeResult
 from magicclay.usd.primvars import PrimvarData, vt_array, vt_int_array
 from magicclay.usd.read import OTHER_WINDING, PRIMVAR_PREFIX, SKIN_WEIGHTS, EditInput, flattened, triangulate
@@ -129,6 +129,7 @@ class _TransferContext:
         frozen_input = edit_input.frozen_welded()[edit_input.point_to_welded]
         self.frozen_points[: len(frozen_input)] = frozen_input & (layout.point_source[: len(frozen_input)] >= 0)
         self._weights = None
+        self._moved: dict[str, PrimvarData] = {}
 
     @property
     def corner_weights(self) -> np.ndarray:
@@ -140,6 +141,13 @@ class _TransferContext:
         return self.mesh.vertex_attrs[name].detach().cpu().numpy()[self.new_point_rows]
 
     def transfer(self, primvar: PrimvarData) -> PrimvarData:
+        """`primvar` over the output's elements, computed once per primvar (the tangent frames
+        read the texcoords that the primvar loop writes)."""
+        if primvar.name not in self._moved:
+            self._moved[primvar.name] = self._transferred(primvar)
+        return self._moved[primvar.name]
+
+    def _transferred(self, primvar: PrimvarData) -> PrimvarData:
         if primvar.interpolation in POINT_INTERPOLATIONS:
             new_values = None
             if len(self.new_points):
@@ -322,10 +330,7 @@ def _rebuilt_frame(primvar: PrimvarData, context: _TransferContext, tangents: np
     else:
         source = np.where(context.frozen_points, layout.point_source, -1)
         rows = source < 0
-        n = _unit_rows(_point_sums(normals, layout)[rows])
-        t = _point_sums(tangents, layout)[rows]
-        t = _unit_rows(t - (t * n).sum(1, keepdims=True) * n)
-        sign = np.where(_point_sums(signs[:, None], layout)[rows, 0] < 0, -1.0, 1.0)
+        t, sign, n = (values[rows] for values in point_tangents(tangents, signs, normals, layout.indices, len(layout.points)))
     if primvar.name == BITANGENTS:
         new_values = sign[:, None] * np.cross(n, t)
     elif primvar.values.shape[1] == 4:
@@ -333,17 +338,6 @@ def _rebuilt_frame(primvar: PrimvarData, context: _TransferContext, tangents: np
     else:
         new_values = t
     return _move_elements(primvar, source, new_values)
-
-
-def _point_sums(values: np.ndarray, layout: OutputLayout) -> np.ndarray:
-    sums = np.zeros((len(layout.points), values.shape[1]))
-    np.add.at(sums, layout.indices, values)
-    return sums
-
-
-def _unit_rows(vectors: np.ndarray) -> np.ndarray:
-    length = np.linalg.norm(vectors, axis=1, keepdims=True)
-    return np.divide(vectors, length, out=np.zeros_like(vectors), where=length > 0)
 
 
 def _author_skin(prim: Usd.Prim, context: _TransferContext) -> None:
