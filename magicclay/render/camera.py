@@ -130,9 +130,15 @@ def _orbit_frame(elevation: Tensor, azimuth: Tensor, up_axis: str) -> tuple[Tens
     right = torch.stack([ca, zero, -sa], dim=-1)
     up = torch.cross(backward, right, dim=-1)
     if up_axis in _UP_ROTATIONS:
-        turn = torch.tensor(_UP_ROTATIONS[up_axis], device=elevation.device, dtype=elevation.dtype)
+        turn = _up_rotation(up_axis, elevation)
         backward, right, up = (vec @ turn.T for vec in (backward, right, up))
     return backward, right, up
+
+
+def _up_rotation(up_axis: str, like: Tensor) -> Tensor:
+    """(3, 3) the rotation of _UP_ROTATIONS that takes the Y-up rig onto `up_axis`, as `like`'s
+    device and dtype."""
+    return torch.tensor(_UP_ROTATIONS[up_axis], device=like.device, dtype=like.dtype)
 
 
 def orbit_cameras(
@@ -225,8 +231,7 @@ def cameras_along(directions: Tensor, distance, fov_y, near: float = 0.1, far: f
                   up_axis: str = "Y") -> Cameras:
     """`orbit_cameras` looking at the origin from `distance` along the unit `directions` (B, 3)."""
     if up_axis in _UP_ROTATIONS:
-        turn = torch.tensor(_UP_ROTATIONS[up_axis], device=directions.device, dtype=directions.dtype)
-        directions = directions @ turn  # the inverse rotation: back to the Y-up rig
+        directions = directions @ _up_rotation(up_axis, directions)  # the inverse rotation: back to the Y-up rig
     elevation = torch.asin(directions[:, 1].clamp(-1.0, 1.0))
     azimuth = torch.remainder(torch.atan2(directions[:, 0], directions[:, 2]), 2.0 * math.pi)
     return orbit_cameras(elevation, azimuth, distance, fov_y, near, far, up_axis, device=directions.device)
