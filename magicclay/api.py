@@ -22,6 +22,7 @@ import torch
 import magicclay.usd  # noqa: F401  (registers the schema before pxr's registry loads)
 from magicclay import __version__
 from magicclay.errors import InputError, Interrupted
+from magicclay.timing import PhaseClock
 from magicclay.guidance.protocol import GuidanceRecipe, GuidanceSetup
 from magicclay.guidance.recipes import as_recipe, describe_built
 from magicclay.hybrid.config import EditConfig
@@ -78,6 +79,11 @@ class EditReport:
     working_faces: int  # the faces the loop optimised (the crop of a region edit)
     optimize_seconds: float
     seconds: float
+    # Where the seconds went: the loop's phases (plan, sdf_fit, color_fit, soft_selection,
+    # freeze_pool, warmup and guided iterations, split again into renders, losses, backward,
+    # mesh_step and remesh; checkpoint, finish), then quality, charts, bake, author, validate,
+    # write and previews (docs/benchmarks.md).
+    phase_seconds: dict[str, float]
     written: dict[str, Any]  # new points and faces, transferred and blocked primvars
     textures: list[str]
     warnings: list[str]
@@ -145,10 +151,13 @@ def edit(
     with stage_lock(job.root_path):
         if shot is not None:  # an earlier edit made the shot root, or one that held the lock just did
             stage, job.output = (open_stage(shot[0]), None) if shot[0].exists() else (stage, shot[0])
+        read_started = time.perf_counter()
         stage.Reload()  # an edit that held the lock may have stacked a layer meanwhile
         edit_input = read_edit_input(stage, prim_path, selection, with_texture=True, levels=config.subdivision.levels,
                                      limit=config.subdivision.limit)
+        read_seconds = time.perf_counter() - read_started
         report = _run_job(job, stage, edit_input)
+    report.phase_seconds = {"read": round(read_seconds, 3), **report.phase_seconds}
     report.seconds = round(time.monotonic() - started, 3)
     write_report(report.layer.with_suffix(".json"), report.to_dict())  # beside the layer, for usdview
     return report
@@ -257,25 +266,31 @@ def _run_job(job: _Job, stage: Usd.Stage, edit_input: EditInput) -> EditReport:
     from magicclay.usd.commit import commit_edit
 
     recipe, config, bake = job.recipe, job.config, job.bake
-    plan, built = plan_and_guidance(edit_input, recipe, config, resolve_device(config.device))
+    clock = PhaseClock()
+    with clock("plan_guidance"):
+        plan, built = plan_and_guidance(edit_input, recipe, config, resolve_device(config.device))
     provenance = {"guidance": recipe.name, **recipe.describe(), "seed": config.seed, "guidance_settings": describe_built(built)}
     checkpoint = history_folder(job.root_path) / "checkpoints" / f"{_run_key(edit_input, job.selection, recipe, config)}.pt"
     texture = edit_input.texture
     result = run(edit_input, built, config, job.events, checkpoint_path=checkpoint, resume=job.resume, texture=texture,
                  plan=plan, cancel=job.cancel)
+    clock.seconds.update(result.phase_seconds)
     appearance = Appearance(color_fn=result.appearance, texture_format=bake.texture_format,
                             texture_resolution=bake.texture_resolution, colors=bake.colors,
                             transfer_from=texture if bake.texture_transfer else None)
-    measured = measure_quality(result.mesh, edit_input.surface_mesh(), _target_mesh(recipe, edit_input))
+    with clock("quality"):
+        measured = measure_quality(result.mesh, edit_input.surface_mesh(), _target_mesh(recipe, edit_input))
     quality = measured.to_dict()
     written = result.cage if result.cage is not None else result.mesh  # a cage's polygons, not its limit surface
     counts = _counts(edit_input, written)
     with temporary_folder(job.preview) as staged:
         # Rendered before the root layer is written, moved in once it is: it is touched last.
-        previews = _previews(staged, edit_input, result, plan, texture) if staged is not None else []
+        with clock("previews"):
+            previews = _previews(staged, edit_input, result, plan, texture) if staged is not None else []
         committed = commit_edit(stage, edit_input, written, {**provenance, **counts},
                                 job.label or _default_label(recipe), output=job.output,
-                                appearance=appearance, quality=quality, gate=config.quality.judge, quality_faces=measured.faces)
+                                appearance=appearance, quality=quality, gate=config.quality.judge, quality_faces=measured.faces,
+                                clock=clock)
         previews = [move_into(path, job.preview) for path in previews]
     checkpoint.unlink(missing_ok=True)
     report = EditReport(
@@ -293,6 +308,7 @@ def _run_job(job: _Job, stage: Usd.Stage, edit_input: EditInput) -> EditReport:
         working_faces=result.stats["working_faces"],
         optimize_seconds=round(result.stats["seconds"], 3),
         seconds=0.0,
+        phase_seconds=clock.rounded(),
         written={"new_points": committed.summary.new_points, "new_faces": committed.summary.new_faces,
                  "transferred": committed.summary.transferred, "blocked": committed.summary.blocked,
                  "creases_dropped": committed.summary.creases_dropped},

@@ -156,7 +156,7 @@ def _add_bench(sub) -> None:
     p.add_argument("--json", type=Path, metavar="FILE", help="also write the results here")
     p.add_argument("--quick", action="store_true", help="small sizes, for a smoke run")
     p.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
-    p.add_argument("--only", action="append", default=[], help="suite to run (mesh, render, field, hybrid, region; sds only when named); repeatable")
+    p.add_argument("--only", action="append", default=[], help="suite to run (mesh, render, field, hybrid, region, reach, demo; sds only when named); repeatable")
     _add_threads(p)
     p.set_defaults(run=_run_bench)
 

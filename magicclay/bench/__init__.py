@@ -22,6 +22,7 @@ SUITES = {
     "region": "magicclay.bench.region",  # a small selection on a large asset against the same on a small one
     "sds": "magicclay.bench.sds",  # prompt edits with real-size diffusion models
     "reach": "magicclay.bench.reach",  # how close a draft edit comes to a reference that moves a feature
+    "demo": "magicclay.bench.demo",  # make demo's horn edit, on one thread and on two
 }
 # Suites that run only when named (`--only sds`): they need model folders built beforehand and
 # take tens of minutes on a CPU.
@@ -48,4 +49,7 @@ def run_all(quick: bool = False, device: str = "cpu", only: tuple[str, ...] = ()
         if (only and name not in only) or (not only and name in OPT_IN):
             continue
         results.update(importlib.import_module(module_name).run_benchmarks(quick=quick, device=device))
+    if "demo_edit_s" in results and "hybrid_iter_128_s" in results:
+        # The demo edit in units of this machine's hybrid iteration: comparable across machines.
+        results["demo_edit_per_iter_128"] = results["demo_edit_s"] / results["hybrid_iter_128_s"]
     return results

@@ -83,12 +83,12 @@ def _timed_edit(case, folder: Path, quick: bool, device: str) -> dict:
     return timed_edit(arguments, folder / "losses.jsonl")
 
 
-def timed_edit(arguments: list[str], log: Path) -> dict:
-    """`magicclay-usd edit ARGUMENTS` on one thread in a child process (so its peak memory is its
-    own): wall time, peak RSS (GB) and seconds per guided iteration (from the --log timestamps,
-    after the first guided iteration)."""
+def timed_edit(arguments: list[str], log: Path, threads: int = 1) -> dict:
+    """`magicclay-usd edit ARGUMENTS` on `threads` threads in a child process (so its peak memory
+    is its own): wall time, peak RSS (GB) and seconds per guided iteration (from the --log
+    timestamps, after the first guided iteration)."""
     command = [sys.executable, "-c", "import sys; from magicclay.cli import main; sys.exit(main(sys.argv[1:]))",
-               "edit", *arguments, "--threads", "1", "--log", str(log)]
+               "edit", *arguments, "--threads", str(threads), "--log", str(log)]
     started = time.perf_counter()
     child = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     _, status, usage = os.wait4(child.pid, 0)

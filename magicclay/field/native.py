@@ -2,14 +2,17 @@
 
 The C++ source is compiled with torch's extension builder (ninja and the system C++
 compiler) into a folder of torch's extension cache (`TORCH_EXTENSIONS_DIR`, by default
-~/.cache/torch_extensions) named after the torch and Python versions, once per machine and
-source version, with a one-line notice on stderr; later processes only load it. Where it cannot be built the hash grid falls back to its torch kernels with one warning,
+~/.cache/torch_extensions) named after the torch and Python versions and the source's hash, once
+per machine and source version, with a one-line notice on stderr; later processes only load
+it. The build reads a copy of the source kept in that folder: torch's builder rebuilds whenever
+the source path changes, so two checkouts of one version would otherwise rebuild in turn. Where it cannot be built the hash grid falls back to its torch kernels with one warning,
 so a machine without a compiler is slower, never broken. MAGICCLAY_NATIVE=0 skips the build.
 """
 
 from __future__ import annotations
 
 import functools
+import hashlib
 import os
 import shutil
 import sys
@@ -21,6 +24,7 @@ import torch
 SOURCE = Path(__file__).with_name("hashgrid_cpu.cpp")
 EXTENSION_NAME = "magicclay_hashgrid"
 DISABLE_ENV = "MAGICCLAY_NATIVE"
+SOURCE_HASH_DIGITS = 12
 # OpenMP: at::parallel_for's pragmas are compiled into the extension (torch's own pool is
 # OpenMP); without the flag the kernels run on one thread whatever torch.set_num_threads says.
 COMPILE_FLAGS = ["-O3", "-fopenmp"]
@@ -54,9 +58,13 @@ def _load():
         _put_ninja_on_path()
         folder = build_directory()
         folder.mkdir(parents=True, exist_ok=True)
-        if not _built_since_source(folder):
+        source = folder / SOURCE.name
+        if not source.exists() or source.read_bytes() != SOURCE.read_bytes():
             sys.stderr.write("magicclay: building the native hash-grid kernels (once per machine and version, ~30 s)\n")
-        cpp_extension.load(EXTENSION_NAME, [str(SOURCE)], extra_cflags=COMPILE_FLAGS, extra_ldflags=LINK_FLAGS,
+            staged = folder / f".{SOURCE.name}.{os.getpid()}"  # renamed in: a build beside it never reads half a file
+            staged.write_bytes(SOURCE.read_bytes())
+            staged.replace(source)
+        cpp_extension.load(EXTENSION_NAME, [str(source)], extra_cflags=COMPILE_FLAGS, extra_ldflags=LINK_FLAGS,
                            build_directory=str(folder), is_python_module=False, verbose=False)
     except Exception as exc:  # any build or load failure means: use the torch kernels
         return None, f"{type(exc).__name__}: {str(exc).strip().splitlines()[-1] if str(exc).strip() else ''}"
@@ -64,15 +72,11 @@ def _load():
 
 
 def build_directory() -> Path:
-    """Where the kernels are built: one folder per torch and Python version."""
+    """Where the kernels are built: one folder per torch and Python version and source."""
     root = Path(os.environ.get("TORCH_EXTENSIONS_DIR") or Path.home() / ".cache" / "torch_extensions")
     version = f"torch{torch.__version__}-py{sys.version_info.major}{sys.version_info.minor}"
-    return root / f"{EXTENSION_NAME}-{version.replace('+', '_')}"
-
-
-def _built_since_source(folder: Path) -> bool:
-    source_time = SOURCE.stat().st_mtime
-    return any(library.stat().st_mtime >= source_time for library in folder.glob(f"{EXTENSION_NAME}*.so"))
+    source = hashlib.sha256(SOURCE.read_bytes()).hexdigest()[:SOURCE_HASH_DIGITS]
+    return root / f"{EXTENSION_NAME}-{version.replace('+', '_')}-{source}"
 
 
 def _put_ninja_on_path() -> None:

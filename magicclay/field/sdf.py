@@ -131,14 +131,26 @@ class ResidualWeight(nn.Module):
         super().__init__()
         self.half_extent = half_extent
         self.register_buffer("grid", grid, persistent=False)
+        # w alone, for the passes that need no gradient: grid_sample reads each channel of a
+        # channels-first grid from its own volume, so one channel costs far less than four
+        # (measured: 13 ms against 85-118 ms at 262k points) and gives the same bits as channel 0.
+        self.register_buffer("value_grid", grid[:, :1].contiguous(), persistent=False)
+
+    def value(self, points: Tensor) -> Tensor:
+        """points (N,3) -> w (N,), a constant (no graph)."""
+        return self._read(self.value_grid, points)[0]
 
     def value_and_gradient(self, points: Tensor) -> tuple[Tensor, Tensor]:
         """points (N,3) -> (w (N,), ∇w (N,3)), constants (no graph)."""
+        read = self._read(self.grid, points)
+        return read[0], read[1:].T
+
+    def _read(self, grid: Tensor, points: Tensor) -> Tensor:
         with torch.no_grad():
-            where = (points.detach() / self.half_extent).to(self.grid.dtype).reshape(1, 1, 1, -1, 3)
-            read = torch.nn.functional.grid_sample(self.grid, where, mode="bilinear", padding_mode="border",
-                                                   align_corners=True).reshape(4, -1)
-        return read[0].to(points.dtype), read[1:].T.to(points.dtype)
+            where = (points.detach() / self.half_extent).to(grid.dtype).reshape(1, 1, 1, -1, 3)
+            read = torch.nn.functional.grid_sample(grid, where, mode="bilinear", padding_mode="border",
+                                                   align_corners=True)
+        return read.reshape(grid.shape[1], -1).to(points.dtype)
 
 
 class SDFField(nn.Module):
@@ -194,7 +206,9 @@ class SDFField(nn.Module):
         use, `BIAS_CACHE_RESOLUTION`^3 nodes), halving the cost of the pruning pass.
         """
         with torch.no_grad():
-            residual = self._weighted(points, self.residual.sdf(points))
+            residual = self.residual.sdf(points)
+            if self.residual_weight is not None:
+                residual = residual * self.residual_weight.value(points).to(residual.dtype)
             if self.bias is None:
                 return residual
             cache = self._bias_grid(half_extent, residual.device)

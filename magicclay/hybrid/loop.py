@@ -36,6 +36,7 @@ from magicclay.mesh.quality import FOLD_ANGLE_DEG, dihedral_angles
 from magicclay.mesh.roar import RoarConfig, cleanup_flipped_faces, roar_round
 from magicclay.render.camera import CameraRanges, Cameras, sample_cameras, sample_cone_cameras
 from magicclay.render.mesh_renderer import MeshTexture, texture_colors
+from magicclay.timing import PhaseClock
 
 # Per-iteration subset of the freeze point pool: the pool is drawn once, each step samples
 # this many (the paper's 100k points per step do not fit a CPU budget).
@@ -62,6 +63,7 @@ class EditResult:
     history: LossHistory
     stats: dict = field(default_factory=dict)
     cage: SurfaceMesh | None = None
+    phase_seconds: dict[str, float] = field(default_factory=dict)
 
 
 @dataclass
@@ -127,12 +129,14 @@ def run(
     caller's (the CLI turns SIGINT/SIGTERM into `cancel`). Deterministic for a given
     `config.seed` on CPU."""
     started = time.monotonic()
+    clock = PhaseClock()
     device = resolve_device(config.device)
     sinks = list(events)
     cage = edit_input.subdivision_cage(device) if hasattr(edit_input, "subdivision_cage") else None
     if plan is None:
-        moving = None if cage is None else torch.from_numpy(cage.moving()).to(device)
-        plan = plan_edit(edit_input.surface_mesh(device), config, moving=moving)
+        with clock("plan"):
+            moving = None if cage is None else torch.from_numpy(cage.moving()).to(device)
+            plan = plan_edit(edit_input.surface_mesh(device), config, moving=moving)
     up_axis = getattr(edit_input, "local_up_axis", None) or getattr(edit_input, "up_axis", "Y")
     if camera_fn is None:
         camera_fn = camera_rig(config, plan.frame, up_axis)
@@ -143,24 +147,30 @@ def run(
     if resume and checkpoint_path is not None and checkpoint_path.exists():
         state = _resume(checkpoint_path, plan, config, device, guidances, cage)
     else:
-        state = _start(plan, config, device, sinks, cancel, look)
+        state = _start(plan, config, device, sinks, cancel, look, clock)
         state.cage = None if cage is None else CageState.of(cage, plan.working, plan.frame.normalization)
-    pool = freeze_pool(plan.working, config)
+    with clock("freeze_pool"):
+        pool = freeze_pool(plan.working, config)
     roar = run_roar_config(config, plan.working)
     while state.iteration < config.schedule.iterations:
         state.iteration += 1
-        event = _step(state, guidance, config, pool, camera_fn, look, roar, context)
+        with clock("guided" if guidance is not None and state.iteration > config.schedule.warmup_iterations else "warmup"):
+            event = _step(state, guidance, config, pool, camera_fn, look, roar, context, clock)
         state.history(event)
         for sink in sinks:
             sink(event)
         cancelled = cancel()
         due = config.schedule.checkpoint_every and state.iteration % config.schedule.checkpoint_every == 0
         if checkpoint_path is not None and (due or cancelled):
-            save_checkpoint(checkpoint_path, state, config, guidances)
+            with clock("checkpoint"):
+                save_checkpoint(checkpoint_path, state, config, guidances)
         if cancelled:
             where = f"checkpoint {checkpoint_path} (resume to continue)" if checkpoint_path is not None else "no checkpoint"
             raise Interrupted(f"interrupted at iteration {state.iteration}; {where}", checkpoint_path)
-    return _finish(state, plan, config, started, device, cage)
+    with clock("finish"):
+        result = _finish(state, plan, config, started, device, cage)
+    result.phase_seconds = clock.rounded()
+    return result
 
 
 def _never() -> bool:
@@ -182,16 +192,20 @@ def camera_rig(config: EditConfig, frame: EditFrame, up_axis: str) -> Callable[[
     return cameras
 
 
-def _start(plan: EditPlan, config: EditConfig, device, sinks, cancel: Callable[[], bool], look: "KeptTexture | None") -> _State:
+def _start(plan: EditPlan, config: EditConfig, device, sinks, cancel: Callable[[], bool], look: "KeptTexture | None",
+           clock: PhaseClock) -> _State:
     torch.manual_seed(config.seed)
     generator = torch.Generator(device=device).manual_seed(config.seed)
     mesh = plan.working
-    vertices, faces, sign_faces = plan.fit_mesh()
-    field_ = fit_sdf(vertices, faces, fit_config(config), generator, _fit_progress(mesh, sinks, cancel), sign_faces)
+    with clock("sdf_fit"):
+        vertices, faces, sign_faces = plan.fit_mesh()
+        field_ = fit_sdf(vertices, faces, fit_config(config), generator, _fit_progress(mesh, sinks, cancel), sign_faces)
     if look is not None and config.sdf.color_fit_steps > 0:
-        points, colors = look.samples(mesh, config.sdf.color_fit_samples, generator)
-        fit_colors(field_, points, colors, config, generator, _fit_progress(mesh, sinks, cancel, "color_fit"))
-    return _optimised_state(mesh, field_, config, generator)
+        with clock("color_fit"):
+            points, colors = look.samples(mesh, config.sdf.color_fit_samples, generator)
+            fit_colors(field_, points, colors, config, generator, _fit_progress(mesh, sinks, cancel, "color_fit"))
+    with clock("soft_selection"):
+        return _optimised_state(mesh, field_, config, generator)
 
 
 def _optimised_state(mesh: SurfaceMesh, field_: SDFField, config: EditConfig, generator: torch.Generator) -> _State:
@@ -356,7 +370,9 @@ def freeze_pool(original: SurfaceMesh, config: EditConfig) -> tuple[torch.Tensor
 
 
 def _step(state: _State, guidance, config: EditConfig, pool: tuple[torch.Tensor, torch.Tensor], camera_fn,
-          look: "KeptTexture | None", roar: RoarConfig, context: ContextMesh | None) -> IterationEvent:
+          look: "KeptTexture | None", roar: RoarConfig, context: ContextMesh | None, clock: PhaseClock) -> IterationEvent:
+    """One iteration; `clock` splits it into renders, losses (guidance included), backward (and
+    the field's Adam step), mesh_step and remesh."""
     schedule = config.schedule
     guided = guidance is not None and state.iteration > schedule.warmup_iterations
     cameras = camera_fn(state.iteration, state.generator)
@@ -369,28 +385,26 @@ def _step(state: _State, guidance, config: EditConfig, pool: tuple[torch.Tensor,
         moved = vertices = state.mesh.vertices.detach().requires_grad_(mesh_step > 0)
         smoothed = (vertices, state.mesh_edges(), ~state.mesh.frozen)
     texture = look.on(state.mesh) if look is not None else None
-    renders = render_all(vertices, state.mesh.faces, state.field, cameras, config.render, texture, context)
-    terms = _loss_terms(state, renders, smoothed, cameras, guidance if guided else None, config, pool)
-    total = sum(weight * value for weight, value in terms.values())
+    with clock("renders"):
+        renders = render_all(vertices, state.mesh.faces, state.field, cameras, config.render, texture, context)
+    with clock("losses"):
+        terms = _loss_terms(state, renders, smoothed, cameras, guidance if guided else None, config, pool)
+        total = sum(weight * value for weight, value in terms.values())
     if not torch.isfinite(total):
         raise OptimizationError(f"loss became {float(total)} at iteration {state.iteration}")
-    state.optimizer.zero_grad(set_to_none=True)
-    total.backward()
-    state.optimizer.step()
+    with clock("backward"):
+        state.optimizer.zero_grad(set_to_none=True)
+        total.backward()
+        state.optimizer.step()
     # The warm-up teaches the SDF the input mesh, which stays put: following the freshly fitted
     # SDF's small errors would move the whole region off the input and crease it along the
     # border before any guidance arrives (measured: an 18° seam ridge after 40 warm-up steps).
-    if mesh_step > 0 and state.cage is not None:
-        state.cage.step(moved.grad, mesh_step, _mesh_adam(config, state.iteration))
-        with torch.no_grad():
-            state.mesh = state.mesh.with_vertices(state.cage.surface(state.cage.mesh.vertices))
-    elif mesh_step > 0:
-        step_config = _mesh_adam(config, state.iteration)
-        state.mesh = adam_step(state.mesh, vertices.grad, mesh_step, step_config, state.mesh_system(step_config))
-        state.mesh, _ = cleanup_flipped_faces(state.mesh)
+    with clock("mesh_step"):
+        _mesh_step(state, moved, vertices, mesh_step, config)
     remeshed = guided and state.cage is None and mesh_step % schedule.roar_every == 0
     if remeshed:
-        state.mesh, _ = roar_round(state.mesh, _sdf_fn(state.field), roar)
+        with clock("remesh"):
+            state.mesh, _ = roar_round(state.mesh, _sdf_fn(state.field), roar)
     return IterationEvent(
         iteration=state.iteration,
         iterations=schedule.iterations,
@@ -400,6 +414,21 @@ def _step(state: _State, guidance, config: EditConfig, pool: tuple[torch.Tensor,
         phase="guided" if guided else "warmup",
         remeshed=remeshed,
     )
+
+
+def _mesh_step(state: _State, moved: torch.Tensor, vertices: torch.Tensor, mesh_step: int, config: EditConfig) -> None:
+    """The mesh's (or the cage's) preconditioned Adam step on the gradient of this iteration's
+    losses, once the warm-up is over."""
+    if mesh_step <= 0:
+        return
+    if state.cage is not None:
+        state.cage.step(moved.grad, mesh_step, _mesh_adam(config, state.iteration))
+        with torch.no_grad():
+            state.mesh = state.mesh.with_vertices(state.cage.surface(state.cage.mesh.vertices))
+        return
+    step_config = _mesh_adam(config, state.iteration)
+    state.mesh = adam_step(state.mesh, vertices.grad, mesh_step, step_config, state.mesh_system(step_config))
+    state.mesh, _ = cleanup_flipped_faces(state.mesh)
 
 
 def _loss_terms(state, renders: RenderSet, smoothed, cameras, guidance, config: EditConfig, pool) -> dict:

@@ -12,6 +12,7 @@ from pxr import Sdf, Usd, UsdGeom
 from magicclay.errors import OptimizationError, QualityGateError
 from magicclay.mesh import SurfaceMesh
 from magicclay.mesh.quality import cage_figures
+from magicclay.timing import PhaseClock
 from magicclay.usd.bake import Appearance, plan_bake
 from magicclay.usd.history import (
     apply_edit_api,
@@ -65,6 +66,7 @@ def commit_edit(
     quality: dict | None = None,
     gate: Callable[[dict], dict[str, str]] | None = None,
     quality_faces: dict[str, list[int]] | None = None,
+    clock: PhaseClock | None = None,
 ) -> CommittedEdit:
     """Write `mesh` as the next edit of `stage` (the open stage the input was read from, or its
     path), or of a new shot layer `output`.
@@ -74,8 +76,10 @@ def commit_edit(
     `gate` (e.g. `QualityConfig.judge`) maps the figures to {figure: line} for the figures out of
     bounds; any raises QualityGateError before anything is written, naming the input polygons
     that hold the faces `quality_faces` (figure -> triangles of the input's surface, as
-    `MeshQuality.faces`) flags for the failed figures.
+    `MeshQuality.faces`) flags for the failed figures. `clock` takes the seconds of the layout
+    (charts), the bake, the authoring, the validation and the writing.
     """
+    clock = clock or PhaseClock()
     stage = stage if isinstance(stage, Usd.Stage) else open_stage(stage)
     check_root_can_take_history(stage, edit_input.prim_path, output)
     root_path = output if output is not None else Path(stage.GetRootLayer().realPath)
@@ -83,9 +87,12 @@ def commit_edit(
     provenance = {**provenance, "date": provenance.get("date") or utc_now()}
     edit_id, edit_layer = new_edit_layer(number, label, provenance)
     composed = compose_with(stage, edit_layer)
-    layout = layout_output(edit_input, mesh)
-    bake = plan_bake(composed, edit_input, layout, appearance, edit_id) if appearance is not None else None
-    summary = author_edit(composed, edit_input, mesh, layout, bake=bake)
+    with clock("charts"):
+        layout = layout_output(edit_input, mesh)
+    with clock("bake"):
+        bake = plan_bake(composed, edit_input, layout, appearance, edit_id) if appearance is not None else None
+    with clock("author"):
+        summary = author_edit(composed, edit_input, mesh, layout, bake=bake)
     figures = {**(quality or {}), **(bake.figures if bake is not None else {}), **_cage_figures(edit_input, layout)}
     failures = gate(figures) if gate is not None else {}
     if failures:
@@ -95,13 +102,15 @@ def commit_edit(
                                f"(nothing written; bounds in [quality], gate = false turns the gate off{where})", figures, faces)
     record_counts(edit_layer, {"faces_after": summary.faces, "points_after": summary.points, "quality": figures})
     apply_edit_api(composed.GetPrimAtPath(edit_input.prim_path), edit_id, number, provenance)
-    problems = check_mesh(composed, edit_input.prim_path, baseline_errors=validation_errors(stage))
-    if problems:
-        raise OptimizationError(f"{edit_input.prim_path}: the written edit does not validate: {problems[0]}")
-    frozen_change = frozen_points_change(composed, edit_input)
-    if bake is not None:
-        bake.write(history_folder(root_path))
-    layer_path, root_path = save_edit(stage, edit_layer, edit_id, output, comment=f"magicclay-usd {edit_id}")
+    with clock("validate"):
+        problems = check_mesh(composed, edit_input.prim_path, baseline_errors=validation_errors(stage))
+        if problems:
+            raise OptimizationError(f"{edit_input.prim_path}: the written edit does not validate: {problems[0]}")
+        frozen_change = frozen_points_change(composed, edit_input)
+    with clock("write"):
+        if bake is not None:
+            bake.write(history_folder(root_path))
+        layer_path, root_path = save_edit(stage, edit_layer, edit_id, output, comment=f"magicclay-usd {edit_id}")
     return CommittedEdit(edit_id=edit_id, number=number, layer_path=layer_path, root_path=root_path, summary=summary,
                          quality=figures, frozen_max_abs_change=frozen_change)
 

@@ -150,3 +150,19 @@ def test_the_weighted_residual_has_one_gradient_on_every_path():
     unweighted = SDFField(TINY, bias=SphereSDF(0.5))
     unweighted.residual.load_state_dict(field.residual.state_dict())
     assert (unweighted.sdf_and_gradient(points)[0] - sdf).abs().max() > 1e-2, "the weight changes the field"
+
+
+def test_the_pruning_pass_reads_the_same_weight_as_the_shaded_pass():
+    """The pruning pass reads w alone from a one-channel copy of the grid: the same bits as the
+    w that the shaded samples read with its gradient, so both passes see one field."""
+    import numpy as np
+
+    field = _weighted_field(lambda y: 0.5 + 0.5 * np.tanh(3.0 * (y - 0.2)))
+    points = _points().float() * 0.9
+    weight, _ = field.residual_weight.value_and_gradient(points)
+    assert torch.equal(field.residual_weight.value(points), weight)
+    assert 0.0 < float(weight.min()) < float(weight.max()) < 1.0
+    with torch.no_grad():
+        residual = field.residual.sdf(points) * weight
+    bias_only = SDFField(TINY, bias=SphereSDF(0.5))
+    torch.testing.assert_close(field.pruning_sdf(points, 1.0) - residual, bias_only.pruning_sdf(points, 1.0))

@@ -45,3 +45,16 @@ def test_sds_bench_times_a_prompt_edit_per_model_folder(tmp_path, monkeypatch):
     assert not any(key.startswith("sds_sd21") for key in results)
     monkeypatch.setenv("MAGICCLAY_SDS_LAYOUTS", str(tmp_path / "empty"))
     assert main(["bench", "--only", "sds"]) == 2, "no folders: a one-line error naming the builder"
+
+
+@pytest.mark.slow
+def test_quick_demo_bench_reports_the_edit_and_its_phases(tmp_path):
+    report = tmp_path / "bench.json"
+    assert main(["bench", "--quick", "--only", "demo", "--json", str(report)]) == 0
+    results = json.loads(report.read_text())
+    assert 0 < results["demo_edit_s"] <= results["demo_edit_total_s"]
+    phases = {key for key in results if key.startswith("demo_phase_")}
+    assert {"demo_phase_sdf_fit_s", "demo_phase_guided_s", "demo_phase_renders_s", "demo_phase_write_s"} <= phases
+    # The loop's own phases add up to its optimisation time (plan and guidance are the API's).
+    loop = ("sdf_fit", "color_fit", "soft_selection", "freeze_pool", "warmup", "guided", "checkpoint", "finish")
+    assert sum(results.get(f"demo_phase_{name}_s", 0.0) for name in loop) == pytest.approx(results["demo_edit_s"], rel=0.05)
