@@ -81,8 +81,8 @@ class EditReport:
     seconds: float
     # Where the seconds went: the loop's phases (plan, sdf_fit, color_fit, soft_selection,
     # freeze_pool, warmup and guided iterations, split again into renders, losses, backward,
-    # mesh_step and remesh; checkpoint, finish), then quality, charts, bake, author, validate,
-    # write and previews (docs/benchmarks.md).
+    # mesh_step and remesh; checkpoint, finish), then quality, layout, bake (charts and texels),
+    # author, validate, write and previews (docs/benchmarks.md).
     phase_seconds: dict[str, float]
     written: dict[str, Any]  # new points and faces, transferred and blocked primvars
     textures: list[str]

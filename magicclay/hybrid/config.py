@@ -192,6 +192,10 @@ class MeshOptimConfig:
     # Rounds of the final clean-up of folded edges (magicclay.mesh.cleanup); 0 turns it off, and
     # keeps creases past 60° that the edit moved inside the selection as sharp as it left them.
     fold_cleanup_rounds: int = 10
+    # Rounds of the final refinement of creases past smooth shading's angle (30°) among the
+    # edited faces (magicclay.mesh.cleanup.refine_creases, a face-disjoint batch of edge splits a
+    # round); 0 turns it off.
+    crease_rounds: int = 6
 
 
 # Refinement levels of a subdivision surface's limit surface that an edit optimises and judges.
@@ -219,8 +223,8 @@ class QualityConfig:
     bake's texture figures) leave these bounds fails with exit 3 before anything is written, so
     a farm never publishes a torn mesh. Fractions are of the edited region's faces or edges.
 
-    What an input can already have is judged above its own: self-intersections, folds and
-    slivers may exceed the larger of the input region's figure (input_*) and, for a reference
+    What an input can already have is judged above its own: self-intersections, folds, slivers
+    and creases along the selection border may exceed the larger of the input region's figure (input_*) and, for a reference
     edit, the target's (target_*) by the bound; the UV chart rate may reach the kept faces' own.
     What no input excuses is absolute: crossing kept faces away from the input's own contact
     (self_intersecting_kept), a new non-manifold edge, a point that is not finite, the seam
@@ -231,6 +235,10 @@ class QualityConfig:
     max_self_intersecting: float = 0.005
     max_folded_edges: float = 0.01
     max_slivers: float = 0.02
+    # Of the border band's edges (magicclay.mesh.quality.border_creases): creases past smooth
+    # shading's 30° away from the input's and the target's own. The demo at 200 iterations had
+    # 0.028 before the final crease refinement (a dark line along the horn's foot in Cycles), 0.009 after.
+    max_border_creases: float = 0.02
     max_seam_ridge_deg: float = 10.0
     max_charts_per_1000_faces: float = 10.0
     # A region of a few hundred faces may take this many charts whatever the rate above says
@@ -260,7 +268,7 @@ class QualityConfig:
         """Defects an input or a target can have, judged where the edit adds them (their
         `*_unexcused` share): name -> its bound."""
         return {"self_intersecting": self.max_self_intersecting, "folded_edges": self.max_folded_edges,
-                "slivers": self.max_slivers}
+                "slivers": self.max_slivers, "border_creases": self.max_border_creases}
 
     def failures(self, figures: dict) -> list[str]:
         """One line per figure out of bounds (none when the gate is off)."""

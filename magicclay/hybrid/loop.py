@@ -30,9 +30,9 @@ from magicclay.hybrid.region import ContextMesh, EditFrame, EditPlan, plan_edit
 from magicclay.hybrid.renders import RenderSet, kept_pixels, render_all
 from magicclay.mesh import SurfaceMesh
 from magicclay.mesh.adjacency import build_adjacency, ring_distance
-from magicclay.mesh.cleanup import smooth_folds
+from magicclay.mesh.cleanup import CREASE_MIN_EDGE_SHARE, refine_creases, smooth_folds
 from magicclay.mesh.optim import MeshAdamConfig, SmoothingSystem, adam_step, init_state, smoothing_system, strip_state
-from magicclay.mesh.quality import FOLD_ANGLE_DEG, dihedral_angles
+from magicclay.mesh.quality import CREASE_ANGLE_DEG, FOLD_ANGLE_DEG, dihedral_angles
 from magicclay.mesh.roar import RoarConfig, cleanup_flipped_faces, roar_round
 from magicclay.render.camera import CameraRanges, Cameras, sample_cameras, sample_cone_cameras
 from magicclay.render.mesh_renderer import MeshTexture, texture_colors
@@ -544,18 +544,22 @@ def _finish(state: _State, plan: EditPlan, config: EditConfig, started: float, d
     )
 
 
-def input_folds(start: SurfaceMesh) -> tuple[torch.Tensor, float]:
-    """(the midpoints (K, 3) of the folds the input already has in its region, the region's
-    median edge length): the clean-up leaves folds that close to them alone."""
+def input_folds(start: SurfaceMesh, angle_deg: float = FOLD_ANGLE_DEG) -> tuple[torch.Tensor, float]:
+    """(the midpoints (K, 3) of the edges sharper than `angle_deg` the input already has in its
+    region, the region's median edge length): the clean-up leaves folds and creases that close
+    to them alone."""
     angles, edges, edge_region = dihedral_angles(start.vertices, start.faces, ~start.fully_frozen_faces())
     ends = start.vertices[edges[edge_region]]
     median = float((ends[:, 0] - ends[:, 1]).norm(dim=-1).median()) if len(ends) else 0.0
-    return start.vertices[edges[edge_region & (angles > FOLD_ANGLE_DEG)]].mean(dim=1), median
+    return start.vertices[edges[edge_region & (angles > angle_deg)]].mean(dim=1), median
 
 
 def _finished_mesh(state: _State, plan: EditPlan, config: EditConfig) -> SurfaceMesh:
-    """The edited mesh in input coordinates, folds relaxed, whole (the crop merged back)."""
-    mesh = strip_state(state.mesh)
+    """The edited mesh in input coordinates, creases refined and folds relaxed, whole (the crop
+    merged back)."""
+    creases, median = input_folds(plan.working, CREASE_ANGLE_DEG)
+    mesh = refine_creases(strip_state(state.mesh), config.mesh_optim.crease_rounds, CREASE_MIN_EDGE_SHARE * median,
+                          designed=creases, designed_radius=median)
     original, frame = plan.original, plan.frame.normalization
     source = mesh.vertex_attrs["source_index"]
     # Frozen vertices, and editable ones the edit never moved, get the input's bits back (the

@@ -16,10 +16,12 @@ degrees):
   endpoint: the seam itself and the first ring inside it), the 95th percentile of how much
   sharper each is than the sharpest edge the input had into R at its kept endpoint (kept
   vertices never move, so the comparison is with the same place);
-* border_crease_deg: the sharpest dihedral among R's edges within BORDER_RINGS rings of a kept
-  vertex, input_border_crease_deg the same on the input (reported, not yet gated: a crease two
-  or three rings inside the border is a crack along it in a close-up, while the seam's own
-  edges stay smooth);
+* border_creases: the share of the border band's edges (R's edges within BORDER_RINGS rings of
+  a kept vertex) sharper than CREASE_ANGLE_DEG, the bend smooth shading hides: past it a
+  smooth-shaded close-up shows the edge as a dark line along the selection border, even where
+  the seam's own edges stay smooth; input_border_creases the same on the input,
+  target_border_creases over the target's region; border_crease_deg and
+  input_border_crease_deg the band's sharpest dihedral (reported);
 * input_folded_edges, input_slivers: the same two fractions on the input's region, the
   baseline of assets that are sharp or thin by design (a cylinder's rim, its long side
   triangles); the gate judges what an edit adds to them; target_folded_edges, target_slivers
@@ -53,8 +55,11 @@ SOURCE_TRIANGLE = "source_triangle"
 FOLD_ANGLE_DEG = 60.0
 SLIVER_ANGLE_DEG = 10.0
 RIDGE_PERCENTILE = 0.95
-# The band inside the selection border that border_crease_deg watches.
+# The band inside the selection border that border_creases watches.
 BORDER_RINGS = 3
+# Smooth shading hides a bend up to about this between neighbouring faces (Blender's and Maya's
+# default auto-smooth angle); past it Cycles draws a dark terminator line along the edge.
+CREASE_ANGLE_DEG = 30.0
 # Gaps and parameters within this fraction of a pair's size count as touching.
 OVERLAP_TOLERANCE = 1e-6
 # Broad-phase cells are this many times the median bounding-box size of the region's faces.
@@ -81,9 +86,12 @@ class MeshQuality:
     input_self_intersecting: float = 0.0
     border_crease_deg: float = 0.0
     input_border_crease_deg: float = 0.0
+    border_creases: float = 0.0
+    input_border_creases: float = 0.0
     self_intersecting_unexcused: float = 0.0
     folded_edges_unexcused: float = 0.0
     slivers_unexcused: float = 0.0
+    border_creases_unexcused: float = 0.0
     self_intersecting_kept: float = 0.0
     non_manifold_edges: int = 0
     input_non_manifold_edges: int = 0
@@ -91,6 +99,7 @@ class MeshQuality:
     target_self_intersecting: float | None = None
     target_folded_edges: float | None = None
     target_slivers: float | None = None
+    target_border_creases: float | None = None
     # figure -> the source triangles (`source_triangle`) of the result's faces it flags.
     faces: dict = field(default_factory=dict, compare=False)
 
@@ -112,8 +121,9 @@ def measure_quality(result: SurfaceMesh, original: SurfaceMesh,
         non_finite = int((~torch.isfinite(result.vertices[~result.frozen])).any(dim=1).sum())
         result, original = _near_regions(result, original)
         vertices = result.vertices.detach().double()
-        ours = _defects(vertices, result.faces, ~result.frozen[result.faces].all(dim=1))
-        own = _defects(original.vertices.detach().double(), original.faces, ~original.frozen[original.faces].all(dim=1))
+        ours = _defects(vertices, result.faces, ~result.frozen[result.faces].all(dim=1), result.frozen)
+        own = _defects(original.vertices.detach().double(), original.faces, ~original.frozen[original.faces].all(dim=1),
+                       original.frozen)
         kept_hits = _kept_crossings(result, original, ours.region, *ours.pairs, own.crossing)
         radius = CONTACT_EDGES * ours.median_edge()
         baselines = [own] if goal is None else [own, goal]
@@ -121,8 +131,8 @@ def measure_quality(result: SurfaceMesh, original: SurfaceMesh,
             region_faces=int(ours.region.sum()),
             **ours.fractions(""),
             seam_ridge_p95_deg=seam_ridge(result, ours.angles, ours.edges, ours.edge_region, original),
-            border_crease_deg=border_crease(ours, result.frozen),
-            input_border_crease_deg=border_crease(own, original.frozen),
+            border_crease_deg=ours.sharpest_in_band(),
+            input_border_crease_deg=own.sharpest_in_band(),
             **own.fractions("input_"),
             **({} if goal is None else goal.fractions("target_")),
             **{f"{name}_unexcused": ours.unexcused(name, baselines, radius) for name in DEFECTS},
@@ -131,17 +141,19 @@ def measure_quality(result: SurfaceMesh, original: SurfaceMesh,
             input_non_manifold_edges=edge_statistics(original.faces)["non_manifold_edges"],
             non_finite_points=non_finite,
             faces=_flagged_sources(result, {"self_intersecting": ours.crossing, "self_intersecting_kept": kept_hits,
-                                            "folded_edges": _edge_faces(result, ours.folded), "slivers": ours.slivers}),
+                                            "folded_edges": _edge_faces(result, ours.folded), "slivers": ours.slivers,
+                                            "border_creases": _edge_faces(result, ours.creased)}),
         )
 
 
 # The defects an input or a target can already have, judged where the edit adds them.
-DEFECTS = ("self_intersecting", "folded_edges", "slivers")
+DEFECTS = ("self_intersecting", "folded_edges", "slivers", "border_creases")
 
 
 @dataclass
 class _Defects:
-    """Where a surface's region crosses itself (faces), folds (edges) and slivers (faces)."""
+    """Where a surface's region crosses itself (faces), folds (edges), slivers (faces) and creases
+    past CREASE_ANGLE_DEG in its border band (edges; the whole region's edges without a kept set)."""
 
     vertices: torch.Tensor
     faces: torch.Tensor
@@ -153,11 +165,15 @@ class _Defects:
     edge_region: torch.Tensor
     folded: torch.Tensor
     slivers: torch.Tensor
+    band: torch.Tensor
+    creased: torch.Tensor
 
     def flags(self, name: str) -> tuple[torch.Tensor, torch.Tensor]:
         """(flagged (K,) bool over the figure's elements, their positions (K, 3), the region's (K,) bool)."""
         if name == "folded_edges":
             return self.folded, self.vertices[self.edges].mean(dim=1), self.edge_region
+        if name == "border_creases":
+            return self.creased, self.vertices[self.edges].mean(dim=1), self.band
         flagged = self.crossing if name == "self_intersecting" else self.slivers
         return flagged, self.vertices[self.faces].mean(dim=1), self.region
 
@@ -167,6 +183,10 @@ class _Defects:
             flagged, _, region = self.flags(name)
             out[prefix + name] = _fraction(flagged[region])
         return out
+
+    def sharpest_in_band(self) -> float:
+        """The band's largest dihedral in degrees; 0 without a band."""
+        return float(self.angles[self.band].max()) if self.band.any() else 0.0
 
     def median_edge(self) -> float:
         ends = self.edges[self.edge_region]
@@ -188,12 +208,18 @@ class _Defects:
         return len(found) / int(region.sum())
 
 
-def _defects(vertices: torch.Tensor, faces: torch.Tensor, region: torch.Tensor) -> _Defects:
+def _defects(vertices: torch.Tensor, faces: torch.Tensor, region: torch.Tensor, frozen: torch.Tensor | None = None) -> _Defects:
+    """`frozen` (V,) bool: the kept vertices whose BORDER_RINGS rings make the border band (the
+    whole region without)."""
     none = torch.zeros(0, dtype=torch.long, device=faces.device)
     first, second = intersecting_pairs(vertices, faces, region) if region.any() else (none, none)
     angles, edges, edge_region = dihedral_angles(vertices, faces, region)
+    band = edge_region
+    if frozen is not None:
+        band = band & (ring_distance(edges, frozen, BORDER_RINGS)[edges].amin(dim=1) <= BORDER_RINGS)
     return _Defects(vertices, faces, region, (first, second), _flags(first, second, len(faces)) & region, angles, edges,
-                    edge_region, edge_region & (angles > FOLD_ANGLE_DEG), region & (min_corner_angles(vertices, faces) < SLIVER_ANGLE_DEG))
+                    edge_region, edge_region & (angles > FOLD_ANGLE_DEG), region & (min_corner_angles(vertices, faces) < SLIVER_ANGLE_DEG),
+                    band, band & (angles > CREASE_ANGLE_DEG))
 
 
 def _edge_faces(mesh: SurfaceMesh, flagged: torch.Tensor) -> torch.Tensor:
@@ -334,14 +360,6 @@ def seam_ridge(result: SurfaceMesh, angles: torch.Tensor, edges: torch.Tensor, e
     reference = torch.where(kept, sharpest_in[source[ends].clamp(min=0)], torch.zeros_like(angles[border])[:, None]).amax(dim=1)
     increase = (angles[border] - reference).clamp(min=0.0)
     return float(torch.quantile(increase, RIDGE_PERCENTILE))
-
-
-def border_crease(defects: "_Defects", frozen: torch.Tensor) -> float:
-    """The largest dihedral (degrees) among the region edges with an end within BORDER_RINGS
-    edge hops of a `frozen` (V,) vertex; 0 without any."""
-    hops = ring_distance(defects.edges, frozen, BORDER_RINGS)
-    band = defects.edge_region & (hops[defects.edges].amin(dim=1) <= BORDER_RINGS)
-    return float(defects.angles[band].max()) if band.any() else 0.0
 
 
 # --------------------------------------------------------------------------- self-intersections

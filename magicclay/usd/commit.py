@@ -76,8 +76,9 @@ def commit_edit(
     `gate` (e.g. `QualityConfig.judge`) maps the figures to {figure: line} for the figures out of
     bounds; any raises QualityGateError before anything is written, naming the input polygons
     that hold the faces `quality_faces` (figure -> triangles of the input's surface, as
-    `MeshQuality.faces`) flags for the failed figures. `clock` takes the seconds of the layout
-    (charts), the bake, the authoring, the validation and the writing.
+    `MeshQuality.faces`) flags for the failed figures. `clock` takes the seconds of the output
+    layout, the bake (the new faces' UV charts, then their texels), the authoring, the
+    validation and the writing.
     """
     clock = clock or PhaseClock()
     stage = stage if isinstance(stage, Usd.Stage) else open_stage(stage)
@@ -87,7 +88,7 @@ def commit_edit(
     provenance = {**provenance, "date": provenance.get("date") or utc_now()}
     edit_id, edit_layer = new_edit_layer(number, label, provenance)
     composed = compose_with(stage, edit_layer)
-    with clock("charts"):
+    with clock("layout"):
         layout = layout_output(edit_input, mesh)
     with clock("bake"):
         bake = plan_bake(composed, edit_input, layout, appearance, edit_id) if appearance is not None else None

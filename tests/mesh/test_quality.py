@@ -127,3 +127,30 @@ def test_a_crease_a_few_rings_inside_the_border_is_reported():
     assert near.seam_ridge_p95_deg == 0, "the seam's own edges are flat"
     assert near.border_crease_deg > 30 and near.input_border_crease_deg == 0
     assert _plateau(rings_in=5).border_crease_deg == 0, "a crease deep inside the region is the edit's shape"
+
+
+def test_border_creases_count_the_band_edges_past_smooth_shading():
+    """The plateau's rim two rings inside the border: a share of the band's edges bends past
+    30°, none of them the input's, so all of it is the edit's and the gate refuses it."""
+    from magicclay.hybrid.config import QualityConfig
+
+    near = _plateau(rings_in=2)
+    assert near.border_creases > QualityConfig().max_border_creases and near.input_border_creases == 0
+    assert near.border_creases_unexcused == near.border_creases
+    refused = QualityConfig().judge(near.to_dict())
+    assert "border_creases" in refused and refused["border_creases"].startswith("border_creases ")
+    assert len(near.faces["border_creases"]) > 0, "the refusal can name the faces"
+    assert _plateau(rings_in=5).border_creases == 0
+
+
+def test_an_input_crease_excuses_the_same_crease_in_the_result():
+    """The input already had the plateau: the result's rim is the input's own, not the edit's."""
+    original = grid_mesh(16, dtype=torch.float64)
+    step = original.vertices[:, :2].sub(0.5).abs().amax(dim=1).mul(16).round()
+    original.frozen = step > 5
+    original.vertices[step <= 3, 2] = 0.1
+    result = SurfaceMesh(original.vertices.clone(), original.faces, original.frozen.clone(), {}, {})
+    result.vertices[step <= 1, 2] = 0.12
+    figures = measure_quality(result, original)
+    assert figures.border_creases > 0 and figures.input_border_creases > 0
+    assert figures.border_creases_unexcused == 0
