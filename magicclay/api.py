@@ -21,14 +21,14 @@ import torch
 
 import magicclay.usd  # noqa: F401  (registers the schema before pxr's registry loads)
 from magicclay import __version__
+from magicclay.atomic import check_writable_folder, move_into, stage_lock, stage_lock_path, temporary_folder, write_bytes
 from magicclay.errors import InputError, Interrupted
-from magicclay.timing import PhaseClock
 from magicclay.guidance.protocol import GuidanceRecipe, GuidanceSetup
 from magicclay.guidance.recipes import as_recipe, describe_built
 from magicclay.hybrid.config import EditConfig
 from magicclay.hybrid.events import EventSink
 from magicclay.hybrid.region import plan_edit
-from magicclay.usd.atomic import check_writable_folder, move_into, stage_lock, stage_lock_path, temporary_folder, write_bytes
+from magicclay.timing import PhaseClock
 from magicclay.usd.history import check_history_outputs, check_layer_suffix, check_root_can_take_history, default_shot, history_folder
 from magicclay.usd.read import EditInput, check_not_animated, read_edit_input
 from magicclay.usd.stage import find_mesh, open_stage

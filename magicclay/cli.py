@@ -163,7 +163,7 @@ def _add_bench(sub) -> None:
 
 def _run_bench(args) -> int:
     from magicclay.bench import run_all
-    from magicclay.usd.atomic import write_bytes
+    from magicclay.atomic import write_bytes
 
     results = run_all(quick=args.quick, device=args.device, only=tuple(args.only))
     width = max(len(k) for k in results)
@@ -183,7 +183,7 @@ def _add_collect(sub) -> None:
 
 
 def _run_collect(args) -> int:
-    from magicclay.usd.atomic import temporary_path
+    from magicclay.atomic import temporary_path
     from magicclay.usd.variants import (VARIANT_SET, collect_candidates, contact_sheet_path, find_candidates, rank_by_quality,
                                         write_contact_sheet)
 
@@ -337,7 +337,7 @@ def _reported(args, stage: Path, call: Callable[..., object]):
 def _check_report_file(option: str, path: Path | None) -> None:
     """`path` (--json, --log) must be a file in a writable folder before any work: the log is
     appended to from the first iteration, the report written at the end."""
-    from magicclay.usd.atomic import check_writable_file, check_writable_folder
+    from magicclay.atomic import check_writable_file, check_writable_folder
 
     if path is None:
         return

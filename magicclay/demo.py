@@ -13,10 +13,10 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
+from magicclay.atomic import temporary_path, write_bytes
 from magicclay.errors import EXIT_OK
 from magicclay.hybrid.config import DRAFT_ITERATIONS, DRAFT_RESOLUTION, DRAFT_SETTINGS
 from magicclay.usd.assets import build_spot_stage, bundled_spot, load_obj
-from magicclay.usd.atomic import temporary_path, write_bytes
 from magicclay.usd.history import history_folder
 from magicclay.usd.read import read_edit_input
 from magicclay.usd.select_cmd import select_faces

@@ -110,7 +110,7 @@ def loss_plot(history: LossHistory, path: Path) -> None:
     matplotlib.use("Agg")
     from matplotlib import pyplot as plt
 
-    from magicclay.usd.atomic import write_bytes
+    from magicclay.atomic import write_bytes
 
     figure, (losses_axis, faces_axis) = plt.subplots(2, 1, figsize=(8, 6), sharex=True, height_ratios=(3, 1))
     for name, values in history.terms.items():

@@ -11,8 +11,8 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
+from magicclay.atomic import temporary_path
 from magicclay.usd.assets import build_stage, bundled_spot, load_obj
-from magicclay.usd.atomic import temporary_path
 
 # A point on Spot's right cheek (its own Y-up coordinates, on the surface) and its outward normal.
 CHEEK_POINT = np.array([0.2954, 0.3954, -0.5401])

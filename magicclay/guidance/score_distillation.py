@@ -419,7 +419,7 @@ def save_prompt_embeddings(path: str | Path, embeddings: PromptEmbeddings, backb
     in its metadata), written to a temporary name and renamed."""
     from safetensors.torch import save_file
 
-    from magicclay.usd.atomic import temporary_path
+    from magicclay.atomic import temporary_path
 
     tensors = {"uncond": embeddings.uncond, "plain": embeddings.plain, "views": embeddings.views}
     metadata = {"format": EMBEDDINGS_FORMAT, "prompt": embeddings.prompt, "negative_prompt": embeddings.negative_prompt,

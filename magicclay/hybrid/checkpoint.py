@@ -6,12 +6,11 @@ weights_only=True, so a checkpoint cannot run code.
 
 from __future__ import annotations
 
-import os
-import secrets
 from pathlib import Path
 
 import torch
 
+from magicclay.atomic import replace_file, temporary_path
 from magicclay.errors import InputError
 from magicclay.mesh import SurfaceMesh
 
@@ -55,15 +54,11 @@ def save_checkpoint(path: Path, state, config, guidances=()) -> None:
         "history": state.history.state_dict(),
         "guidance": [guidance.state_dict() for guidance in guidances],
     }
-    path.parent.mkdir(parents=True, exist_ok=True)
-    # A name of its own opened as any file is (the umask's mode: mkstemp's 0600 would hide it
-    # from a farm's other users, who resume it).
-    temp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}")
-    try:  # a second signal that stops the save leaves no partial file behind
+    # A second signal that stops the save leaves no partial file behind; the file has the
+    # umask's mode, so a farm's other users can resume it.
+    with temporary_path(path) as temp:
         torch.save(payload, temp)
-        os.replace(temp, path)
-    finally:
-        temp.unlink(missing_ok=True)
+        replace_file(temp, path)
 
 
 def load_checkpoint(path: Path, state, config, guidances=()) -> None:

@@ -18,8 +18,8 @@ from pxr import Sdf, Usd, UsdGeom, UsdShade, Vt
 
 from magicclay.errors import InputError
 from magicclay.mesh.weld import weld
-from magicclay.usd.atomic import export_layer
 from magicclay.usd.primvars import vt_int_array
+from magicclay.usd.stage import export_layer
 
 MESH_NAME = "Mesh"
 TEXTURE_PRIMVAR = "st"

@@ -23,11 +23,11 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from pxr import Sdf, Tf, Usd, UsdGeom, UsdShade
 
+from magicclay.atomic import write_bytes
 from magicclay.mesh.charts import patch_charts, uv_stretch
 from magicclay.mesh.weld import weld
 from magicclay.render.raster import interpolate, rasterize
 from magicclay.usd.assets import define_textured_material
-from magicclay.usd.atomic import write_bytes
 from magicclay.usd.images import FORMAT_ENCODING, LINEAR, SOURCE_COLOR_SPACE, TEXTURE_FORMATS, write_texture
 from magicclay.usd.primvars import PrimvarData, vt_array, vt_int_array
 from magicclay.usd.read import EditInput, flattened, triangulate

@@ -20,9 +20,9 @@ from pathlib import Path
 from pxr import Sdf, Usd, UsdGeom, UsdShade, UsdSkel
 
 import magicclay
+from magicclay.atomic import check_writable_file, check_writable_folder
 from magicclay.errors import InputError
-from magicclay.usd.atomic import check_writable_file, check_writable_folder, export_layer
-from magicclay.usd.stage import open_layer
+from magicclay.usd.stage import export_layer, open_layer
 
 HISTORY_KEY = "magicclay"
 EDIT_LAYER_PATTERN = re.compile(r"edit-(\d{4})-[a-z0-9-]*\.usd[ac]?$")

@@ -10,7 +10,7 @@ import numpy as np
 import OpenImageIO as oiio
 from pxr import Ar
 
-from magicclay.usd.atomic import temporary_path
+from magicclay.atomic import temporary_path
 
 TEXTURE_FORMATS = ("png", "exr")
 # OpenImageIO 3.x colour-space names (aliases "sRGB" / "linear" map onto them).

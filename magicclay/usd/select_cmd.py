@@ -9,12 +9,12 @@ from pathlib import Path
 import numpy as np
 from pxr import Sdf, Usd
 
+from magicclay.atomic import check_writable_file, check_writable_folder
 from magicclay.errors import InputError
-from magicclay.usd.atomic import check_writable_file, check_writable_folder, export_layer
 from magicclay.usd.history import check_layer_suffix, has_opinions_on, history_folder
 from magicclay.usd.read import read_edit_input
 from magicclay.usd.selection import author_selection, faces_from_points
-from magicclay.usd.stage import open_layer, open_stage
+from magicclay.usd.stage import export_layer, open_layer, open_stage
 
 SELECTION_LAYER_PATTERN = re.compile(r"selection-(\d{4})\.usda$")
 

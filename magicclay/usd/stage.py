@@ -6,6 +6,7 @@ from pathlib import Path
 
 from pxr import Sdf, Tf, Usd, UsdGeom
 
+from magicclay.atomic import replace_file, temporary_path
 from magicclay.errors import InputError
 
 STAGE_SUFFIXES = (".usd", ".usda", ".usdc", ".usdz")
@@ -33,6 +34,14 @@ def open_layer(path: str | Path) -> Sdf.Layer | None:
         return Sdf.Layer.FindOrOpen(str(path))
     except Tf.ErrorException:
         return None
+
+
+def export_layer(layer: Sdf.Layer, final: Path, comment: str = "") -> None:
+    """Write `layer` to `final` through a temporary file and a rename (keeping the mode of a file it replaces)."""
+    with temporary_path(final) as temp:
+        if not layer.Export(str(temp), comment=comment):
+            raise OSError(f"{final}: could not write layer")
+        replace_file(temp, final)
 
 
 def list_meshes(stage: Usd.Stage) -> list[Usd.Prim]:

@@ -20,8 +20,8 @@ from pathlib import Path
 
 from pxr import Sdf, Usd
 
+from magicclay.atomic import check_writable_folder, temporary_path
 from magicclay.errors import InputError
-from magicclay.usd.atomic import check_writable_folder, temporary_path
 from magicclay.usd.history import HISTORY_KEY, WRITABLE_ROOT_SUFFIXES, copy_stage_metadata
 from magicclay.usd.stage import find_mesh, open_stage
 from magicclay.usd.validate import check_mesh, validation_errors

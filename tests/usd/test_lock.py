@@ -7,7 +7,7 @@ import threading
 import pytest
 
 from magicclay.errors import InputError
-from magicclay.usd.atomic import stage_lock, stage_lock_path
+from magicclay.atomic import stage_lock, stage_lock_path
 
 
 def test_the_lock_excludes_a_second_edit_and_leaves_no_file(tmp_path):

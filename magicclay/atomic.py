@@ -1,4 +1,7 @@
-"""Atomic file writes and the advisory lock that serialises edits of one stage."""
+"""Atomic file writes (a temporary file beside the target, then a rename) and the advisory lock
+that serialises edits of one stage: one home for every layer that writes files (USD layers and
+textures, checkpoints, prompt embeddings, reports). It needs no USD: `usd.stage.export_layer`
+writes a layer through it."""
 
 from __future__ import annotations
 
@@ -8,8 +11,6 @@ import os
 import shutil
 import tempfile
 from pathlib import Path
-
-from pxr import Sdf
 
 from magicclay.errors import InputError
 
@@ -71,19 +72,11 @@ def move_into(path: Path, folder: Path) -> Path:
     """`path` renamed into `folder` (made if missing), over a file of its name there; its new path."""
     folder.mkdir(parents=True, exist_ok=True)
     final = folder / path.name
-    _replace(path, final)
+    replace_file(path, final)
     return final
 
 
-def export_layer(layer: Sdf.Layer, final: Path, comment: str = "") -> None:
-    """Write `layer` to `final` through a temporary file and a rename (keeping the mode of a file it replaces)."""
-    with temporary_path(final) as temp:
-        if not layer.Export(str(temp), comment=comment):
-            raise OSError(f"{final}: could not write layer")
-        _replace(temp, final)
-
-
-def _replace(temp: Path, final: Path) -> None:
+def replace_file(temp: Path, final: Path) -> None:
     """Rename `temp` over `final`; a file replaced keeps its permissions (a rename needs only the folder's)."""
     if final.exists():
         temp.chmod(final.stat().st_mode & 0o7777)
@@ -93,7 +86,7 @@ def _replace(temp: Path, final: Path) -> None:
 def write_bytes(final: Path, data: bytes) -> None:
     with temporary_path(final) as temp:
         temp.write_bytes(data)
-        _replace(temp, final)
+        replace_file(temp, final)
 
 
 def stage_lock_path(root_layer_path: Path) -> Path:
