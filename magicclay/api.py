@@ -30,7 +30,8 @@ from magicclay.hybrid.events import EventSink
 from magicclay.hybrid.region import plan_edit
 from magicclay.timing import PhaseClock
 from magicclay.usd.history import check_history_outputs, check_layer_suffix, check_root_can_take_history, default_shot, history_folder
-from magicclay.usd.read import EditInput, check_not_animated, read_edit_input
+from magicclay.usd.read import EditInput, check_not_animated
+from magicclay.usd.shading import read_textured_input
 from magicclay.usd.stage import find_mesh, open_stage
 from pxr import Usd
 
@@ -153,7 +154,7 @@ def edit(
             stage, job.output = (open_stage(shot[0]), None) if shot[0].exists() else (stage, shot[0])
         read_started = time.perf_counter()
         stage.Reload()  # an edit that held the lock may have stacked a layer meanwhile
-        edit_input = read_edit_input(stage, prim_path, selection, with_texture=True, levels=config.subdivision.levels,
+        edit_input = read_textured_input(stage, prim_path, selection, levels=config.subdivision.levels,
                                      limit=config.subdivision.limit)
         read_seconds = time.perf_counter() - read_started
         report = _run_job(job, stage, edit_input)

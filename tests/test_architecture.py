@@ -72,3 +72,30 @@ def test_the_import_table_matches_the_code():
     for unit in units:
         at_load, lazy = code.get(unit, (set(), set()))
         assert documented.get(unit) == (at_load, lazy), f"{unit}: the code imports {sorted(at_load)} at load, {sorted(lazy)} when called"
+
+
+def module_imports() -> dict[str, set[str]]:
+    """module (dotted, `magicclay.x.y`) -> the magicclay modules it imports anywhere in it,
+    `TYPE_CHECKING` blocks included."""
+    paths = {".".join(("magicclay",) + path.relative_to(PACKAGE).with_suffix("").parts).removesuffix(".__init__"): path
+             for path in PACKAGE.rglob("*.py")}
+    found: dict[str, set[str]] = {}
+    for name, path in paths.items():
+        targets = set()
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom) and node.level == 0 and node.module and node.module.startswith("magicclay."):
+                # `from magicclay.field import native` imports the module native, not the package.
+                modules = {f"{node.module}.{alias.name}" for alias in node.names} & set(paths)
+                targets |= modules or {node.module}
+            elif isinstance(node, ast.Import):
+                targets |= {alias.name for alias in node.names if alias.name.startswith("magicclay.")}
+        found[name] = targets & set(paths) - {name}
+    return found
+
+
+def test_no_two_modules_import_each_other():
+    """A lower module holds what two modules both need (usd.read and usd.shading, field.hashgrid
+    and field.native were such pairs)."""
+    imports = module_imports()
+    pairs = sorted({tuple(sorted((a, b))) for a, targets in imports.items() for b in targets if a in imports.get(b, ())})
+    assert not pairs, pairs

@@ -30,7 +30,7 @@ def run_benchmarks(quick: bool, device: str) -> dict:
     from magicclay.guidance import reference
     from magicclay.hybrid.config import build_config
     from magicclay.hybrid.loop import run
-    from magicclay.usd.read import read_edit_input
+    from magicclay.usd.shading import read_textured_input
 
     resolution = QUICK_RESOLUTION if quick else FULL_RESOLUTION
     with tempfile.TemporaryDirectory() as folder:
@@ -41,7 +41,7 @@ def run_benchmarks(quick: bool, device: str) -> dict:
         config = apply_overrides(config, DEMO_SETTINGS)
         config = apply_overrides(config, {"schedule": {"warmup_iterations": WARMUP_ITERATIONS, "checkpoint_every": 0},
                                           "render": {"sdf_resolution": min(resolution, config.render.sdf_resolution)}})
-        edit_input = read_edit_input(stage, prim, with_texture=True)
+        edit_input = read_textured_input(stage, prim)
         plan, guidance = plan_and_guidance(edit_input, reference(target), config, torch.device(device))
         stamps: list[float] = []
 

@@ -178,12 +178,12 @@ def run_benchmarks(quick: bool, device: str) -> dict:
     from magicclay.guidance import reference
     from magicclay.hybrid.config import build_config
     from magicclay.hybrid.loop import run
-    from magicclay.usd.read import read_edit_input
+    from magicclay.usd.shading import read_textured_input
 
     with tempfile.TemporaryDirectory() as folder:
         stage, prim, target = build_nose_case(Path(folder))
         config = build_config(None, 0, device, QUICK_ITERATIONS if quick else DRAFT_ITERATIONS, preset="draft")
-        edit_input = read_edit_input(stage, prim, with_texture=True)
+        edit_input = read_textured_input(stage, prim)
         recipe = reference(target)
         plan, guidance = plan_and_guidance(edit_input, recipe, config, torch.device(device))
         started = time.perf_counter()

@@ -22,12 +22,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Callable
 
 import torch
 from torch import Tensor, nn
 
 from magicclay.field import native
+from magicclay.field.kernels import Kernels
 
 # Primes of the instant-NGP spatial hash (Teschner et al.); the x axis uses 1 for coherence.
 HASH_PRIMES = (1, 2654435761, 805459861)
@@ -250,22 +250,6 @@ def _torch_jacobian_backward(unit_points: Tensor, table: Tensor, grad_out: Tenso
         contribution = cells.weight(bits)[..., None] * grad_out + (slope * grad_jacobian).sum(-2)
         grad_table.index_add_(0, cells.rows(bits).reshape(-1), contribution.reshape(-1, table.shape[1]))
     return grad_table
-
-
-@dataclass(frozen=True)
-class Kernels:
-    """One implementation of the passes; every device has the torch one.
-
-    forward / backward / double_backward serve `HashGridFunction`; jacobian_forward /
-    jacobian_backward serve `HashGridJacobianFunction`.
-    """
-
-    name: str
-    forward: Callable
-    backward: Callable
-    double_backward: Callable
-    jacobian_forward: Callable
-    jacobian_backward: Callable
 
 
 TORCH_KERNELS = Kernels("torch", _torch_forward, _torch_backward, _torch_double_backward,

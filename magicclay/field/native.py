@@ -21,6 +21,8 @@ from pathlib import Path
 
 import torch
 
+from magicclay.field.kernels import Kernels
+
 SOURCE = Path(__file__).with_name("hashgrid_cpu.cpp")
 EXTENSION_NAME = "magicclay_hashgrid"
 DISABLE_ENV = "MAGICCLAY_NATIVE"
@@ -96,8 +98,6 @@ def _warn_once(reason: str) -> None:
 
 @functools.lru_cache(maxsize=1)
 def _kernels(ops):
-    from magicclay.field.hashgrid import Kernels
-
     def forward(unit_points, table, layout):
         return ops.forward(unit_points, table, *_layout_args(layout))
 

@@ -92,7 +92,7 @@ class EditInput:
     `left_handed` says the authored polygons wind the other way.
     point_to_welded (N,) maps points to welded vertices (W), first occurrence first.
     texture: the bound diffuse texture (`magicclay.usd.shading.FrozenTexture`) when it was
-    read (`read_edit_input(with_texture=True)`) and the input has one.
+    read (`magicclay.usd.shading.read_textured_input`) and the input has one.
     subdivision: its subdivision rules; a subdivision surface (scheme other than none) is not
     welded (its cage's points are its vertices) and is optimised and judged on its cage refined
     `levels` times (`surface`, at the limit when `limit`).
@@ -296,11 +296,10 @@ def triangulate(counts: np.ndarray, indices: np.ndarray) -> tuple[np.ndarray, np
 
 
 def read_edit_input(stage_or_path, prim_path: str | None = None, selection: str | None = None, require_selection: bool = True,
-                    with_texture: bool = False, levels: int = DEFAULT_LEVELS, limit: bool = True,
-                    prim_option: str = "--prim") -> EditInput:
-    """Read the mesh to edit from a stage (path or opened Usd.Stage); `with_texture` also reads
-    the texels of its bound diffuse texture (an edit needs them, a selection does not). A
-    subdivision surface is refined `levels` times (at its limit when `limit`) wherever its
+                    levels: int = DEFAULT_LEVELS, limit: bool = True, prim_option: str = "--prim") -> EditInput:
+    """Read the mesh to edit from a stage (path or opened Usd.Stage), without its texture
+    (`magicclay.usd.shading.read_textured_input` reads that too: an edit needs it, a selection
+    does not). A subdivision surface is refined `levels` times (at its limit when `limit`) wherever its
     surface is looked at (`EditInput.surface`). Errors about which mesh name `prim_option`."""
     stage = stage_or_path if isinstance(stage_or_path, Usd.Stage) else open_stage(stage_or_path)
     mesh = find_mesh(stage, prim_path, prim_option)
@@ -354,10 +353,6 @@ def read_edit_input(stage_or_path, prim_path: str | None = None, selection: str 
         levels=levels,
         limit=limit,
     )
-    if with_texture:
-        from magicclay.usd.shading import frozen_texture  # shading reads the EditInput defined here
-
-        edit_input.texture = frozen_texture(stage, edit_input)
     return edit_input
 
 

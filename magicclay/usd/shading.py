@@ -12,7 +12,8 @@ from pxr import Usd, UsdGeom, UsdShade
 from magicclay.errors import InputError
 from magicclay.usd.images import asset_bytes, linear_texels, stored_texels
 from magicclay.usd.primvars import PrimvarData
-from magicclay.usd.read import EditInput
+from magicclay.usd.read import EditInput, read_edit_input
+from magicclay.usd.stage import open_stage
 
 UDIM_PATTERN = "<UDIM>"
 UDIM_ORIGINAL = 1001
@@ -156,6 +157,16 @@ class FrozenTexture:
     image: np.ndarray
     usable: np.ndarray
     tiles: dict[int, StoredTile]
+
+
+def read_textured_input(stage_or_path, prim_path: str | None = None, selection: str | None = None,
+                        **options) -> EditInput:
+    """`read_edit_input` (its `options` too) with the texels of the mesh's bound diffuse texture
+    read into `EditInput.texture`, as an edit needs them."""
+    stage = stage_or_path if isinstance(stage_or_path, Usd.Stage) else open_stage(stage_or_path)
+    edit_input = read_edit_input(stage, prim_path, selection, **options)
+    edit_input.texture = frozen_texture(stage, edit_input)
+    return edit_input
 
 
 def frozen_texture(stage: Usd.Stage, edit_input: EditInput) -> FrozenTexture | None:

@@ -150,11 +150,12 @@ def test_an_edit_opens_and_reads_its_stage_once(spot, monkeypatch):
     stage_path, target, _ = spot
     opened, read = [], []
     open_stage = Usd.Stage.Open
-    read_edit_input = magicclay.api.read_edit_input
+    read_textured_input = magicclay.api.read_textured_input
     # Files only: the edit layer composed over the root in memory is opened from an Sdf.Layer.
     monkeypatch.setattr(Usd.Stage, "Open", lambda *args, **kw: (isinstance(args[0], str) and opened.append(args[0]))
                         or open_stage(*args, **kw))
-    monkeypatch.setattr(magicclay.api, "read_edit_input", lambda *args, **kw: read.append(args[1]) or read_edit_input(*args, **kw))
+    monkeypatch.setattr(magicclay.api, "read_textured_input",
+                        lambda *args, **kw: read.append(args[1]) or read_textured_input(*args, **kw))
     texels = _count_calls(monkeypatch, "stored_texels")
     report = magicclay.edit(stage_path, reference(target), config=tiny_config())
     assert opened == [str(stage_path)] and len(read) == 1

@@ -16,7 +16,7 @@ from magicclay.usd.commit import commit_edit
 from magicclay.usd.images import asset_bytes, read_texels
 from magicclay.usd.read import read_edit_input
 from magicclay.usd.selection import faces_in_sphere
-from magicclay.usd.shading import frozen_texture
+from magicclay.usd.shading import frozen_texture, read_textured_input
 from magicclay.usd.skin import skinned_points
 from magicclay.usd.validate import check_mesh, validation_errors
 from tests.conftest import shared_data
@@ -494,7 +494,7 @@ def test_a_stacked_edit_transfers_from_the_earlier_edit_s_tile(tmp_path):
     red = lambda points: torch.tensor([[0.9, 0.1, 0.1]]).expand(len(points), 3)  # noqa: E731
     commit_edit(stage_path, first, split_selected(first.surface_mesh(), first.selected_triangles), {}, "red",
                 appearance=Appearance(red))
-    second = read_edit_input(stage_path, prim, require_selection=False, with_texture=True)
+    second = read_textured_input(stage_path, prim, require_selection=False)
     _, values, indices, _ = texcoords(Usd.Stage.Open(str(stage_path)), prim)
     corner_u = values[indices][:, 0]
     second.selected_faces[:] = np.minimum.reduceat(corner_u, np.cumsum(second.counts) - second.counts) >= 1.0
