@@ -152,13 +152,12 @@ def edit(
     with stage_lock(job.root_path):
         if shot is not None:  # an earlier edit made the shot root, or one that held the lock just did
             stage, job.output = (open_stage(shot[0]), None) if shot[0].exists() else (stage, shot[0])
-        read_started = time.perf_counter()
-        stage.Reload()  # an edit that held the lock may have stacked a layer meanwhile
-        edit_input = read_textured_input(stage, prim_path, selection, levels=config.subdivision.levels,
-                                     limit=config.subdivision.limit)
-        read_seconds = time.perf_counter() - read_started
-        report = _run_job(job, stage, edit_input)
-    report.phase_seconds = {"read": round(read_seconds, 3), **report.phase_seconds}
+        clock = PhaseClock()
+        with clock("read"):
+            stage.Reload()  # an edit that held the lock may have stacked a layer meanwhile
+            edit_input = read_textured_input(stage, prim_path, selection, levels=config.subdivision.levels,
+                                             limit=config.subdivision.limit)
+        report = _run_job(job, stage, edit_input, clock)
     report.seconds = round(time.monotonic() - started, 3)
     write_report(report.layer.with_suffix(".json"), report.to_dict())  # beside the layer, for usdview
     return report
@@ -258,8 +257,9 @@ class _Job:
     preview: Path | None
 
 
-def _run_job(job: _Job, stage: Usd.Stage, edit_input: EditInput) -> EditReport:
-    """The edit of what was read under the lock: plan, guidance, loop, bake and write."""
+def _run_job(job: _Job, stage: Usd.Stage, edit_input: EditInput, clock: PhaseClock) -> EditReport:
+    """The edit of what was read under the lock: plan, guidance, loop, bake and write, each
+    phase's seconds added to `clock`."""
     from magicclay.hybrid.loop import resolve_device, run
     from magicclay.mesh.quality import measure_quality, near_region
     from magicclay.mesh.weld import edge_statistics
@@ -267,7 +267,6 @@ def _run_job(job: _Job, stage: Usd.Stage, edit_input: EditInput) -> EditReport:
     from magicclay.usd.commit import commit_edit
 
     recipe, config, bake = job.recipe, job.config, job.bake
-    clock = PhaseClock()
     with clock("plan_guidance"):
         plan, built = plan_and_guidance(edit_input, recipe, config, resolve_device(config.device))
     provenance = {"guidance": recipe.name, **recipe.describe(), "seed": config.seed, "guidance_settings": describe_built(built)}

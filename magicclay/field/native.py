@@ -21,6 +21,7 @@ from pathlib import Path
 
 import torch
 
+from magicclay.atomic import write_bytes
 from magicclay.field.kernels import Kernels
 
 SOURCE = Path(__file__).with_name("hashgrid_cpu.cpp")
@@ -60,12 +61,10 @@ def _load():
         _put_ninja_on_path()
         folder = build_directory()
         folder.mkdir(parents=True, exist_ok=True)
-        source = folder / SOURCE.name
-        if not source.exists() or source.read_bytes() != SOURCE.read_bytes():
+        source = folder / SOURCE.name  # the folder is named by its hash: present means current
+        if not source.exists():
             sys.stderr.write("magicclay: building the native hash-grid kernels (once per machine and version, ~30 s)\n")
-            staged = folder / f".{SOURCE.name}.{os.getpid()}"  # renamed in: a build beside it never reads half a file
-            staged.write_bytes(SOURCE.read_bytes())
-            staged.replace(source)
+            write_bytes(source, SOURCE.read_bytes())  # renamed in: a build beside it never reads half a file
         cpp_extension.load(EXTENSION_NAME, [str(source)], extra_cflags=COMPILE_FLAGS, extra_ldflags=LINK_FLAGS,
                            build_directory=str(folder), is_python_module=False, verbose=False)
     except Exception as exc:  # any build or load failure means: use the torch kernels

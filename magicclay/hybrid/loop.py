@@ -154,7 +154,7 @@ def run(
     roar = run_roar_config(config, plan.working)
     while state.iteration < config.schedule.iterations:
         state.iteration += 1
-        with clock("guided" if guidance is not None and state.iteration > config.schedule.warmup_iterations else "warmup"):
+        with clock("guided" if _guided(guidance, config, state.iteration) else "warmup"):
             event = _step(state, guidance, config, pool, camera_fn, look, roar, context, clock)
         state.history(event)
         for sink in sinks:
@@ -374,7 +374,7 @@ def _step(state: _State, guidance, config: EditConfig, pool: tuple[torch.Tensor,
     """One iteration; `clock` splits it into renders, losses (guidance included), backward (and
     the field's Adam step), mesh_step and remesh."""
     schedule = config.schedule
-    guided = guidance is not None and state.iteration > schedule.warmup_iterations
+    guided = _guided(guidance, config, state.iteration)
     cameras = camera_fn(state.iteration, state.generator)
     mesh_step = state.iteration - schedule.warmup_iterations
     if state.cage is not None:
@@ -414,6 +414,11 @@ def _step(state: _State, guidance, config: EditConfig, pool: tuple[torch.Tensor,
         phase="guided" if guided else "warmup",
         remeshed=remeshed,
     )
+
+
+def _guided(guidance, config: EditConfig, iteration: int) -> bool:
+    """Whether `iteration` is guided: it has a guidance and the warm-up is over."""
+    return guidance is not None and iteration > config.schedule.warmup_iterations
 
 
 def _mesh_step(state: _State, moved: torch.Tensor, vertices: torch.Tensor, mesh_step: int, config: EditConfig) -> None:
@@ -544,22 +549,22 @@ def _finish(state: _State, plan: EditPlan, config: EditConfig, started: float, d
     )
 
 
-def input_folds(start: SurfaceMesh, angle_deg: float = FOLD_ANGLE_DEG) -> tuple[torch.Tensor, float]:
-    """(the midpoints (K, 3) of the edges sharper than `angle_deg` the input already has in its
-    region, the region's median edge length): the clean-up leaves folds and creases that close
-    to them alone."""
+def input_region_edges(start: SurfaceMesh) -> tuple[torch.Tensor, torch.Tensor, float]:
+    """(the midpoints (E, 3) of the input's region edges, their dihedral angles (E,) in degrees,
+    the region's median edge length): the clean-up leaves the creases and folds the input already
+    has alone, and whatever of the edit's lies that close to them."""
     angles, edges, edge_region = dihedral_angles(start.vertices, start.faces, ~start.fully_frozen_faces())
     ends = start.vertices[edges[edge_region]]
     median = float((ends[:, 0] - ends[:, 1]).norm(dim=-1).median()) if len(ends) else 0.0
-    return start.vertices[edges[edge_region & (angles > angle_deg)]].mean(dim=1), median
+    return ends.mean(dim=1), angles[edge_region], median
 
 
 def _finished_mesh(state: _State, plan: EditPlan, config: EditConfig) -> SurfaceMesh:
     """The edited mesh in input coordinates, creases refined and folds relaxed, whole (the crop
     merged back)."""
-    creases, median = input_folds(plan.working, CREASE_ANGLE_DEG)
+    midpoints, angles, median = input_region_edges(plan.working)
     mesh = refine_creases(strip_state(state.mesh), config.mesh_optim.crease_rounds, CREASE_MIN_EDGE_SHARE * median,
-                          designed=creases, designed_radius=median)
+                          designed=midpoints[angles > CREASE_ANGLE_DEG], designed_radius=median)
     original, frame = plan.original, plan.frame.normalization
     source = mesh.vertex_attrs["source_index"]
     # Frozen vertices, and editable ones the edit never moved, get the input's bits back (the
@@ -568,9 +573,8 @@ def _finished_mesh(state: _State, plan: EditPlan, config: EditConfig) -> Surface
     unmoved = known.clone()
     unmoved[known] = (mesh.vertices[known] == frame.to_frame(original.vertices[source[known]])).all(dim=1)
     restore = (mesh.frozen & known) | unmoved
-    designed, radius = input_folds(plan.working)
     cleaned = smooth_folds(mesh.vertices, mesh.faces, ~mesh.frozen & ~unmoved, config.mesh_optim.fold_cleanup_rounds,
-                           designed=designed, designed_radius=radius)
+                           designed=midpoints[angles > FOLD_ANGLE_DEG], designed_radius=median)
     local = frame.to_local(cleaned)
     local[restore] = original.vertices[source[restore]]
     return plan.merged(replace(mesh, vertices=local))

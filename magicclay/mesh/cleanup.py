@@ -75,22 +75,24 @@ def refine_creases(mesh: SurfaceMesh, rounds: int, min_edge_length: float, angle
             sharp[sharp.clone()] = torch.cdist(mesh.vertices[edges[sharp]].mean(dim=1), designed).amin(dim=1) > designed_radius
         faces = torch.zeros(mesh.num_faces, dtype=torch.bool, device=mesh.device)
         faces[adj.edge_faces[sharp].reshape(-1)] = True
-        split = _split_edges_of(mesh, adj, faces & editable, min_edge_length)
+        split = _split_edges_of(mesh, adj, faces & editable, editable, min_edge_length)
         if split is mesh:
             break
         mesh = split
     return mesh
 
 
-def _split_edges_of(mesh: SurfaceMesh, adj, faces: torch.Tensor, min_edge_length: float) -> SurfaceMesh:
+def _split_edges_of(mesh: SurfaceMesh, adj, faces: torch.Tensor, editable: torch.Tensor, min_edge_length: float
+                    ) -> SurfaceMesh:
     """`mesh` with a face-disjoint batch of the (F,) `faces`' longest interior edges longer than
-    `min_edge_length` split at their curved midpoints (`mesh` itself when none qualifies)."""
+    `min_edge_length`, between two `editable` (F,) faces, split at their curved midpoints (`mesh`
+    itself when none qualifies)."""
     lengths = edge_lengths(mesh.vertices, adj.edges)
     longest = adj.face_edges.gather(1, lengths[adj.face_edges].argmax(dim=1, keepdim=True)).squeeze(1)
     wanted = torch.zeros(adj.num_edges, dtype=torch.bool, device=mesh.device)
     wanted[longest[faces]] = True
-    kept_face = mesh.fully_frozen_faces()[adj.edge_faces.clamp(min=0)].any(dim=1)
-    candidates = torch.nonzero(wanted & ~adj.boundary_edge & ~kept_face & (lengths > min_edge_length)).squeeze(1)
+    between_editable = editable[adj.edge_faces.clamp(min=0)].all(dim=1)
+    candidates = torch.nonzero(wanted & ~adj.boundary_edge & between_editable & (lengths > min_edge_length)).squeeze(1)
     if not candidates.numel():
         return mesh
     winners = select_independent(unique_priority(-lengths[candidates]), adj.edge_faces[candidates], mesh.num_faces, None)
