@@ -41,7 +41,9 @@ def _mlp(in_dim: int, hidden_dim: int, hidden_layers: int, out_dim: int) -> nn.S
     layers: list[nn.Module] = []
     width = in_dim
     for _ in range(hidden_layers):
-        layers += [nn.Linear(width, hidden_dim), nn.ReLU()]
+        # In place: a Linear's output is a fresh tensor its backward does not read, and a new
+        # (N, hidden) buffer per call costs more than the ReLU itself on CPU.
+        layers += [nn.Linear(width, hidden_dim), nn.ReLU(inplace=True)]
         width = hidden_dim
     layers.append(nn.Linear(width, out_dim))
     return nn.Sequential(*layers)

@@ -8,8 +8,11 @@ import torch
 from magicclay.field.hashgrid import HashGridConfig
 from magicclay.field.sdf import FieldConfig, SDFField, SphereSDF
 from magicclay.render.camera import orbit_cameras
-from magicclay.render.volume import (NEUS, VOLSDF, MeshGuidedConfig, composite_weights, interval_alpha,
-                                     render_mesh_guided, render_volume)
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from magicclay.render.volume import (NEUS, VOLSDF, MeshGuidedConfig, composite_weights, interval_alpha, neus_clear_level,
+                                     pruning_sdf_strided, render_mesh_guided, render_volume)
 
 SPHERE_RADIUS = 0.5
 DISTANCE = 2.0
@@ -130,6 +133,49 @@ def test_default_bounds_are_the_field_box(sphere_field, cameras):
         images = render_volume(sphere_field, cameras, 16, samples_per_ray=128)
     silhouette = _analytic_silhouette(cameras, 16)
     assert _iou(images["opacity"][..., 0] > 0.5, silhouette) > 0.9
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.floats(5.0, 500.0), st.floats(0.0, 3.0), st.floats(0.0, 3.0))
+def test_intervals_above_the_clear_level_carry_under_half_the_pruning_weight(inv_s, above_a, above_b):
+    inv_s = torch.tensor(inv_s)
+    level = neus_clear_level(inv_s, 1e-4)
+    sdf = (level + torch.tensor([[above_a, above_b]])).float()
+    assert interval_alpha(sdf, torch.tensor([[0.0, 0.1]]), inv_s).item() < 0.5e-4
+
+
+def _stratified_samples(cameras, samples, seed):
+    origins, directions = (x.reshape(-1, 3) for x in cameras.rays(24, 24))
+    steps = torch.linspace(0.0, 1.0, samples).expand(origins.shape[0], -1)
+    jitter = torch.rand(steps.shape, generator=torch.Generator().manual_seed(seed))
+    t = 1.0 + 2.0 * (steps + (jitter - 0.5) / (samples - 1)).clamp(0.0, 1.0).sort(1).values
+    return origins[:, None] + t[..., None] * directions[:, None], t
+
+
+# The share of samples read: a soft field's band (s ≈ 20) covers most of these rays.
+@pytest.mark.parametrize("theta, most_read", [(0.3, 1.0), (SHARP_THETA, 0.8)])
+def test_strided_pruning_keeps_the_intervals_that_every_sample_keeps(cameras, theta, most_read):
+    # A sphere with a residual whose gradient stays well inside the pass's Lipschitz bound.
+    field = SDFField(TINY_GRID, bias=SphereSDF(SPHERE_RADIUS))
+    field.neus_theta.data.fill_(theta)
+    torch.nn.init.normal_(field.residual.sdf_head[-1].weight, std=0.02)
+    points, t = _stratified_samples(cameras, 32, seed=2)
+    counted = []
+    every_sample = field.pruning_sdf
+
+    def counting(query, half_extent):
+        counted.append(query.shape[0])
+        return every_sample(query, half_extent)
+
+    with torch.no_grad():
+        full = every_sample(points.reshape(-1, 3), 1.0).reshape(t.shape)
+        field.pruning_sdf = counting
+        strided = pruning_sdf_strided(field, points, t, 1e-4, 1.0)
+    keep = [composite_weights(interval_alpha(sdf, t, field.inv_s)) > 1e-4 for sdf in (full, strided)]
+    assert keep[0].any() and torch.equal(keep[0], keep[1])
+    assert sum(counted) < most_read * t.numel()
+    read = strided == full
+    assert read[:, ::4].all()
 
 
 def test_pruning_sdf_reads_the_bias_from_its_cache(sphere_field):
