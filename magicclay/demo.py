@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from magicclay.atomic import temporary_path, write_bytes
+from magicclay.atomic import replace_file, temporary_path, write_bytes
 from magicclay.errors import EXIT_OK
 from magicclay.hybrid.config import DRAFT_ITERATIONS, DRAFT_RESOLUTION, DRAFT_SETTINGS
 from magicclay.usd.assets import build_spot_stage, bundled_spot, load_obj
@@ -161,7 +161,7 @@ def write_target(path: Path) -> Path:
     vertices, faces = spot_with_horn()
     with temporary_path(path) as temp:
         trimesh.Trimesh(vertices, faces, process=False).export(str(temp))
-        temp.replace(path)
+        replace_file(temp, path)
     return path
 
 

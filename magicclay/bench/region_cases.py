@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from magicclay.atomic import temporary_path
+from magicclay.atomic import replace_file, temporary_path
 from magicclay.usd.assets import build_stage, bundled_spot, load_obj
 
 # A point on Spot's right cheek (its own Y-up coordinates, on the surface) and its outward normal.
@@ -78,7 +78,7 @@ def build_cheek_case(out: Path, min_faces: int, selected_faces: int = 300) -> Ch
     target = out / "spot_dense_bump.obj"
     with temporary_path(target) as temp:
         trimesh.Trimesh(bump(points, faces, centre, radius), faces, process=False).export(str(temp), file_type="obj")
-        temp.replace(target)
+        replace_file(temp, target)
     return CheekCase(stage, prim, target, centre, radius, len(faces), len(chosen))
 
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 import tempfile
 from pathlib import Path
 
@@ -10,7 +9,7 @@ import numpy as np
 import OpenImageIO as oiio
 from pxr import Ar
 
-from magicclay.atomic import temporary_path
+from magicclay.atomic import replace_file, temporary_path
 
 TEXTURE_FORMATS = ("png", "exr")
 # OpenImageIO 3.x colour-space names (aliases "sRGB" / "linear" map onto them).
@@ -37,7 +36,7 @@ def write_texture(path: Path, texels: np.ndarray, texture_format: str, encoding:
         if not buffer.write(str(temp), FORMAT_PIXEL_TYPE[texture_format]):
             raise OSError(f"{path}: OpenImageIO could not write the texture: {buffer.geterror()}")
         check_texture(temp, texture_format)
-        os.replace(temp, path)
+        replace_file(temp, path)
 
 
 def check_texture(path: Path, texture_format: str) -> None:

@@ -20,7 +20,7 @@ from pathlib import Path
 
 from pxr import Sdf, Usd
 
-from magicclay.atomic import check_writable_folder, temporary_path
+from magicclay.atomic import check_writable_folder, replace_file, temporary_path
 from magicclay.errors import InputError
 from magicclay.usd.history import HISTORY_KEY, WRITABLE_ROOT_SUFFIXES, copy_stage_metadata
 from magicclay.usd.stage import find_mesh, open_stage
@@ -138,7 +138,7 @@ def collect_candidates(output: Path, candidates: list[Candidate], prim_path: str
         if not layer.Export(str(temp), comment="magicclay-usd collect"):
             raise OSError(f"{output}: could not write layer")
         _check_variants(temp, candidates, model_path, mesh_path)
-        os.replace(temp, output)
+        replace_file(temp, output)
     return CollectResult(stage_path=output, model_path=str(model_path), mesh_path=mesh_path, variants=[c.variant_name for c in candidates])
 
 
@@ -243,7 +243,7 @@ def write_contact_sheet(path: Path, candidates: list[Candidate], tile: int = TIL
     with temporary_path(path) as temp:
         if not sheet.write(str(temp), oiio.UINT8):
             raise OSError(f"{path}: could not write the contact sheet: {sheet.geterror()}")
-        os.replace(temp, path)
+        replace_file(temp, path)
     return warnings
 
 
