@@ -1,8 +1,9 @@
 """MagicClay-USD: sculpt a selected region of a USD mesh with a hybrid mesh + neural SDF.
 
-The library face (docs/api.md): `edit`, `generate`, `EditReport`, `BakeOptions`, `EditConfig`
-and `build_config`, with guidance from `magicclay.guidance`. They load on first use, so
-`import magicclay` stays light (no torch or pxr) for the CLI's `--help` and a host's start-up.
+The library face (docs/api.md; the whole of it is `magicclay.api`): `edit`, `generate`, `EditReport`,
+`BakeOptions`, `EditConfig` and `build_config`, with guidance recipes from `magicclay.recipes`.
+They load on first use, so `import magicclay` stays light (no torch or pxr) for the CLI's
+`--help` and a host's start-up.
 """
 
 __version__ = "0.1.0"
@@ -17,16 +18,16 @@ _LAZY = {
     "build_config": "magicclay.hybrid.config",
 }
 
-# Subpackages reachable as attributes without their own import (`magicclay.guidance.reference(...)`).
-_SUBPACKAGES = ("guidance",)
+# Modules reachable as attributes without their own import (`magicclay.recipes.reference(...)`).
+_MODULES = ("api", "guidance", "recipes")
 
-__all__ = ["__version__", *_LAZY, *_SUBPACKAGES]
+__all__ = ["__version__", *_LAZY, *_MODULES]
 
 
 def __getattr__(name: str):
     import importlib
 
-    if name in _SUBPACKAGES:
+    if name in _MODULES:
         return importlib.import_module(f"magicclay.{name}")
     if name not in _LAZY:
         raise AttributeError(f"module 'magicclay' has no attribute {name!r}")

@@ -1,4 +1,4 @@
-"""`magicclay-usd`: thin command-line shell over magicclay.usd and magicclay.hybrid.
+"""`magicclay-usd`: thin command-line shell over magicclay.api.
 
 Exit codes: 0 ok, 1 bug, 2 bad input, 3 optimization failed, 4 interrupted (resumable).
 """
@@ -9,7 +9,6 @@ import argparse
 import contextlib
 import json
 import logging
-import os
 import re
 import signal
 import sys
@@ -33,11 +32,10 @@ def _add_inspect(sub) -> None:
 
 
 def _run_inspect(args) -> int:
-    from magicclay.usd.inspect import format_report, inspect_stage
-    from magicclay.usd.stage import open_stage
+    from magicclay import api
 
-    report = inspect_stage(open_stage(args.stage))
-    print(json.dumps(report, indent=2) if args.json else format_report(report))
+    report = api.describe_stage(args.stage)
+    print(json.dumps(report, indent=2) if args.json else api.format_inspection(report))
     return EXIT_OK
 
 
@@ -55,29 +53,13 @@ def _add_select(sub) -> None:
 
 
 def _run_select(args) -> int:
-    import numpy as np
+    from magicclay import api
 
-    from magicclay.usd.read import read_edit_input
-    from magicclay.usd.select_cmd import select_faces
-    from magicclay.usd.selection import faces_in_sphere, parse_index_list, read_selection
-    from magicclay.usd.stage import find_mesh, open_stage
-
-    faces = points = None
-    if args.faces:
-        faces = parse_index_list(args.faces, "--faces")
-    elif args.points:
-        points = parse_index_list(args.points, "--points")
-    else:
-        edit_input = read_edit_input(args.stage, args.prim, require_selection=False)
-        if args.sphere:
-            values = _floats(args.sphere, 4, "--sphere")
-            faces = faces_in_sphere(edit_input.points, edit_input.counts, edit_input.indices, np.array(values[:3]), values[3])
-        else:
-            stage = open_stage(args.stage)
-            mesh = find_mesh(stage, args.prim)
-            mask = read_selection(mesh, args.from_subset, edit_input.counts, edit_input.indices, len(edit_input.points))
-            faces = np.flatnonzero(mask)
-    layer, prim, count = select_faces(args.stage, args.prim, faces=faces, points=points, layer_path=args.layer)
+    faces = api.parse_index_list(args.faces, "--faces") if args.faces else None
+    points = api.parse_index_list(args.points, "--points") if args.points else None
+    sphere = _floats(args.sphere, 4, "--sphere") if args.sphere else None
+    layer, prim, count = api.select_faces(args.stage, args.prim, faces=faces, points=points, layer_path=args.layer,
+                                          sphere=sphere, from_subset=args.from_subset)
     print(f"selected {count} faces of {prim} in {layer}")
     return EXIT_OK
 
@@ -100,11 +82,9 @@ def _add_history(sub) -> None:
 
 
 def _run_history(args) -> int:
-    from magicclay.usd.history import list_edits
-    from magicclay.usd.stage import open_stage
+    from magicclay import api
 
-    stage = open_stage(args.stage)  # layers live only as long as a stage holds them
-    records = [r.to_json() for r in list_edits(stage.GetRootLayer())]
+    records = api.list_history(args.stage)
     if args.json:
         print(json.dumps(records, indent=2))
         return EXIT_OK
@@ -130,19 +110,10 @@ def _add_revert(sub) -> None:
 
 
 def _run_revert(args) -> int:
-    from magicclay.usd.history import list_edits, revert
-    from magicclay.usd.stage import open_stage
+    from magicclay import api
 
-    stage = open_stage(args.stage)
-    root = stage.GetRootLayer()
-    records = list_edits(root)
-    if not records:
-        raise InputError(f"{args.stage}: no edits to revert")
-    keep = records[0].number - 1 if args.last else args.to
-    if keep < 0:
-        raise InputError(f"--to {keep}: must be 0 or more")
-    removed = revert(Path(root.realPath), keep, delete=args.delete)
-    print(f"removed {len(removed)} edit(s); {len(records) - len(removed)} remain")
+    removed, remaining = api.revert_edits(args.stage, keep=None if args.last else args.to, delete=args.delete)
+    print(f"removed {removed} edit(s); {remaining} remain")
     return EXIT_OK
 
 
@@ -162,15 +133,14 @@ def _add_bench(sub) -> None:
 
 
 def _run_bench(args) -> int:
-    from magicclay.bench import run_all
-    from magicclay.atomic import write_bytes
+    from magicclay import api
 
-    results = run_all(quick=args.quick, device=args.device, only=tuple(args.only))
+    results = api.run_benchmarks(quick=args.quick, device=args.device, only=tuple(args.only))
     width = max(len(k) for k in results)
     for key, value in results.items():
         print(f"{key:<{width}}  {value:.4g}" if isinstance(value, float) else f"{key:<{width}}  {value}")
     if args.json:
-        write_bytes(args.json, json.dumps(results, indent=2).encode())
+        api.write_bytes(args.json, json.dumps(results, indent=2).encode())
     return EXIT_OK
 
 
@@ -183,20 +153,13 @@ def _add_collect(sub) -> None:
 
 
 def _run_collect(args) -> int:
-    from magicclay.atomic import temporary_path
-    from magicclay.usd.variants import (VARIANT_SET, collect_candidates, contact_sheet_path, find_candidates, rank_by_quality,
-                                        write_contact_sheet)
+    from magicclay import api
 
-    candidates, skipped = find_candidates(args.candidates)
-    candidates = rank_by_quality(candidates)
-    sheet = contact_sheet_path(args.output)
-    with temporary_path(sheet) as staged:  # drawn before the stage is written, moved in after it
-        warnings = skipped + write_contact_sheet(staged, candidates)
-        result = collect_candidates(args.output, candidates, args.prim, notes={"contact_sheet": sheet.name, "skipped": skipped})
-        os.replace(staged, sheet)
+    result, sheet, warnings = api.collect_wedge(args.output, args.candidates, args.prim)
     for warning in warnings:
         print(f"magicclay-usd collect: warning: {warning}", file=sys.stderr)
-    print(f"wrote {result.stage_path}: {result.model_path} variant set {VARIANT_SET} = {', '.join(result.variants)}; contact sheet {sheet}")
+    print(f"wrote {result.stage_path}: {result.model_path} variant set {api.VARIANT_SET} = {', '.join(result.variants)}; "
+          f"contact sheet {sheet}")
     return EXIT_OK
 
 
@@ -252,7 +215,7 @@ def _add_edit(sub) -> None:
 
 def _recipe(args):
     """The guidance the flags ask for: --guidance NAME, --reference FILE, or --prompt with --model."""
-    from magicclay import guidance
+    from magicclay import api
 
     if args.guidance is not None:
         if args.reference is not None or args.model is not None or args.prompt_embeddings is not None:
@@ -260,7 +223,7 @@ def _recipe(args):
         options = dict(_option(text) for text in args.guidance_option)
         if args.prompt is not None:
             options.setdefault("prompt", args.prompt)
-        return guidance.from_name(args.guidance, **options)
+        return api.from_name(args.guidance, **options)
     if args.guidance_option:
         raise InputError("--guidance-option needs --guidance NAME")
     if args.reference_prim is not None and args.reference is None:
@@ -268,13 +231,13 @@ def _recipe(args):
     if args.reference is not None:
         if args.prompt is not None or args.prompt_embeddings is not None:
             raise InputError("pass either --reference or --prompt, not both")
-        return guidance.reference(args.reference, noise_sigma=args.noise, prim=args.reference_prim)
+        return api.reference(args.reference, noise_sigma=args.noise, prim=args.reference_prim)
     if args.prompt_embeddings is not None:
-        return guidance.sds(args.model, args.prompt, embeddings=args.prompt_embeddings)
+        return api.sds(args.model, args.prompt, embeddings=args.prompt_embeddings)
     if args.prompt is None:
         raise InputError("edit needs --reference FILE, --prompt TEXT (with --model DIR, or the bundled shape prior) "
                          "or --guidance NAME")
-    return guidance.sds(args.model, args.prompt)
+    return api.sds(args.model, args.prompt)
 
 
 def _option(text: str) -> tuple[str, object]:
@@ -292,17 +255,15 @@ def _option(text: str) -> tuple[str, object]:
 
 def _edit_call(args) -> dict:
     """The keyword arguments `magicclay.edit` and `generate` share, from the flags."""
-    from magicclay.api import BakeOptions
-    from magicclay.hybrid.config import build_config
-    from magicclay.hybrid.events import LossLog, ProgressPrinter
+    from magicclay import api
 
     return {
-        "config": build_config(args.config, args.seed, args.device, args.iterations, args.resolution, args.quality_gate,
-                               preset=args.preset, subdivision_levels=args.subdivision_levels),
-        "events": [ProgressPrinter()] + ([LossLog(args.log)] if args.log is not None else []),
+        "config": api.build_config(args.config, args.seed, args.device, args.iterations, args.resolution, args.quality_gate,
+                                   preset=args.preset, subdivision_levels=args.subdivision_levels),
+        "events": [api.ProgressPrinter()] + ([api.LossLog(args.log)] if args.log is not None else []),
         "resume": args.resume,
-        "bake": BakeOptions(texture_format=args.texture_format, texture_resolution=args.texture_resolution,
-                            colors=args.colors, texture_transfer=args.texture_transfer),
+        "bake": api.BakeOptions(texture_format=args.texture_format, texture_resolution=args.texture_resolution,
+                                colors=args.colors, texture_transfer=args.texture_transfer),
         "preview": args.preview,
     }
 
@@ -310,7 +271,7 @@ def _edit_call(args) -> dict:
 def _reported(args, stage: Path, call: Callable[..., object]):
     """`call(recipe, cancel=..., **options)` with the flags' guidance and options and SIGINT/SIGTERM
     turned into `cancel()`; its report, also on failure (bad options included), goes to `--json`."""
-    from magicclay.api import write_report
+    from magicclay import api
 
     started = time.monotonic()
     _check_report_file("--json", args.json)  # the failure report goes there: it must be writable first
@@ -327,31 +288,32 @@ def _reported(args, stage: Path, call: Callable[..., object]):
             if isinstance(exc, QualityGateError):
                 failed["quality"] = exc.figures
                 failed["failed_faces"] = exc.faces
-            write_report(args.json, failed)
+            api.write_report(args.json, failed)
         raise
     if args.json is not None:
-        write_report(args.json, report)
+        api.write_report(args.json, report)
     return report
 
 
 def _check_report_file(option: str, path: Path | None) -> None:
     """`path` (--json, --log) must be a file in a writable folder before any work: the log is
     appended to from the first iteration, the report written at the end."""
-    from magicclay.atomic import check_writable_file, check_writable_folder
+    from magicclay import api
 
     if path is None:
         return
     if path.is_dir():
         raise InputError(f"{option} {path}: is a folder, not a file")
-    check_writable_folder(path.parent, option)
-    check_writable_file(path, option)
+    api.check_writable_folder(path.parent, option)
+    api.check_writable_file(path, option)
 
 
 def _run_edit(args) -> int:
-    from magicclay.api import edit
+    from magicclay import api
 
-    report = _reported(args, args.stage, lambda recipe, **options: edit(args.stage, recipe, prim=args.prim, selection=args.selection,
-                                                                        output=args.output, **options))
+    report = _reported(args, args.stage, lambda recipe, **options: api.edit(args.stage, recipe, prim=args.prim,
+                                                                            selection=args.selection, output=args.output,
+                                                                            **options))
     print(f"{report['edit_id']}: {report['faces_before']} -> {report['faces_after']} faces, "
           f"frozen max change {report['frozen_max_abs_change']}, layer {report['layer']}")
     return EXIT_OK
@@ -366,10 +328,10 @@ def _add_generate(sub) -> None:
 
 
 def _run_generate(args) -> int:
-    from magicclay.api import generate
+    from magicclay import api
 
-    report = _reported(args, args.output, lambda recipe, **options: generate(args.output, recipe, primitive=args.primitive,
-                                                                             label=args.prompt, **options))
+    report = _reported(args, args.output, lambda recipe, **options: api.generate(args.output, recipe, primitive=args.primitive,
+                                                                                 label=args.prompt, **options))
     print(f"{report['edit_id']}: generated {report['faces_after']} faces in {report['root_layer']}")
     return EXIT_OK
 
@@ -409,17 +371,11 @@ def _add_embed_prompt(sub) -> None:
 
 
 def _run_embed_prompt(args) -> int:
-    from magicclay.guidance.score_distillation import LOW_RES_SDF, embed_prompt, load_diffusion_model, save_prompt_embeddings
-    from magicclay.hybrid.loop import resolve_device
+    from magicclay import api
 
-    folder = args.model
-    if folder is None:
-        from magicclay.guidance.shape_prior import bundled_prior
-
-        folder = bundled_prior()
-    model = load_diffusion_model(folder, resolve_device(args.device), LOW_RES_SDF, denoiser=False)
-    save_prompt_embeddings(args.out, embed_prompt(model, args.prompt, args.negative_prompt), model.backbone)
-    print(f"wrote {args.out}: {args.prompt!r} embedded by {folder} ({model.backbone})")
+    folder, backbone = api.write_prompt_embeddings(args.out, args.prompt, negative_prompt=args.negative_prompt, model=args.model,
+                                                   device=args.device)
+    print(f"wrote {args.out}: {args.prompt!r} embedded by {folder} ({backbone})")
     return EXIT_OK
 
 
@@ -434,7 +390,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _add_demo(sub) -> None:
-    from magicclay.demo import DEMO_ITERATIONS, DEMO_RESOLUTION
+    from magicclay.api import DEMO_ITERATIONS, DEMO_RESOLUTION
 
     p = sub.add_parser("demo", help="the bundled Spot: select its head and sculpt it toward Spot-with-a-horn, "
                                     "then toward a prompt through the bundled shape prior")
@@ -448,9 +404,9 @@ def _add_demo(sub) -> None:
 
 
 def _run_demo(args) -> int:
-    from magicclay.demo import run_demo
+    from magicclay import api
 
-    return run_demo(args.out, iterations=args.iterations, resolution=args.resolution, prompt_edit=args.prompt_edit)
+    return api.run_demo(args.out, iterations=args.iterations, resolution=args.resolution, prompt_edit=args.prompt_edit)
 
 
 # A comma-separated list of numbers whose first starts with a minus sign ("-0.1,0.5,0.2,0.3"):
@@ -472,8 +428,6 @@ def join_negative_values(argv: list[str]) -> list[str]:
 
 def main(argv: list[str] | None = None) -> int:
     set_openmp_waiting()
-    import magicclay.usd  # noqa: F401  (registers the schema before pxr's registry loads)
-
     _log_notices()
     parser = build_parser()
     args = parser.parse_args(join_negative_values(sys.argv[1:] if argv is None else argv))

@@ -179,8 +179,8 @@ def run_demo(out: Path, iterations: int = DEMO_ITERATIONS, resolution: int = DEM
     prompt-guided run through the bundled shape prior (in `out`/PROMPT_FOLDER): a sphere
     generated toward DEMO_PROMPT, the kind of shape the prior knows (on Spot's head its edits are
     not acceptable yet: docs/experiments.md). Each with previews and a report."""
-    from magicclay.api import edit, generate
-    from magicclay.guidance import reference, sds
+    from magicclay.editing import edit, generate
+    from magicclay.recipes import reference, sds
     from magicclay.hybrid.config import build_config
     from magicclay.hybrid.events import ProgressPrinter
 
@@ -217,7 +217,7 @@ def start_demo_folder(out: Path) -> None:
 
 def _record(folder: Path, report, what: str) -> dict[str, str]:
     """Writes the run's report into `folder`, says what it did; returns its summary entry."""
-    from magicclay.api import write_report
+    from magicclay.editing import write_report
 
     summary = report.to_dict()
     write_report(folder / "report.json", summary)

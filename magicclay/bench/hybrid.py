@@ -25,9 +25,9 @@ WARMUP_ITERATIONS = 2
 
 def run_benchmarks(quick: bool, device: str) -> dict:
     import magicclay.usd  # noqa: F401  (schema registration before pxr use)
-    from magicclay.api import plan_and_guidance
+    from magicclay.editing import plan_and_guidance
     from magicclay.demo import DEMO_SETTINGS, build_demo_stage, write_target
-    from magicclay.guidance import reference
+    from magicclay.recipes import reference
     from magicclay.hybrid.config import build_config
     from magicclay.hybrid.loop import run
     from magicclay.usd.shading import read_textured_input

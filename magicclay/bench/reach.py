@@ -174,8 +174,8 @@ def run_benchmarks(quick: bool, device: str) -> dict:
     two-way Chamfer and normal angle to the target, input against result, and their ratios;
     the same in the edit's views), with its optimisation time. Quick: 50 iterations."""
     import magicclay.usd  # noqa: F401  (schema registration before pxr use)
-    from magicclay.api import plan_and_guidance
-    from magicclay.guidance import reference
+    from magicclay.editing import plan_and_guidance
+    from magicclay.recipes import reference
     from magicclay.hybrid.config import build_config
     from magicclay.hybrid.loop import run
     from magicclay.usd.shading import read_textured_input

@@ -1,5 +1,5 @@
-"""The interfaces of guidance: `Guidance`, what the hybrid loop talks to, and `GuidanceRecipe`,
-what `magicclay.edit` takes and builds a `Guidance` from once the edit is planned.
+"""The interface of guidance: `Guidance`, what the hybrid loop talks to (`magicclay.recipes`
+builds one from a file or a prompt once the edit is planned).
 
 A guidance turns a batch of differentiable renders into a scalar loss. The loop never
 knows whether that loss came from a diffusion model (`sds`) or from target renders
@@ -14,13 +14,7 @@ from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 from torch import Tensor
 
 if TYPE_CHECKING:
-    import numpy as np
-    import torch
-
-    from magicclay.hybrid.config import EditConfig
-    from magicclay.hybrid.region import EditPlan
     from magicclay.render.camera import Cameras
-    from magicclay.usd.read import EditInput
 
 # The renders' key of the per-pixel mask an edit passes with them (`Guidance`).
 GUIDANCE_MASK = "guidance_mask"
@@ -66,41 +60,6 @@ class Guidance(Protocol):
         ...
 
     def load_state_dict(self, state: dict[str, Any]) -> None: ...
-
-
-@dataclass(frozen=True)
-class GuidanceSetup:
-    """What a recipe builds its guidance for: the planned edit (`plan.frame.normalization` maps
-    the prim's local space into the frame the renders see; `plan.context` is the kept geometry
-    around a cropped edit), the run's device and settings (`config.seed`, `config.sds_low`, ...),
-    and the input (None for `generate`'s primitive)."""
-
-    plan: EditPlan
-    device: torch.device
-    config: EditConfig
-    edit_input: EditInput | None
-
-
-@runtime_checkable
-class GuidanceRecipe(Protocol):
-    """What `magicclay.edit` takes: a description of the guidance that can build it for a planned edit.
-
-    `describe()` is JSON-serialisable; it goes into the edit's provenance and keys its checkpoint.
-    `target_points(edit_input)` returns the (N, 3) points of the prim-local target shape that
-    should take part in framing the edit (world space when `edit_input` is None), or None.
-    `build(setup)` loads what it needs and returns the loop's guidance. Optionally, a `framing`
-    attribute ("region" or "object") is the framing an `auto` edit takes with this guidance
-    (the bundled shape prior was trained on region-framed views); without one, `auto` decides
-    by the selection's size.
-    """
-
-    name: str
-
-    def describe(self) -> dict[str, Any]: ...
-
-    def target_points(self, edit_input: EditInput | None) -> np.ndarray | None: ...
-
-    def build(self, setup: GuidanceSetup) -> Guidance | tuple[Guidance, Guidance]: ...
 
 
 def distinct_guidances(guidance: Guidance | tuple[Guidance, Guidance] | None) -> list[Guidance]:

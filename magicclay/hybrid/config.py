@@ -20,9 +20,9 @@ from typing import Any
 from magicclay.errors import InputError
 from magicclay.field.hashgrid import HashGridConfig
 from magicclay.field.sdf import FieldConfig
-from magicclay.guidance.score_distillation import HIGH_RES, LOW_RES_SDF, SDSConfig
 from magicclay.mesh.quality import out_of_bounds
 from magicclay.mesh.roar import RoarConfig
+from magicclay.settings import HIGH_RES, LOW_RES_SDF, SDSConfig
 
 
 @dataclass

@@ -13,15 +13,18 @@ from magicclay.atomic import check_writable_file, check_writable_folder
 from magicclay.errors import InputError
 from magicclay.usd.history import check_layer_suffix, has_opinions_on, history_folder
 from magicclay.usd.read import read_edit_input
-from magicclay.usd.selection import author_selection, faces_from_points
-from magicclay.usd.stage import export_layer, open_layer, open_stage
+from magicclay.usd.selection import author_selection, faces_from_points, faces_in_sphere, read_selection
+from magicclay.usd.stage import export_layer, find_mesh, open_layer, open_stage
 
 SELECTION_LAYER_PATTERN = re.compile(r"selection-(\d{4})\.usda$")
 
 
 def select_faces(stage_path: Path, prim_path: str | None, faces: np.ndarray | None = None,
-                 points: np.ndarray | None = None, layer_path: Path | None = None) -> tuple[Path, str, int]:
-    """Author the selection of `faces` (or of the faces spanned by `points`); returns (layer, prim, count).
+                 points: np.ndarray | None = None, layer_path: Path | None = None, *,
+                 sphere: tuple[float, float, float, float] | None = None, from_subset: str | None = None) -> tuple[Path, str, int]:
+    """Author the selection of `faces`, of the faces spanned by `points`, of the faces whose
+    centroid lies inside `sphere` (x, y, z, radius in the mesh's local space) or of the faces of
+    the GeomSubset `from_subset`; returns (layer, prim, count).
 
     Target layer: `layer_path` if given; the root layer when it defines the mesh itself (a plain
     asset file); otherwise a new `<stem>.magicclay/selection-NNNN.usda` at the strongest sublayer
@@ -29,13 +32,8 @@ def select_faces(stage_path: Path, prim_path: str | None, faces: np.ndarray | No
     """
     stage = open_stage(stage_path)
     edit_input = read_edit_input(stage, prim_path, require_selection=False)
-    num_faces, num_points = len(edit_input.counts), len(edit_input.points)
-    if points is not None:
-        _check_range(points, num_points, "--points", "points")
-        mask = np.zeros(num_points, dtype=bool)
-        mask[points] = True
-        faces = np.flatnonzero(faces_from_points(mask, edit_input.counts, edit_input.indices))
-    _check_range(faces, num_faces, "--faces", "faces")
+    faces = _chosen_faces(stage, edit_input, faces, points, sphere, from_subset)
+    _check_range(faces, len(edit_input.counts), "--faces", "faces")
     if faces.size == 0:
         raise InputError(f"{edit_input.prim_path}: the selection is empty")
     root = stage.GetRootLayer()
@@ -61,6 +59,22 @@ def select_faces(stage_path: Path, prim_path: str | None, faces: np.ndarray | No
         root.subLayerPaths = [relative if p == target.identifier else p for p in root.subLayerPaths]
     export_layer(root, root_path, comment="magicclay-usd select")
     return final_path, edit_input.prim_path, int(faces.size)
+
+
+def _chosen_faces(stage: Usd.Stage, edit_input, faces, points, sphere, from_subset) -> np.ndarray:
+    """The face indices that one of `select_faces`'s ways of choosing names."""
+    counts, indices = edit_input.counts, edit_input.indices
+    if points is not None:
+        _check_range(points, len(edit_input.points), "--points", "points")
+        mask = np.zeros(len(edit_input.points), dtype=bool)
+        mask[points] = True
+        return np.flatnonzero(faces_from_points(mask, counts, indices))
+    if sphere is not None:
+        return faces_in_sphere(edit_input.points, counts, indices, np.array(sphere[:3]), sphere[3])
+    if from_subset is not None:
+        mesh = find_mesh(stage, edit_input.prim_path)
+        return np.flatnonzero(read_selection(mesh, from_subset, counts, indices, len(edit_input.points)))
+    return faces
 
 
 def _check_range(values: np.ndarray, limit: int, option: str, noun: str) -> None:

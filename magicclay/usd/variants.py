@@ -142,6 +142,20 @@ def collect_candidates(output: Path, candidates: list[Candidate], prim_path: str
     return CollectResult(stage_path=output, model_path=str(model_path), mesh_path=mesh_path, variants=[c.variant_name for c in candidates])
 
 
+def collect_wedge(output: Path, candidates: Path, prim: str | None = None) -> tuple[CollectResult, Path, list[str]]:
+    """The wedge candidates in the folder `candidates` (seed-N.usda, seed-N.json, seed-N/) as one
+    variant set in the stage `output`, best quality first, and their contact sheet beside it:
+    (the collected stage, the sheet, warnings)."""
+    found, skipped = find_candidates(candidates)
+    found = rank_by_quality(found)
+    sheet = contact_sheet_path(output)
+    with temporary_path(sheet) as staged:  # drawn before the stage is written, moved in after it
+        warnings = skipped + write_contact_sheet(staged, found)
+        result = collect_candidates(output, found, prim, notes={"contact_sheet": sheet.name, "skipped": skipped})
+        replace_file(staged, sheet)
+    return result, sheet, warnings
+
+
 def _author_variants(output: Path, first: Usd.Stage, candidates: list[Candidate], model_path: Sdf.Path, notes: dict) -> Sdf.Layer:
     layer = Sdf.Layer.CreateAnonymous(output.name)
     copy_stage_metadata(first, layer)

@@ -30,7 +30,7 @@ from pxr import Usd, UsdGeom
 
 from magicclay.api import edit, generate
 from magicclay.demo import DEMO_RESOLUTION, build_demo_stage, head_change
-from magicclay.guidance import sds
+from magicclay.recipes import sds
 from magicclay.guidance.shape_prior import bundled_prior, trained_framing
 from magicclay.hybrid.config import build_config
 from magicclay.usd.read import triangulate

@@ -27,7 +27,8 @@ from samples import picture, sample
 from train import IMAGE_SIZE, RENDER_RESOLUTION, region_frame, region_views
 
 from magicclay.demo import bundled_spot, head_faces, spot_with_horn
-from magicclay.guidance.score_distillation import LOW_RES_SDF, SDSGuidance, embed_prompt, load_diffusion_model, sds_config
+from magicclay.guidance.score_distillation import SDSGuidance, embed_prompt, load_diffusion_model
+from magicclay.settings import LOW_RES_SDF, sds_config
 from magicclay.hybrid.losses import downsample
 from magicclay.hybrid.renders import kept_pixels
 from magicclay.mesh.surface import SurfaceMesh, frozen_from_selection

@@ -35,7 +35,8 @@ from train import IMAGE_SIZE, framed_views, region_frame, region_views
 
 from magicclay.demo import DEMO_RESOLUTION, build_demo_stage, head_change, spot_with_horn
 from magicclay.guidance.protocol import GUIDANCE_MASK, GuidanceOutput
-from magicclay.guidance.score_distillation import LOW_RES_SDF, load_diffusion_model, normal_images, sds_target_loss
+from magicclay.guidance.score_distillation import load_diffusion_model, normal_images, sds_target_loss
+from magicclay.settings import LOW_RES_SDF
 from magicclay.hybrid.config import CameraConfig, apply_overrides, build_config
 from magicclay.hybrid.losses import downsample
 from magicclay.hybrid.loop import run

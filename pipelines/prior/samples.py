@@ -13,7 +13,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from magicclay.guidance.score_distillation import LOW_RES_SDF, embed_prompt, load_diffusion_model
+from magicclay.guidance.score_distillation import embed_prompt, load_diffusion_model
+from magicclay.settings import LOW_RES_SDF
 from magicclay.guidance.shape_prior import concepts
 from magicclay.preview import write_png
 

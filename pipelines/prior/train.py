@@ -26,7 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import regions  # noqa: E402
 import shapes  # noqa: E402
 
-from magicclay.guidance.score_distillation import PROMPT_TOKENS, VIEW_NAMES, SDSConfig, normal_images, view_indices  # noqa: E402
+from magicclay.guidance.score_distillation import PROMPT_TOKENS, VIEW_NAMES, normal_images, view_indices  # noqa: E402
 from magicclay.hybrid.config import EditConfig, RegionConfig, RenderConfig  # noqa: E402
 from magicclay.hybrid.loop import camera_rig  # noqa: E402
 from magicclay.hybrid.normalize import NORMALIZED_RADIUS  # noqa: E402
@@ -34,6 +34,7 @@ from magicclay.hybrid.region import frame_edit  # noqa: E402
 from magicclay.mesh.surface import SurfaceMesh  # noqa: E402
 from magicclay.render.camera import CameraRanges, sample_cameras  # noqa: E402
 from magicclay.render.mesh_renderer import render_mesh  # noqa: E402
+from magicclay.settings import SDSConfig  # noqa: E402
 
 PIPELINE_CLASS = "MagicClayShapePrior"
 IMAGE_SIZE = 32  # the model's sample size: renders are area-downsampled to it

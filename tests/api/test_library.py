@@ -17,7 +17,7 @@ from pxr import Usd
 
 import magicclay
 from magicclay.errors import InputError, Interrupted, OptimizationError
-from magicclay.guidance import from_name, reference, registered
+from magicclay.recipes import from_name, reference, registered
 from magicclay.usd.history import list_edits
 from tests.conftest import REPO_ROOT
 from tests.hybrid.helpers import TINY_SETTINGS, CancelAt, settings_toml, tiny_config
@@ -145,16 +145,16 @@ def test_a_host_stage_with_unsaved_changes_is_refused(spot):
 def test_an_edit_opens_and_reads_its_stage_once(spot, monkeypatch):
     """One open of the stage, one read of the mesh (texture included) under the lock; the
     written result is checked on the composed stage that is saved."""
-    import magicclay.api
+    import magicclay.editing
 
     stage_path, target, _ = spot
     opened, read = [], []
     open_stage = Usd.Stage.Open
-    read_textured_input = magicclay.api.read_textured_input
+    read_textured_input = magicclay.editing.read_textured_input
     # Files only: the edit layer composed over the root in memory is opened from an Sdf.Layer.
     monkeypatch.setattr(Usd.Stage, "Open", lambda *args, **kw: (isinstance(args[0], str) and opened.append(args[0]))
                         or open_stage(*args, **kw))
-    monkeypatch.setattr(magicclay.api, "read_textured_input",
+    monkeypatch.setattr(magicclay.editing, "read_textured_input",
                         lambda *args, **kw: read.append(args[1]) or read_textured_input(*args, **kw))
     texels = _count_calls(monkeypatch, "stored_texels")
     report = magicclay.edit(stage_path, reference(target), config=tiny_config())
@@ -198,7 +198,7 @@ stage = Usd.Stage.Open(sys.argv[1])
 assert UsdGeom.Mesh(stage.GetPrimAtPath("/Spot/Mesh"))
 import magicclay
 from magicclay.hybrid.config import load_config
-report = magicclay.edit(sys.argv[1], magicclay.guidance.reference(sys.argv[2]), config=load_config(sys.argv[3]))
+report = magicclay.edit(sys.argv[1], magicclay.recipes.reference(sys.argv[2]), config=load_config(sys.argv[3]))
 print(report.edit_id)
 """
 
@@ -229,7 +229,7 @@ def test_a_checkpoint_belongs_to_one_mesh_wherever_its_stage_lies(tmp_path):
     this one's checkpoint, and the same stage copied elsewhere (a farm's job attachments) may."""
     import shutil
 
-    from magicclay.api import _run_key
+    from magicclay.editing import _run_key
     from magicclay.usd.read import read_edit_input
     from tests.usd.helpers import spot_stage
 

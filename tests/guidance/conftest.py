@@ -17,13 +17,15 @@ def tiny_if(tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def sd_model(tiny_sd):
-    from magicclay.guidance.score_distillation import LOW_RES_SDF, load_diffusion_model
+    from magicclay.guidance.score_distillation import load_diffusion_model
+    from magicclay.settings import LOW_RES_SDF
 
     return load_diffusion_model(tiny_sd, "cpu", LOW_RES_SDF)
 
 
 @pytest.fixture(scope="session")
 def if_model(tiny_if):
-    from magicclay.guidance.score_distillation import LOW_RES_SDF, load_diffusion_model
+    from magicclay.guidance.score_distillation import load_diffusion_model
+    from magicclay.settings import LOW_RES_SDF
 
     return load_diffusion_model(tiny_if, "cpu", LOW_RES_SDF)

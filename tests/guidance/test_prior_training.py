@@ -15,7 +15,8 @@ import pytest
 import torch
 import trimesh
 
-from magicclay.guidance.score_distillation import LOW_RES_SDF, load_diffusion_model
+from magicclay.guidance.score_distillation import load_diffusion_model
+from magicclay.settings import LOW_RES_SDF
 from magicclay.guidance.shape_prior import bundled_prior, trained_framing
 from tests.conftest import REPO_ROOT
 

@@ -11,10 +11,11 @@ import torch
 
 from magicclay.cli import main
 from magicclay.errors import InputError
-from magicclay.guidance import sds
-from magicclay.guidance.score_distillation import (LOW_RES_SDF, PromptEmbeddings, load_diffusion_model,
-                                                   load_prompt_embeddings, save_prompt_embeddings, sds_pair)
+from magicclay.guidance.score_distillation import (PromptEmbeddings, load_diffusion_model, load_prompt_embeddings,
+                                                   save_prompt_embeddings, sds_pair)
+from magicclay.recipes import sds
 from magicclay.render.camera import orbit_cameras
+from magicclay.settings import LOW_RES_SDF
 
 PROMPT = "a cow with a horn"
 

@@ -13,7 +13,8 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from magicclay.errors import InputError
-from magicclay.guidance.score_distillation import LOW_RES_SDF, SDSGuidance, load_diffusion_model
+from magicclay.guidance.score_distillation import SDSGuidance, load_diffusion_model
+from magicclay.settings import LOW_RES_SDF
 from magicclay.render.camera import orbit_cameras
 from tests.conftest import REPO_ROOT
 

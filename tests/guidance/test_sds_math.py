@@ -11,20 +11,17 @@ from magicclay.errors import InputError
 from magicclay.guidance.score_distillation import (
     BACK,
     FRONT,
-    HIGH_RES,
-    LOW_RES_SDF,
     OVERHEAD,
     SIDE,
-    SDSConfig,
     classifier_free_guidance,
     epsilon_from_prediction,
     max_step_fraction,
-    sds_config,
     sds_target_loss,
     sds_weight,
     timestep_bounds,
     view_indices,
 )
+from magicclay.settings import HIGH_RES, LOW_RES_SDF, SDSConfig, sds_config
 
 TRAIN_STEPS = 1000
 

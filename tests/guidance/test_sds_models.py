@@ -9,8 +9,10 @@ import pytest
 import torch
 
 from magicclay.errors import InputError
-from magicclay.guidance import HIGH_RES, LOW_RES_SDF, Guidance, SDSGuidance, from_name, sds_pair
-from magicclay.guidance.score_distillation import DEEPFLOYD_IF, PICKLE_SUFFIXES, STABLE_DIFFUSION, SDSConfig, detect_backbone
+from magicclay.guidance import Guidance, SDSGuidance, sds_pair
+from magicclay.guidance.score_distillation import DEEPFLOYD_IF, PICKLE_SUFFIXES, STABLE_DIFFUSION, detect_backbone
+from magicclay.recipes import from_name
+from magicclay.settings import HIGH_RES, LOW_RES_SDF, SDSConfig
 from tests.guidance.tiny_models import write_tiny_deepfloyd_if
 from magicclay.render.camera import orbit_cameras
 

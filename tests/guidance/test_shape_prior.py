@@ -8,8 +8,9 @@ import torch
 import trimesh
 
 from magicclay.guidance.score_distillation import (
-    LOW_RES_SDF, SHAPE_PRIOR, SDSConfig, SDSGuidance, load_diffusion_model, normal_images, sds_weight,
+    SHAPE_PRIOR, SDSGuidance, load_diffusion_model, normal_images, sds_weight,
 )
+from magicclay.settings import LOW_RES_SDF, SDSConfig
 from magicclay.guidance.shape_prior import bundled_prior, concepts, default_notice
 from magicclay.render.camera import orbit_cameras
 from magicclay.render.mesh_renderer import render_mesh

@@ -53,7 +53,7 @@ def test_auto_takes_the_guidance_framing_unless_told_otherwise():
 
 
 def test_the_bundled_prior_names_the_framing_it_was_trained_in(tmp_path):
-    from magicclay.guidance import sds
+    from magicclay.recipes import sds
     from magicclay.guidance.shape_prior import bundled_prior, trained_framing
 
     assert sds(None, "a horn on top").framing == trained_framing(bundled_prior())

@@ -1,9 +1,12 @@
-"""Guidance as `magicclay.edit` takes it: the built-in recipes (`reference`, `sds`), ready
-guidance objects, and backends a studio registers under the `magicclay.guidance` entry points.
+"""Guidance as `magicclay.edit` takes it: the recipe protocol, the built-in recipes (`reference`,
+`sds`), ready guidance objects, and backends a studio registers under the `magicclay.guidance`
+entry points.
 
-A recipe is built only once the edit is planned (a reference is drawn in the edit's frame and
-cropped with it; a diffusion model is loaded on the run's device), so the planning and
-rendering code it needs is imported when it builds.
+A recipe turns a file or a prompt and the planned edit into the loop's guidance, so it lives above
+both: it reads reference meshes through `magicclay.usd` and crops them with `magicclay.hybrid`,
+while `magicclay.guidance` sees only renders and cameras. It is built only once the edit is planned
+(a reference is drawn in the edit's frame and cropped with it; a diffusion model is loaded on the
+run's device), so the planning and rendering code it needs is imported when it builds.
 """
 
 from __future__ import annotations
@@ -12,16 +15,58 @@ import logging
 from dataclasses import dataclass, field
 from importlib.metadata import entry_points
 from pathlib import Path
-from typing import Any, Callable
+from typing import TYPE_CHECKING, Any, Callable, Protocol, runtime_checkable
 
 import numpy as np
 
 from magicclay.errors import InputError
-from magicclay.guidance.protocol import Guidance, GuidanceRecipe, GuidanceSetup, distinct_guidances
+from magicclay.guidance.protocol import Guidance, distinct_guidances
+
+if TYPE_CHECKING:
+    import torch
+
+    from magicclay.hybrid.config import EditConfig
+    from magicclay.hybrid.region import EditPlan
+    from magicclay.usd.read import EditInput
 
 ENTRY_POINT_GROUP = "magicclay.guidance"
 # The reference's image loss: normals and silhouettes (colour is the appearance field's own business).
 REFERENCE_WEIGHTS = {"normal": 1.0, "opacity": 1.0}
+
+
+@dataclass(frozen=True)
+class GuidanceSetup:
+    """What a recipe builds its guidance for: the planned edit (`plan.frame.normalization` maps
+    the prim's local space into the frame the renders see; `plan.context` is the kept geometry
+    around a cropped edit), the run's device and settings (`config.seed`, `config.sds_low`, ...),
+    and the input (None for `generate`'s primitive)."""
+
+    plan: EditPlan
+    device: torch.device
+    config: EditConfig
+    edit_input: EditInput | None
+
+
+@runtime_checkable
+class GuidanceRecipe(Protocol):
+    """What `magicclay.edit` takes: a description of the guidance that can build it for a planned edit.
+
+    `describe()` is JSON-serialisable; it goes into the edit's provenance and keys its checkpoint.
+    `target_points(edit_input)` returns the (N, 3) points of the prim-local target shape that
+    should take part in framing the edit (world space when `edit_input` is None), or None.
+    `build(setup)` loads what it needs and returns the loop's guidance. Optionally, a `framing`
+    attribute ("region" or "object") is the framing an `auto` edit takes with this guidance
+    (the bundled shape prior was trained on region-framed views); without one, `auto` decides
+    by the selection's size.
+    """
+
+    name: str
+
+    def describe(self) -> dict[str, Any]: ...
+
+    def target_points(self, edit_input: EditInput | None) -> np.ndarray | None: ...
+
+    def build(self, setup: GuidanceSetup) -> Guidance | tuple[Guidance, Guidance]: ...
 
 
 def reference(path: str | Path, *, noise_sigma: float = 0.0, weights: dict[str, float] | None = None,
@@ -175,7 +220,7 @@ def as_recipe(guidance) -> GuidanceRecipe:
         return ReadyGuidance(guidance)
     if isinstance(guidance, GuidanceRecipe):
         return guidance
-    raise InputError(f"guidance {guidance!r}: expected a recipe (magicclay.guidance.reference, .sds, .from_name) "
+    raise InputError(f"guidance {guidance!r}: expected a recipe (magicclay.recipes.reference, .sds, .from_name) "
                      "or a Guidance object")
 
 
@@ -209,3 +254,19 @@ def from_name(name: str, **options: Any) -> GuidanceRecipe:
     except TypeError as error:  # an option the constructor does not take
         raise InputError(f"--guidance {name}: {error}") from None
     return as_recipe(made)
+
+
+def write_prompt_embeddings(out: str | Path, prompt: str, *, negative_prompt: str = "", model: str | Path | None = None,
+                            device: str = "auto") -> tuple[Path, str]:
+    """`prompt` embedded once by the text encoder of the diffusers folder `model` (None: the bundled
+    shape prior) and written to `out`, for `sds(model, embeddings=out)`, whose edits then never load
+    the encoder; returns (the model's folder, its backbone)."""
+    from magicclay.guidance.score_distillation import embed_prompt, load_diffusion_model, save_prompt_embeddings
+    from magicclay.guidance.shape_prior import bundled_prior
+    from magicclay.hybrid.loop import resolve_device
+    from magicclay.settings import LOW_RES_SDF
+
+    folder = Path(model) if model is not None else bundled_prior()
+    loaded = load_diffusion_model(folder, resolve_device(device), LOW_RES_SDF, denoiser=False)
+    save_prompt_embeddings(out, embed_prompt(loaded, prompt, negative_prompt), loaded.backbone)
+    return folder, loaded.backbone
