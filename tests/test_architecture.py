@@ -1,5 +1,6 @@
 """The layers' rules (docs/architecture.md), held to the code:
 
+- the layer picture's arrows are the code's imports (those into the base row left out);
 - the import table is the code's: for every unit (a subpackage, or a top-level module) the
   magicclay units it imports at load and those it imports only when a function runs (imports
   under `if TYPE_CHECKING:` are left out of the table, and only there);
@@ -81,6 +82,25 @@ def test_the_import_table_matches_the_code():
     for unit in units:
         at_load, lazy = code.get(unit, (set(), set()))
         assert documented.get(unit) == (at_load, lazy), f"{unit}: the code imports {sorted(at_load)} at load, {sorted(lazy)} when called"
+
+
+# The base row of docs/architecture.md's picture: any unit may import these, and they import only each other.
+BASE = {"errors", "threads", "timing", "atomic", "settings"}
+ARROW = re.compile(r"^\s*(\w+)(?:\[.*?\])?\s*(-->|-\.->)\s*(\w+)(?:\[.*?\])?\s*$")
+
+
+def documented_arrows() -> set[tuple[str, str, bool]]:
+    """(unit, unit it imports, at load) of every arrow of the picture (solid at load, dotted when called)."""
+    text = (REPO_ROOT / "docs" / "architecture.md").read_text()
+    picture = text.split("```mermaid\n", 1)[1].split("```", 1)[0]
+    return {(m.group(1), m.group(3), m.group(2) == "-->") for line in picture.splitlines() if (m := ARROW.match(line))}
+
+
+def test_the_layer_picture_has_the_codes_arrows():
+    code = {(unit, target, at_load) for unit, (load, lazy) in code_imports().items()
+            for at_load, targets in ((True, load), (False, lazy)) for target in targets}
+    assert documented_arrows() == {arrow for arrow in code if arrow[1] not in BASE}
+    assert not {arrow for arrow in code if arrow[0] in BASE and arrow[1] not in BASE}, "the base row imports only itself"
 
 
 def module_imports() -> dict[str, set[str]]:

@@ -30,7 +30,7 @@ degrees):
   non_finite_points: editable vertices that are not finite.
 
 `MeshQuality.faces` names, per figure, the source triangles of the faces it flags, so a refusal
-can say where (`magicclay.api` turns them into the input's polygons).
+can say where (`magicclay.editing` turns them into the input's polygons).
 
 Texture figures (charts per 1000 faces, texel-density ratio) come from the bake
 (`magicclay.usd.bake`). Everything is O(F) tensor passes plus a uniform-grid broad phase.
