@@ -54,6 +54,9 @@ def code_imports() -> dict[str, tuple[set[str], set[str]]]:
             if id(node) in hidden:
                 continue
             modules = [node.module] if isinstance(node, ast.ImportFrom) and node.level == 0 and node.module else []
+            if modules == ["magicclay"]:  # `from magicclay import api` imports the unit api
+                modules = [f"magicclay.{alias.name}" for alias in node.names if (PACKAGE / alias.name).exists()
+                           or (PACKAGE / f"{alias.name}.py").exists()]
             modules += [alias.name for alias in node.names] if isinstance(node, ast.Import) else []
             for module in modules:
                 parts = module.split(".")
