@@ -57,7 +57,7 @@ def _run_select(args) -> int:
 
     faces = api.parse_index_list(args.faces, "--faces") if args.faces else None
     points = api.parse_index_list(args.points, "--points") if args.points else None
-    sphere = _floats(args.sphere, 4, "--sphere") if args.sphere else None
+    sphere = tuple(_floats(args.sphere, 4, "--sphere")) if args.sphere else None
     layer, prim, count = api.select_faces(args.stage, args.prim, faces=faces, points=points, layer_path=args.layer,
                                           sphere=sphere, from_subset=args.from_subset)
     print(f"selected {count} faces of {prim} in {layer}")

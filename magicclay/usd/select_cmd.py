@@ -12,7 +12,7 @@ from pxr import Sdf, Usd
 from magicclay.atomic import check_writable_file, check_writable_folder
 from magicclay.errors import InputError
 from magicclay.usd.history import check_layer_suffix, has_opinions_on, history_folder
-from magicclay.usd.read import read_edit_input
+from magicclay.usd.read import EditInput, read_edit_input
 from magicclay.usd.selection import author_selection, faces_from_points, faces_in_sphere, read_selection
 from magicclay.usd.stage import export_layer, find_mesh, open_layer, open_stage
 
@@ -61,7 +61,8 @@ def select_faces(stage_path: Path, prim_path: str | None, faces: np.ndarray | No
     return final_path, edit_input.prim_path, int(faces.size)
 
 
-def _chosen_faces(stage: Usd.Stage, edit_input, faces, points, sphere, from_subset) -> np.ndarray:
+def _chosen_faces(stage: Usd.Stage, edit_input: EditInput, faces: np.ndarray | None, points: np.ndarray | None,
+                  sphere: tuple[float, float, float, float] | None, from_subset: str | None) -> np.ndarray:
     """The face indices that one of `select_faces`'s ways of choosing names."""
     counts, indices = edit_input.counts, edit_input.indices
     if points is not None:
