@@ -15,7 +15,7 @@ from typing import Callable
 import torch
 from torch import Tensor
 
-from magicclay.field.sdf import FieldConfig, SDFField, SDFNetwork, SDFOf
+from magicclay.field.sdf import FieldConfig, SDFField, SDFNetwork, SDFOf, field_adam
 from magicclay.field.winding import DEFAULT_BETA, cluster_faces, unsigned_distance, winding_number
 
 ADAM_BETAS = (0.9, 0.99)
@@ -155,10 +155,10 @@ def fit_sdf_network(vertices: Tensor, faces: Tensor, config: FitConfig = FitConf
     vertices = vertices.float()
     points, targets = mesh_sdf_samples(vertices, faces, config, generator, sign_faces)
     network = SDFNetwork(config.field).to(vertices.device)
-    optimizer = torch.optim.Adam(
+    optimizer = field_adam(
         [{"params": network.grid_parameters(), "lr": config.grid_lr},
          {"params": network.mlp_parameters(), "lr": config.mlp_lr}],
-        betas=ADAM_BETAS, eps=ADAM_EPS)
+        ADAM_BETAS, ADAM_EPS)
     losses = torch.empty(config.steps)
     for step in range(config.steps):
         pick = torch.randint(points.shape[0], (config.pool_batch,), generator=generator, device=points.device)

@@ -19,7 +19,7 @@ from scipy.spatial import cKDTree
 from magicclay.errors import Interrupted, OptimizationError
 from magicclay.field.fit import FitConfig, fit_sdf, sample_barycentrics
 from magicclay.field.hashgrid import HashGridConfig
-from magicclay.field.sdf import FieldConfig, ResidualWeight, SDFField, SDFNetwork, SDFOf
+from magicclay.field.sdf import FieldConfig, ResidualWeight, SDFField, SDFNetwork, SDFOf, field_adam
 from magicclay.guidance.protocol import GUIDANCE_MASK, Guidance, distinct_guidances
 from magicclay.hybrid import losses
 from magicclay.hybrid.cage import CageState, limit_surface
@@ -214,7 +214,7 @@ def _optimised_state(mesh: SurfaceMesh, field_: SDFField, config: EditConfig, ge
     field_.residual_weight = soft_selection(mesh, config)
     groups = field_.param_groups(config.sdf_optim.grid_lr, config.sdf_optim.mlp_lr,
                                   config.sdf_optim.variance_lr)
-    optimizer = torch.optim.Adam(groups, betas=config.sdf_optim.betas, eps=config.sdf_optim.eps)
+    optimizer = field_adam(groups, config.sdf_optim.betas, config.sdf_optim.eps)
     return _State(init_state(mesh), field_, optimizer, generator, 0, LossHistory())
 
 
@@ -268,9 +268,9 @@ def fit_colors(field_: SDFField, points: torch.Tensor, colors: torch.Tensor, con
     """Fit the field's colour (residual grid + RGB head) to colors (N,3) at points (N,3). The
     residual's SDF output layer is still zero, so the SDF does not move."""
     residual = field_.residual
-    optimizer = torch.optim.Adam([{"params": residual.grid_parameters(), "lr": config.sdf_optim.grid_lr},
-                                  {"params": list(residual.rgb_head.parameters()), "lr": config.sdf_optim.mlp_lr}],
-                                 betas=config.sdf_optim.betas, eps=config.sdf_optim.eps)
+    optimizer = field_adam([{"params": residual.grid_parameters(), "lr": config.sdf_optim.grid_lr},
+                            {"params": list(residual.rgb_head.parameters()), "lr": config.sdf_optim.mlp_lr}],
+                           config.sdf_optim.betas, config.sdf_optim.eps)
     steps = config.sdf.color_fit_steps
     for step in range(steps):
         pick = torch.randint(len(points), (min(COLOR_FIT_BATCH, len(points)),), generator=generator, device=points.device)

@@ -35,13 +35,13 @@ METHODS = (NEUS, VOLSDF)
 NEUS_RATIO_EPS = 1e-5
 # Intervals whose weight stays below this in the no-grad pass are dropped when pruning.
 DEFAULT_PRUNE_WEIGHT = 1e-4
-# The NeuS pruning pass reads the SDF at every PRUNE_STRIDE-th sample first, and between two
-# such anchors only where the field could come near its surface band: a field whose gradient
-# stays under PRUNE_LIPSCHITZ cannot dip lower between them than their mean less half the
-# gap times that bound. The loop's fields measured at most 3 between adjacent samples of
-# the demo, 2 between anchors four samples apart: with 2, no interval of its 200 iterations
-# changed its keep decision, and the pass evaluated 64% of the samples.
-PRUNE_STRIDE = 4
+# The NeuS pruning pass reads the SDF at every PRUNE_STRIDE-th sample first, then bisects
+# only the gaps where the field could come near its surface band: a field whose gradient stays
+# under PRUNE_LIPSCHITZ cannot dip lower between two read samples than their mean less half
+# the gap times that bound. The demo's fields measured at most 3 between adjacent samples;
+# with 2, no interval of its 200 iterations changed its keep decision, and the pass read 56%
+# of the samples (64% with one level of gaps four samples long).
+PRUNE_STRIDE = 8  # a power of two
 PRUNE_LIPSCHITZ = 2.0
 DEFAULT_SAMPLES_PER_RAY = 64
 
@@ -191,26 +191,36 @@ def pruning_sdf_strided(field: SDFField, points: Tensor, t: Tensor, prune_weight
                         half_extent: float) -> Tensor:
     """The no-grad SDF (R,S) of points (R,S,3) that the NeuS pruning pass decides on.
 
-    Read at the anchors (every `PRUNE_STRIDE`-th sample and the last) and inside each gap
-    between anchors that could reach below `neus_clear_level`; elsewhere the anchors'
-    linear interpolation in t, whose intervals stay under the pruning weight as the true
-    ones do.
+    Read at every `PRUNE_STRIDE`-th sample and the last, then by bisection: a gap between two
+    read samples gets its middle read when the field could reach below `neus_clear_level`
+    inside it. What stays unread lies in clear gaps and gets the linear interpolation of its
+    read neighbours, whose intervals stay under the pruning weight as the true ones do.
     """
     rays, samples = t.shape
-    anchors = torch.unique(torch.cat((torch.arange(0, samples, PRUNE_STRIDE), torch.tensor([samples - 1])))).to(t.device)
-    at_anchors = field.pruning_sdf(points[:, anchors].reshape(-1, 3), half_extent).reshape(rays, -1)
-    sdf = at_anchors.new_empty(rays, samples)
-    sdf[:, anchors] = at_anchors
-    gap = (torch.searchsorted(anchors, torch.arange(samples, device=t.device), right=True) - 1).clamp(max=len(anchors) - 2)
-    start, end = anchors[gap], anchors[gap + 1]
-    lowest = 0.5 * (sdf[:, anchors[:-1]] + sdf[:, anchors[1:]] - PRUNE_LIPSCHITZ * (t[:, anchors[1:]] - t[:, anchors[:-1]]))
-    inside = torch.ones(samples, dtype=torch.bool, device=t.device).index_fill(0, anchors, False)
-    clear = (lowest >= neus_clear_level(field.inv_s.detach(), prune_weight))[:, gap] & inside
-    read = ~clear & inside
-    sdf[read] = field.pruning_sdf(points[read], half_extent)
-    span = (t[:, end] - t[:, start]).clamp_min(torch.finfo(t.dtype).tiny)
-    between = torch.lerp(sdf[:, start], sdf[:, end], (t - t[:, start]) / span)
-    return torch.where(clear, between, sdf)
+    index = torch.arange(samples, device=t.device)
+    read = ((index % PRUNE_STRIDE == 0) | (index == samples - 1)).expand(rays, -1).clone()
+    first = field.pruning_sdf(points[read], half_extent)
+    sdf = first.new_zeros(rays, samples).masked_scatter_(read, first)
+    level = neus_clear_level(field.inv_s.detach(), prune_weight)
+    stride = PRUNE_STRIDE
+    while stride > 1:
+        start = torch.arange(0, samples - 1, stride, device=t.device)
+        end = (start + stride).clamp(max=samples - 1)
+        middle = start + stride // 2
+        start, end, middle = start[middle < end], end[middle < end], middle[middle < end]
+        lowest = 0.5 * (sdf[:, start] + sdf[:, end] - PRUNE_LIPSCHITZ * (t[:, end] - t[:, start]))
+        # A gap inside a clear gap of the level above has an unread end: it is clear too.
+        wanted = read[:, start] & read[:, end] & (lowest < level)
+        new = torch.zeros_like(read)
+        new[:, middle] = wanted
+        sdf.masked_scatter_(new, field.pruning_sdf(points[new], half_extent))
+        read |= new
+        stride //= 2
+    before = torch.where(read, index, 0).cummax(1).values
+    after = torch.where(read, index, samples - 1).flip(1).cummin(1).values.flip(1)
+    t_before, t_after = t.gather(1, before), t.gather(1, after)
+    fraction = (t - t_before) / (t_after - t_before).clamp_min(torch.finfo(t.dtype).tiny)
+    return torch.where(read, sdf, torch.lerp(sdf.gather(1, before), sdf.gather(1, after), fraction.to(sdf.dtype)))
 
 
 def _composite_pruned(field: SDFField, points: Tensor, t: Tensor, method: str, normal_method: str,

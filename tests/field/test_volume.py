@@ -11,7 +11,8 @@ from magicclay.render.camera import orbit_cameras
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from magicclay.render.volume import (NEUS, VOLSDF, MeshGuidedConfig, composite_weights, interval_alpha, neus_clear_level,
+from magicclay.render.volume import (NEUS, PRUNE_STRIDE, VOLSDF, MeshGuidedConfig, composite_weights, interval_alpha,
+                                     neus_clear_level,
                                      pruning_sdf_strided, render_mesh_guided, render_volume)
 
 SPHERE_RADIUS = 0.5
@@ -175,7 +176,7 @@ def test_strided_pruning_keeps_the_intervals_that_every_sample_keeps(cameras, th
     assert keep[0].any() and torch.equal(keep[0], keep[1])
     assert sum(counted) < most_read * t.numel()
     read = strided == full
-    assert read[:, ::4].all()
+    assert read[:, ::PRUNE_STRIDE].all()
 
 
 def test_pruning_sdf_reads_the_bias_from_its_cache(sphere_field):
