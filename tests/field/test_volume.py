@@ -12,8 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from magicclay.render.volume import (NEUS, PRUNE_STRIDE, VOLSDF, MeshGuidedConfig, composite_weights, interval_alpha,
-                                     neus_clear_level,
-                                     pruning_sdf_strided, render_mesh_guided, render_volume)
+                                     neus_clear_level, pruning_sdf_strided, render_mesh_guided, render_volume)
 
 SPHERE_RADIUS = 0.5
 DISTANCE = 2.0
