@@ -162,7 +162,8 @@ def render_volume(field: SDFField, cameras: Cameras, resolution: int | tuple[int
         per_ray, gradient = _composite_all(field, points, t, method, normal_method)
     else:
         half_extent = bound_radius if bound_radius is not None else max(abs(box[0]), abs(box[1]))
-        per_ray, gradient = _composite_pruned(field, points, t, method, normal_method, prune_weight, half_extent)
+        per_ray, gradient, active = _composite_pruned(field, points, t, method, normal_method, prune_weight, half_extent)
+        rows = rows[active]
     images = _to_images(per_ray, rows, (len(cameras), height, width), origins)
     images["sdf_gradient"] = gradient
     return images
@@ -224,7 +225,9 @@ def pruning_sdf_strided(field: SDFField, points: Tensor, t: Tensor, prune_weight
 
 
 def _composite_pruned(field: SDFField, points: Tensor, t: Tensor, method: str, normal_method: str,
-                      prune_weight: float, half_extent: float) -> tuple[dict[str, Tensor], Tensor]:
+                      prune_weight: float, half_extent: float) -> tuple[dict[str, Tensor], Tensor, Tensor]:
+    """(per-ray images of the rays that keep an interval, ∇sdf at the evaluated points, (R,)
+    mask of those rays): a ray that keeps none composites to zero in every image."""
     rays, samples = t.shape
     with torch.no_grad():
         if method == NEUS:
@@ -232,15 +235,17 @@ def _composite_pruned(field: SDFField, points: Tensor, t: Tensor, method: str, n
         else:
             coarse_sdf = field.pruning_sdf(points.reshape(-1, 3), half_extent).reshape(rays, samples)
         keep = composite_weights(interval_alpha(coarse_sdf, t, field.inv_s, method)) > prune_weight
+        active = keep.any(1)
+    keep, coarse_sdf, points, t = keep[active], coarse_sdf[active], points[active], t[active]
     needed = torch.zeros_like(coarse_sdf, dtype=torch.bool)
     needed[:, :-1] |= keep
     needed[:, 1:] |= keep
     sdf_fine, rgb_fine, gradient = field.query(points[needed], method=normal_method)
     sdf = coarse_sdf.to(sdf_fine.dtype).index_put((needed,), sdf_fine)
-    rgb = points.new_zeros(rays, samples, 3, dtype=rgb_fine.dtype).index_put((needed,), rgb_fine)
-    grad_image = points.new_zeros(rays, samples, 3, dtype=gradient.dtype).index_put((needed,), gradient)
+    rgb = points.new_zeros(*t.shape, 3, dtype=rgb_fine.dtype).index_put((needed,), rgb_fine)
+    grad_image = points.new_zeros(*t.shape, 3, dtype=gradient.dtype).index_put((needed,), gradient)
     alpha = torch.where(keep, interval_alpha(sdf, t, field.inv_s, method), 0.0)
-    return _shade(composite_weights(alpha), t, rgb, grad_image), gradient
+    return _shade(composite_weights(alpha), t, rgb, grad_image), gradient, active
 
 
 def render_mesh_guided(field: SDFField, cameras: Cameras, depth: Tensor, mask: Tensor,
