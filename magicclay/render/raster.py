@@ -622,11 +622,10 @@ def texture(tex: Tensor, uv: Tensor, filter_mode: str = "linear", boundary_mode:
     if _use_nvdiffrast(backend, uv):
         return _nvdiffrast().texture(tex.contiguous(), uv.contiguous(), filter_mode=filter_mode,
                                      boundary_mode=boundary_mode)
-    image = tex.permute(0, 3, 1, 2).expand(uv.shape[0], -1, -1, -1)
+    image = tex.permute(0, 3, 1, 2)
     tex_h, tex_w = tex.shape[1:3]
     if boundary_mode == "wrap":
-        # One wrapped texel on each side lets bilinear filtering blend across the seam.
-        image = F.pad(image, (1, 1, 1, 1), mode="circular")
+        image = _wrapped(image)
         scale = torch.tensor([tex_w, tex_h], device=uv.device, dtype=uv.dtype)
         grid = (torch.remainder(uv, 1.0) * scale + 1.0) / (scale + 2.0) * 2.0 - 1.0
         padding = "border"
@@ -634,5 +633,34 @@ def texture(tex: Tensor, uv: Tensor, filter_mode: str = "linear", boundary_mode:
         grid = uv * 2.0 - 1.0
         padding = "border" if boundary_mode == "clamp" else "zeros"
     mode = "bilinear" if filter_mode == "linear" else "nearest"
+    image = image.expand(uv.shape[0], -1, -1, -1)
     out = F.grid_sample(image, grid.to(image.dtype), mode=mode, padding_mode=padding, align_corners=False)
     return out.permute(0, 2, 3, 1)
+
+
+class _LastWrapped:
+    """The last texture padded for "wrap": a loop samples one constant texture every
+    iteration, and padding a 1024² texture costs more than the lookups. It holds that texture,
+    so no other tensor can take its memory while it is the key."""
+
+    source: Tensor | None = None
+    version = -1
+    padded: Tensor | None = None
+
+
+def _same_view(a: Tensor, b: Tensor) -> bool:
+    return (a.data_ptr(), a.shape, a.stride(), a.dtype, a.device) == (b.data_ptr(), b.shape, b.stride(), b.dtype, b.device)
+
+
+def _wrapped(image: Tensor) -> Tensor:
+    """(B, C, H, W) -> (B, C, H + 2, W + 2): one wrapped texel on each side lets bilinear
+    filtering blend across the seam. Reused while the same view of the same memory is
+    unchanged (views share their version counter) and needs no gradient."""
+    last = _LastWrapped
+    constant = not (torch.is_grad_enabled() and image.requires_grad)
+    if constant and last.source is not None and _same_view(last.source, image) and last.version == image._version:
+        return last.padded
+    padded = F.pad(image, (1, 1, 1, 1), mode="circular")
+    if constant:
+        last.source, last.version, last.padded = image, image._version, padded
+    return padded

@@ -282,6 +282,18 @@ def test_texture_wrap_blends_across_the_seam_and_has_gradients():
     assert tex.grad.abs().sum() > 0
 
 
+def test_a_wrapped_texture_sampled_again_sees_its_changes():
+    tex = torch.rand(1, 4, 6, 3)
+    uv = torch.rand(2, 3, 3, 2) * 3 - 1
+    first = texture(tex, uv)
+    assert torch.equal(texture(tex, uv), first)
+    assert torch.equal(texture(tex[0][None], uv), first)  # another view of the same memory
+    tex.mul_(0.5)
+    torch.testing.assert_close(texture(tex, uv), 0.5 * first)
+    fresh = torch.rand(1, 4, 6, 3)
+    torch.testing.assert_close(texture(fresh, uv), texture(fresh.clone(), uv))
+
+
 def test_backend_selection_is_checked():
     pos, tri = _clip_quad((-0.5, -0.5), (0.5, 0.5))
     with pytest.raises(ValueError):
