@@ -35,6 +35,7 @@ closed mesh renders without cracks. No face culling: both orientations rasterize
 from __future__ import annotations
 
 import functools
+from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
@@ -638,14 +639,19 @@ def texture(tex: Tensor, uv: Tensor, filter_mode: str = "linear", boundary_mode:
     return out.permute(0, 2, 3, 1)
 
 
-class _LastWrapped:
-    """The last texture padded for "wrap": a loop samples one constant texture every
-    iteration, and padding a 1024² texture costs more than the lookups. It holds that texture,
-    so no other tensor can take its memory while it is the key."""
+@dataclass
+class _Padding:
+    """A texture padded for "wrap" and what it was padded from. Holding the source means no other
+    tensor can take its memory while it is the key."""
 
     source: Tensor | None = None
-    version = -1
+    version: int = -1
     padded: Tensor | None = None
+
+
+# The last wrapped texture: a loop samples one constant texture every iteration, and padding a
+# 1024² texture costs more than the lookups.
+_LAST_WRAPPED = _Padding()
 
 
 def _same_view(a: Tensor, b: Tensor) -> bool:
@@ -656,7 +662,7 @@ def _wrapped(image: Tensor) -> Tensor:
     """(B, C, H, W) -> (B, C, H + 2, W + 2): one wrapped texel on each side lets bilinear
     filtering blend across the seam. Reused while the same view of the same memory is
     unchanged (views share their version counter) and needs no gradient."""
-    last = _LastWrapped
+    last = _LAST_WRAPPED
     constant = not (torch.is_grad_enabled() and image.requires_grad)
     if constant and last.source is not None and _same_view(last.source, image) and last.version == image._version:
         return last.padded
