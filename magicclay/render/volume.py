@@ -188,7 +188,7 @@ def neus_clear_level(inv_s: Tensor, prune_weight: float) -> Tensor:
     return torch.log(torch.as_tensor(1.0 / room - 1.0)) / inv_s
 
 
-def pruning_sdf_strided(field: SDFField, points: Tensor, t: Tensor, prune_weight: float,
+def pruning_sdf_bisected(field: SDFField, points: Tensor, t: Tensor, prune_weight: float,
                         half_extent: float) -> Tensor:
     """The no-grad SDF (R,S) of points (R,S,3) that the NeuS pruning pass decides on.
 
@@ -231,7 +231,7 @@ def _composite_pruned(field: SDFField, points: Tensor, t: Tensor, method: str, n
     rays, samples = t.shape
     with torch.no_grad():
         if method == NEUS:
-            coarse_sdf = pruning_sdf_strided(field, points, t, prune_weight, half_extent)
+            coarse_sdf = pruning_sdf_bisected(field, points, t, prune_weight, half_extent)
         else:
             coarse_sdf = field.pruning_sdf(points.reshape(-1, 3), half_extent).reshape(rays, samples)
         keep = composite_weights(interval_alpha(coarse_sdf, t, field.inv_s, method)) > prune_weight

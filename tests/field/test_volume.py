@@ -12,7 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from magicclay.render.volume import (NEUS, PRUNE_STRIDE, VOLSDF, MeshGuidedConfig, composite_weights, interval_alpha,
-                                     neus_clear_level, pruning_sdf_strided, render_mesh_guided, render_volume)
+                                     neus_clear_level, pruning_sdf_bisected, render_mesh_guided, render_volume)
 
 SPHERE_RADIUS = 0.5
 DISTANCE = 2.0
@@ -154,7 +154,7 @@ def _stratified_samples(cameras, samples, seed):
 
 # The share of samples read: a soft field's band (s ≈ 20) covers most of these rays.
 @pytest.mark.parametrize("theta, most_read", [(0.3, 1.0), (SHARP_THETA, 0.8)])
-def test_strided_pruning_keeps_the_intervals_that_every_sample_keeps(cameras, theta, most_read):
+def test_bisected_pruning_keeps_the_intervals_that_every_sample_keeps(cameras, theta, most_read):
     # A sphere with a residual whose gradient stays well inside the pass's Lipschitz bound.
     field = SDFField(TINY_GRID, bias=SphereSDF(SPHERE_RADIUS))
     field.neus_theta.data.fill_(theta)
@@ -170,11 +170,11 @@ def test_strided_pruning_keeps_the_intervals_that_every_sample_keeps(cameras, th
     with torch.no_grad():
         full = every_sample(points.reshape(-1, 3), 1.0).reshape(t.shape)
         field.pruning_sdf = counting
-        strided = pruning_sdf_strided(field, points, t, 1e-4, 1.0)
-    keep = [composite_weights(interval_alpha(sdf, t, field.inv_s)) > 1e-4 for sdf in (full, strided)]
+        bisected = pruning_sdf_bisected(field, points, t, 1e-4, 1.0)
+    keep = [composite_weights(interval_alpha(sdf, t, field.inv_s)) > 1e-4 for sdf in (full, bisected)]
     assert keep[0].any() and torch.equal(keep[0], keep[1])
     assert sum(counted) < most_read * t.numel()
-    read = strided == full
+    read = bisected == full
     assert read[:, ::PRUNE_STRIDE].all()
 
 
