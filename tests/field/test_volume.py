@@ -4,13 +4,12 @@ import math
 
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from magicclay.field.hashgrid import HashGridConfig
 from magicclay.field.sdf import FieldConfig, SDFField, SphereSDF
 from magicclay.render.camera import orbit_cameras
-from hypothesis import given, settings
-from hypothesis import strategies as st
-
 from magicclay.render.volume import (NEUS, PRUNE_STRIDE, VOLSDF, MeshGuidedConfig, composite_weights, interval_alpha,
                                      neus_clear_level, pruning_sdf_bisected, render_mesh_guided, render_volume)
 
