@@ -168,11 +168,12 @@ class SDFField(nn.Module):
     and a double backward per query, about a third of the field's cost.
     """
 
-    def __init__(self, config: FieldConfig = FieldConfig(), bias: nn.Module | None = None) -> None:
+    def __init__(self, config: FieldConfig = FieldConfig(), bias: nn.Module | None = None,
+                 neus_init_theta: float = NEUS_INIT_THETA) -> None:
         super().__init__()
         self.residual = SDFNetwork(config, zero_sdf_output=bias is not None)
         self.bias = _frozen(bias) if bias is not None else None
-        self.neus_theta = nn.Parameter(torch.tensor(NEUS_INIT_THETA))
+        self.neus_theta = nn.Parameter(torch.tensor(float(neus_init_theta)))
         self._bias_cache: tuple[float, Tensor] | None = None
         # Optional `ResidualWeight`: where it is 0 the field is the bias, whatever the residual.
         self.residual_weight: ResidualWeight | None = None

@@ -172,9 +172,15 @@ class LossConfig:
 
 @dataclass
 class SDFOptimConfig:
+    """The field's Adam. `neus_init_theta` is the NeuS variance's start (sharpness s = exp(10 θ)):
+    the authors' 0.3 (s ≈ 20). A sharper start makes the volume render cheaper (its pruning keeps
+    fewer samples) but was not adopted for the draft preset (docs/experiments.md, "A sharper
+    NeuS start")."""
+
     grid_lr: float = 1e-2
     mlp_lr: float = 1e-3
     variance_lr: float = 1e-3
+    neus_init_theta: float = 0.3
     betas: tuple[float, float] = (0.9, 0.99)
     eps: float = 1e-15
 

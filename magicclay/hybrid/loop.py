@@ -17,7 +17,7 @@ import torch
 from scipy.spatial import cKDTree
 
 from magicclay.errors import Interrupted, OptimizationError
-from magicclay.field.fit import FitConfig, fit_sdf, sample_barycentrics
+from magicclay.field.fit import FitConfig, fit_sdf_network, sample_barycentrics
 from magicclay.field.hashgrid import HashGridConfig
 from magicclay.field.sdf import FieldConfig, ResidualWeight, SDFField, SDFNetwork, SDFOf, field_adam
 from magicclay.guidance.protocol import GUIDANCE_MASK, Guidance, distinct_guidances
@@ -199,7 +199,8 @@ def _start(plan: EditPlan, config: EditConfig, device, sinks, cancel: Callable[[
     mesh = plan.working
     with clock("sdf_fit"):
         vertices, faces, sign_faces = plan.fit_mesh()
-        field_ = fit_sdf(vertices, faces, fit_config(config), generator, _fit_progress(mesh, sinks, cancel), sign_faces)
+        network, _ = fit_sdf_network(vertices, faces, fit_config(config), generator, _fit_progress(mesh, sinks, cancel), sign_faces)
+        field_ = edit_field(network, config, device)
     if look is not None and config.sdf.color_fit_steps > 0:
         with clock("color_fit"):
             points, colors = look.samples(mesh, config.sdf.color_fit_samples, generator)
@@ -302,9 +303,14 @@ def _resume(path: Path, plan: EditPlan, config: EditConfig, device, guidances: l
 def _start_shell(plan: EditPlan, config: EditConfig, device) -> _State:
     """A state with the right structure for a checkpoint to fill (no SDF fit)."""
     generator = torch.Generator(device=device).manual_seed(config.seed)
-    bias = SDFOf(SDFNetwork(field_config(config))).eval()
-    field_ = SDFField(field_config(config), bias=bias).to(device)
-    return _optimised_state(plan.working, field_, config, generator)
+    return _optimised_state(plan.working, edit_field(SDFNetwork(field_config(config)), config, device), config, generator)
+
+
+def edit_field(network: SDFNetwork, config: EditConfig, device) -> SDFField:
+    """The edit's field: `network` (the input's fitted SDF) as its frozen bias, a zero residual,
+    and the NeuS sharpness at the schedule's start."""
+    bias = SDFOf(network).eval()
+    return SDFField(field_config(config), bias=bias, neus_init_theta=config.sdf_optim.neus_init_theta).to(device)
 
 
 @dataclass
