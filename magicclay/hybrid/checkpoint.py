@@ -15,8 +15,9 @@ from magicclay.errors import InputError
 from magicclay.mesh import SurfaceMesh
 
 # 2: the guidance's own state (an SDS generator) is saved too. 3: the NeuS variance has its own
-# optimizer group (`sdf_optim.variance_lr`).
-FORMAT_VERSION = 3
+# optimizer group (`sdf_optim.variance_lr`). 4: the mesh carries its vertices' rest positions
+# (the Laplacian term's).
+FORMAT_VERSION = 4
 
 
 def _mesh_state(mesh: SurfaceMesh) -> dict:

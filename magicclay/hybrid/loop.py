@@ -94,6 +94,12 @@ class _State:
         return self.system
 
 
+# Vertex columns of the Laplacian term: each vertex's rest position (the input's, or for a vertex
+# remeshing adds, where its displacement says), and during a ROAR round the displacement itself.
+LAPLACIAN_REST = "_laplacian_rest"
+LAPLACIAN_OFFSET = "_laplacian_offset"
+
+
 def resolve_device(name: str) -> torch.device:
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
@@ -216,7 +222,8 @@ def _optimised_state(mesh: SurfaceMesh, field_: SDFField, config: EditConfig, ge
     groups = field_.param_groups(config.sdf_optim.grid_lr, config.sdf_optim.mlp_lr,
                                   config.sdf_optim.variance_lr)
     optimizer = field_adam(groups, config.sdf_optim.betas, config.sdf_optim.eps)
-    return _State(init_state(mesh), field_, optimizer, generator, 0, LossHistory())
+    rested = replace(mesh, vertex_attrs={**mesh.vertex_attrs, LAPLACIAN_REST: mesh.vertices.clone()})
+    return _State(init_state(rested), field_, optimizer, generator, 0, LossHistory())
 
 
 def soft_selection(mesh: SurfaceMesh, config: EditConfig) -> ResidualWeight | None:
@@ -386,10 +393,10 @@ def _step(state: _State, guidance, config: EditConfig, pool: tuple[torch.Tensor,
     if state.cage is not None:
         moved = state.cage.mesh.vertices.detach().requires_grad_(mesh_step > 0)
         vertices = state.cage.surface(moved)
-        smoothed = (moved, state.cage.edges, ~state.cage.mesh.frozen)
+        smoothed = (moved - state.cage.start, state.cage.edges, ~state.cage.mesh.frozen)
     else:
         moved = vertices = state.mesh.vertices.detach().requires_grad_(mesh_step > 0)
-        smoothed = (vertices, state.mesh_edges(), ~state.mesh.frozen)
+        smoothed = (vertices - state.mesh.vertex_attrs[LAPLACIAN_REST], state.mesh_edges(), ~state.mesh.frozen)
     texture = look.on(state.mesh) if look is not None else None
     with clock("renders"):
         renders = render_all(vertices, state.mesh.faces, state.field, cameras, config.render, texture, context)
@@ -410,7 +417,7 @@ def _step(state: _State, guidance, config: EditConfig, pool: tuple[torch.Tensor,
     remeshed = guided and state.cage is None and mesh_step % schedule.roar_every == 0
     if remeshed:
         with clock("remesh"):
-            state.mesh, _ = roar_round(state.mesh, _sdf_fn(state.field), roar)
+            state.mesh = _remeshed(state.mesh, _sdf_fn(state.field), roar)
     return IterationEvent(
         iteration=state.iteration,
         iterations=schedule.iterations,
@@ -420,6 +427,32 @@ def _step(state: _State, guidance, config: EditConfig, pool: tuple[torch.Tensor,
         phase="guided" if guided else "warmup",
         remeshed=remeshed,
     )
+
+
+def _remeshed(mesh: SurfaceMesh, sdf_fn, roar: RoarConfig) -> SurfaceMesh:
+    """One ROAR round over what the edit moved (`still_vertices` sit it out). The round carries
+    each vertex's displacement from its rest, not the rest itself: a vertex it adds takes its
+    edge's blended displacement, and its rest lies that far behind wherever the round put it.
+    (Carried rest positions would leave the round's projection onto the SDF in the displacement,
+    a roughness the Laplacian term then fights: docs/experiments.md.)"""
+    attrs = dict(mesh.vertex_attrs)
+    attrs[LAPLACIAN_OFFSET] = mesh.vertices - attrs.pop(LAPLACIAN_REST)
+    offsets = replace(mesh, vertex_attrs=attrs)
+    remeshed, _ = roar_round(offsets, sdf_fn, roar, hold=still_vertices(offsets, roar))
+    attrs = dict(remeshed.vertex_attrs)
+    attrs[LAPLACIAN_REST] = remeshed.vertices - attrs.pop(LAPLACIAN_OFFSET)
+    return replace(remeshed, vertex_attrs=attrs)
+
+
+def still_vertices(mesh: SurfaceMesh, roar: RoarConfig) -> torch.Tensor:
+    """(V,) bool: editable vertices whose displacement (the LAPLACIAN_OFFSET column) is under
+    `roar.still_length` and that lie more than `roar.still_rings` rings from any that is not, so
+    that a round's splits near the border of what moved (which `seam_split_rings` holds back
+    near frozen vertices) are not held back as well."""
+    moving = mesh.vertex_attrs[LAPLACIAN_OFFSET].norm(dim=1) >= roar.still_length
+    edges = build_adjacency(mesh.faces, mesh.num_vertices).edges
+    near = ring_distance(edges, moving, roar.still_rings) <= roar.still_rings
+    return ~mesh.frozen & ~near
 
 
 def _guided(guidance, config: EditConfig, iteration: int) -> bool:
@@ -443,8 +476,8 @@ def _mesh_step(state: _State, moved: torch.Tensor, vertices: torch.Tensor, mesh_
 
 
 def _loss_terms(state, renders: RenderSet, smoothed, cameras, guidance, config: EditConfig, pool) -> dict:
-    """name -> (weight, value) for every active term; `smoothed` is (vertices, edges, editable)
-    of the uniform Laplacian term: the mesh's, or a subdivision surface's cage's."""
+    """name -> (weight, value) for every active term; `smoothed` is (displacements, edges,
+    editable) of the uniform Laplacian term: the mesh's, or a subdivision surface's cage's."""
     w = config.loss
     low = config.render.sdf_resolution
     mesh_low = {k: losses.downsample(v, low) for k, v in renders.mesh.items() if k in ("rgb", "normal", "opacity")}
@@ -520,7 +553,8 @@ def run_roar_config(config: EditConfig, start: SurfaceMesh) -> RoarConfig:
     """`config.roar` with the run's limits: the face budget pinned to the input's face count,
     the edge-length floor at `min_edge_pixels` of the mesh render's pixel footprint (at the
     middle of the camera ranges), the limit at `max_edge_growth` times the median edge of the
-    editable region of `start` (the input in the optimisation frame)."""
+    editable region of `start` (the input in the optimisation frame), the still length at
+    `still_pixels` of the same footprint."""
     roar = config.roar
     distance = sum(config.cameras.distance) / 2
     fov = math.radians(sum(config.cameras.fov_deg) / 2)
@@ -529,7 +563,7 @@ def run_roar_config(config: EditConfig, start: SurfaceMesh) -> RoarConfig:
     editable = edges[(~start.frozen[edges]).any(dim=1)]
     median = float((start.vertices[editable[:, 0]] - start.vertices[editable[:, 1]]).norm(dim=-1).median())
     return replace(roar, max_faces=start.num_faces + roar.extra_faces, min_edge_length=roar.min_edge_pixels * pixel,
-                   max_edge_length=roar.max_edge_growth * median)
+                   max_edge_length=roar.max_edge_growth * median, still_length=roar.still_pixels * pixel)
 
 
 def _finish(state: _State, plan: EditPlan, config: EditConfig, started: float, device, cage) -> EditResult:
@@ -565,11 +599,16 @@ def input_region_edges(start: SurfaceMesh) -> tuple[torch.Tensor, torch.Tensor, 
     return ends.mean(dim=1), angles[edge_region], median
 
 
+def _plain(mesh: SurfaceMesh) -> SurfaceMesh:
+    """`mesh` without the optimisation's own columns (the mesh step's moments, the rest positions)."""
+    return strip_state(replace(mesh, vertex_attrs={k: v for k, v in mesh.vertex_attrs.items() if k != LAPLACIAN_REST}))
+
+
 def _finished_mesh(state: _State, plan: EditPlan, config: EditConfig) -> SurfaceMesh:
     """The edited mesh in input coordinates, creases refined and folds relaxed, whole (the crop
     merged back)."""
     midpoints, angles, median = input_region_edges(plan.working)
-    mesh = refine_creases(strip_state(state.mesh), config.mesh_optim.crease_rounds, CREASE_MIN_EDGE_SHARE * median,
+    mesh = refine_creases(_plain(state.mesh), config.mesh_optim.crease_rounds, CREASE_MIN_EDGE_SHARE * median,
                           designed=midpoints[angles > CREASE_ANGLE_DEG], designed_radius=median)
     original, frame = plan.original, plan.frame.normalization
     source = mesh.vertex_attrs["source_index"]

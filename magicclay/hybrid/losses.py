@@ -39,7 +39,10 @@ def freeze(sdf_values: torch.Tensor, weights: torch.Tensor | None = None) -> tor
 
 
 def laplacian(vertices: torch.Tensor, edges: torch.Tensor, editable: torch.Tensor) -> torch.Tensor:
-    """mean |v − mean(neighbours)|² over editable vertices (uniform Laplacian)."""
+    """mean |x − mean(neighbours' x)|² over editable vertices (uniform Laplacian) of per-vertex
+    values `vertices` (V, 3). The editing loop passes each vertex's displacement from its rest
+    position, so the term smooths what the edit changes and leaves the input's own shape alone:
+    on a coarse input the shape's own Laplacian is far from zero, and the term shrank it."""
     num = vertices.shape[0]
     both = torch.cat([edges, edges.flip(1)])
     sums = torch.zeros_like(vertices).index_add(0, both[:, 0], vertices[both[:, 1]])

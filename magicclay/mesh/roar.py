@@ -69,6 +69,8 @@ UNSELECTED = torch.iinfo(torch.int64).max
 # Luby-style sweeps of independent-set selection; each sweep is O(V + E) and a handful
 # already reach a maximal set on meshes.
 MAX_SELECTION_SWEEPS = 8
+# The vertex column that carries a held round's own frozen mask (`roar_round`'s `hold`).
+FROZEN_COLUMN = "_roar_frozen"
 
 
 @dataclass(frozen=True)
@@ -113,6 +115,11 @@ class RoarConfig:
     relax_iterations / relax_weight: tangential relaxation steps at the end of a round and
         the fraction of the way to the one-ring centroid each moves.
     collapse_passes / split_passes / flip_passes: independent batches per round.
+    still_pixels / still_rings: the editing loop holds out of a round (`roar_round`'s `hold`)
+        every vertex that is within `still_length` of its rest position, set to `still_pixels`
+        of the mesh render's pixel footprint, and more than `still_rings` rings from one that
+        is not: a round then remeshes what the edit moved, and a coarse input the edit left alone
+        keeps its faces (a smooth SDF would otherwise round off its facets).
     """
 
     subdivisions: int = 3
@@ -142,6 +149,9 @@ class RoarConfig:
     collapse_passes: int = 1
     split_passes: int = 3
     flip_passes: int = 1
+    still_pixels: float = 0.5
+    still_length: float = 0.0
+    still_rings: int = 3
 
     @classmethod
     def for_input(cls, num_input_faces: int, **overrides) -> "RoarConfig":
@@ -864,13 +874,20 @@ def collapse_stage(mesh: SurfaceMesh, adj: MeshAdjacency, scores: torch.Tensor, 
     return mesh, scores, collapses
 
 
-def roar_round(mesh: SurfaceMesh, sdf_fn: SdfFn, config: RoarConfig = RoarConfig()) -> tuple[SurfaceMesh, RoarStats]:
+def roar_round(mesh: SurfaceMesh, sdf_fn: SdfFn, config: RoarConfig = RoarConfig(),
+               hold: torch.Tensor | None = None) -> tuple[SurfaceMesh, RoarStats]:
     """One round of ROAR topology updates toward the zero set of `sdf_fn`.
 
     mesh: a manifold `SurfaceMesh` (closed or open), any device; sdf_fn maps points (N, 3)
-    float to (sdf (N,), grad (N, 3)) on the same device. Runs without autograd; the result
-    holds new tensors (attribute tables carried as documented on `SurfaceMesh`).
+    float to (sdf (N,), grad (N, 3)) on the same device; hold: optional (V,) bool vertices
+    that this round treats as frozen (the frozen rules above), frozen again or not afterwards
+    as they were. Runs without autograd; the result holds new tensors (attribute tables carried
+    as documented on `SurfaceMesh`).
     """
+    if hold is not None:
+        held, stats = roar_round(_holding(mesh, hold), sdf_fn, config)
+        attrs = dict(held.vertex_attrs)
+        return replace(held, frozen=attrs.pop(FROZEN_COLUMN), vertex_attrs=attrs), stats
     with torch.no_grad():
         adj = build_adjacency(mesh.faces, mesh.num_vertices)
         scores, projected = face_scores(mesh.vertices, mesh.faces, sdf_fn, config, adj)
@@ -894,3 +911,10 @@ def roar_round(mesh: SurfaceMesh, sdf_fn: SdfFn, config: RoarConfig = RoarConfig
         projected_fraction=float(projected.mean()) if has_faces else 0.0,
     )
     return current, stats
+
+
+def _holding(mesh: SurfaceMesh, hold: torch.Tensor) -> SurfaceMesh:
+    """`mesh` with `hold` frozen too and its own frozen mask in a bool column, which the round
+    carries (a vertex it adds is False there, as it is editable)."""
+    attrs = {**mesh.vertex_attrs, FROZEN_COLUMN: mesh.frozen.clone()}
+    return replace(mesh, frozen=mesh.frozen | hold, vertex_attrs=attrs)

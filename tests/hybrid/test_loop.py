@@ -211,3 +211,37 @@ def test_the_neus_variance_takes_its_own_learning_rate():
     rates = {id(p): group["lr"] for group in state.optimizer.param_groups for p in group["params"]}
     assert rates.pop(id(field_.neus_theta)) == 0.25
     assert 0.25 not in rates.values() and len(rates) == sum(1 for p in field_.parameters() if p.requires_grad) - 1
+
+
+def test_the_neus_variance_starts_where_the_settings_say():
+    from magicclay.field.sdf import SDFNetwork
+    from magicclay.hybrid.loop import edit_field, field_config
+
+    config = tiny_config(sdf_optim={"neus_init_theta": 0.42})
+    field_ = edit_field(SDFNetwork(field_config(config)), config, "cpu")
+    assert float(field_.neus_theta) == pytest.approx(0.42)
+    assert float(edit_field(SDFNetwork(field_config(tiny_config())), tiny_config(), "cpu").neus_theta) == pytest.approx(0.3)
+
+
+def test_an_edit_starts_at_rest_and_remeshes_only_what_it_moved():
+    """The Laplacian term sees displacements (zero at iteration 0); a ROAR round holds every
+    vertex farther than `still_rings` rings from one that moved at least `still_length`."""
+    from magicclay.field.sdf import SDFField
+    from magicclay.hybrid.loop import LAPLACIAN_OFFSET, LAPLACIAN_REST, _optimised_state, still_vertices
+    from magicclay.mesh.adjacency import build_adjacency, ring_distance
+    from magicclay.mesh.roar import RoarConfig
+
+    state = _optimised_state(cap_input().mesh, SDFField(), tiny_config(), torch.Generator().manual_seed(0))
+    mesh = state.mesh
+    assert torch.equal(mesh.vertex_attrs[LAPLACIAN_REST], mesh.vertices)
+    editable = torch.nonzero(~mesh.frozen).squeeze(1)
+    offsets = torch.zeros_like(mesh.vertices)
+    offsets[editable[0]] = torch.tensor([0.0, 0.02, 0.0])
+    offsets[editable[1]] = torch.tensor([0.0, 0.005, 0.0])
+    moved = mesh.with_vertices(mesh.vertices + offsets)
+    moved.vertex_attrs[LAPLACIAN_OFFSET] = offsets
+    roar = RoarConfig(still_length=0.01, still_rings=1)
+    still = still_vertices(moved, roar)
+    hops = ring_distance(build_adjacency(mesh.faces, mesh.num_vertices).edges, offsets.norm(dim=1) >= 0.01, 1)
+    assert torch.equal(still, ~mesh.frozen & (hops > 1))
+    assert not still[editable[0]] and bool(still.any())

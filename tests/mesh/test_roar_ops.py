@@ -109,6 +109,27 @@ def test_splits_refine_a_curved_patch_without_folding():
     assert (cosine > 0.5).all(), "no edge folds"
 
 
+def test_a_held_round_leaves_held_vertices_and_their_faces_alone_and_restores_frozen():
+    mesh = icosphere(1)
+    mesh.frozen[0] = True
+    held = mesh.vertices[:, 2] > 0.0
+    held[0] = False
+    config = RoarConfig(split_threshold=0.0, relax_iterations=1, **NO_COLLAPSE)
+    out, stats = roar_round(mesh, with_grad(sphere_value(radius=1.0)), config, hold=held)
+    check_manifold(out)
+    assert stats.splits > 0, "the round still works on the rest"
+    assert "_roar_frozen" not in out.vertex_attrs
+    source = out.vertex_attrs["source_index"]
+    kept = source >= 0
+    assert torch.equal(out.frozen[kept], mesh.frozen[source[kept]]), "frozen as before, held ones editable again"
+    assert not out.frozen[~kept].any()
+    survivors = kept & held[source.clamp(min=0)]
+    assert torch.equal(out.vertices[survivors], mesh.vertices[source[survivors]]), "held vertices never move"
+    held_faces = held[mesh.faces].all(dim=1)
+    out_faces = {tuple(sorted(source[f].tolist())) for f in out.faces if (source[f] >= 0).all()}
+    assert all(tuple(sorted(f.tolist())) in out_faces for f in mesh.faces[held_faces]), "held faces are untouched"
+
+
 def test_tetrahedron_never_collapses():
     tetra = SurfaceMesh(
         vertices=torch.tensor([[1.0, 1, 1], [1, -1, -1], [-1, 1, -1], [-1, -1, 1]]),
