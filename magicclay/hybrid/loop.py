@@ -29,7 +29,7 @@ from magicclay.hybrid.events import FIT_PHASE, EventSink, IterationEvent, LossHi
 from magicclay.hybrid.region import ContextMesh, EditFrame, EditPlan, plan_edit
 from magicclay.hybrid.renders import RenderSet, kept_pixels, render_all
 from magicclay.mesh import SurfaceMesh
-from magicclay.mesh.adjacency import build_adjacency, ring_distance
+from magicclay.mesh.adjacency import build_adjacency, ring_distance, uniform_laplacian
 from magicclay.mesh.cleanup import CREASE_MIN_EDGE_SHARE, refine_creases, smooth_folds
 from magicclay.mesh.optim import MeshAdamConfig, SmoothingSystem, adam_step, init_state, smoothing_system, strip_state
 from magicclay.mesh.quality import CREASE_ANGLE_DEG, FOLD_ANGLE_DEG, dihedral_angles
@@ -94,10 +94,12 @@ class _State:
         return self.system
 
 
-# Vertex columns of the Laplacian term: each vertex's rest position (the input's, or for a vertex
-# remeshing adds, where its displacement says), and during a ROAR round the displacement itself.
-LAPLACIAN_REST = "_laplacian_rest"
-LAPLACIAN_OFFSET = "_laplacian_offset"
+# Vertex columns of the loop's own: each vertex's position at iteration 0 (what a ROAR round
+# holds still vertices against), and the uniform Laplacian the input has there (the Laplacian
+# term's target; zero for a vertex remeshing adds).
+START_POSITION = "_start_position"
+LAPLACIAN_TARGET = "_laplacian_target"
+LOOP_COLUMNS = (START_POSITION, LAPLACIAN_TARGET)
 
 
 def resolve_device(name: str) -> torch.device:
@@ -222,7 +224,8 @@ def _optimised_state(mesh: SurfaceMesh, field_: SDFField, config: EditConfig, ge
     groups = field_.param_groups(config.sdf_optim.grid_lr, config.sdf_optim.mlp_lr,
                                   config.sdf_optim.variance_lr)
     optimizer = field_adam(groups, config.sdf_optim.betas, config.sdf_optim.eps)
-    rested = replace(mesh, vertex_attrs={**mesh.vertex_attrs, LAPLACIAN_REST: mesh.vertices.clone()})
+    own = uniform_laplacian(mesh.vertices, build_adjacency(mesh.faces, mesh.num_vertices).edges)
+    rested = replace(mesh, vertex_attrs={**mesh.vertex_attrs, START_POSITION: mesh.vertices.clone(), LAPLACIAN_TARGET: own})
     return _State(init_state(rested), field_, optimizer, generator, 0, LossHistory())
 
 
@@ -393,10 +396,12 @@ def _step(state: _State, guidance, config: EditConfig, pool: tuple[torch.Tensor,
     if state.cage is not None:
         moved = state.cage.mesh.vertices.detach().requires_grad_(mesh_step > 0)
         vertices = state.cage.surface(moved)
-        smoothed = (moved - state.cage.start, state.cage.edges, ~state.cage.mesh.frozen)
+        # The cage's topology is fixed, so the Laplacian of its displacement is its Laplacian
+        # less the input cage's.
+        smoothed = (moved - state.cage.start, state.cage.edges, ~state.cage.mesh.frozen, None)
     else:
         moved = vertices = state.mesh.vertices.detach().requires_grad_(mesh_step > 0)
-        smoothed = (vertices - state.mesh.vertex_attrs[LAPLACIAN_REST], state.mesh_edges(), ~state.mesh.frozen)
+        smoothed = (vertices, state.mesh_edges(), ~state.mesh.frozen, state.mesh.vertex_attrs[LAPLACIAN_TARGET])
     texture = look.on(state.mesh) if look is not None else None
     with clock("renders"):
         renders = render_all(vertices, state.mesh.faces, state.field, cameras, config.render, texture, context)
@@ -430,26 +435,23 @@ def _step(state: _State, guidance, config: EditConfig, pool: tuple[torch.Tensor,
 
 
 def _remeshed(mesh: SurfaceMesh, sdf_fn, roar: RoarConfig) -> SurfaceMesh:
-    """One ROAR round over what the edit moved (`still_vertices` sit it out). The round carries
-    each vertex's displacement from its rest, not the rest itself: a vertex it adds takes its
-    edge's blended displacement, and its rest lies that far behind wherever the round put it.
-    (Carried rest positions would leave the round's projection onto the SDF in the displacement,
-    a roughness the Laplacian term then fights: docs/experiments.md.)"""
-    attrs = dict(mesh.vertex_attrs)
-    attrs[LAPLACIAN_OFFSET] = mesh.vertices - attrs.pop(LAPLACIAN_REST)
-    offsets = replace(mesh, vertex_attrs=attrs)
-    remeshed, _ = roar_round(offsets, sdf_fn, roar, hold=still_vertices(offsets, roar))
-    attrs = dict(remeshed.vertex_attrs)
-    attrs[LAPLACIAN_REST] = remeshed.vertices - attrs.pop(LAPLACIAN_OFFSET)
-    return replace(remeshed, vertex_attrs=attrs)
+    """One ROAR round over what the edit moved (`still_vertices` sit it out); a vertex it adds
+    gets the authors' Laplacian target, zero."""
+    remeshed, _ = roar_round(mesh, sdf_fn, roar, hold=still_vertices(mesh, roar))
+    added = remeshed.vertex_attrs["source_index"] < 0
+    target = remeshed.vertex_attrs[LAPLACIAN_TARGET].masked_fill(added[:, None], 0.0)
+    return replace(remeshed, vertex_attrs={**remeshed.vertex_attrs, LAPLACIAN_TARGET: target})
 
 
 def still_vertices(mesh: SurfaceMesh, roar: RoarConfig) -> torch.Tensor:
-    """(V,) bool: editable vertices whose displacement (the LAPLACIAN_OFFSET column) is under
-    `roar.still_length` and that lie more than `roar.still_rings` rings from any that is not, so
-    that a round's splits near the border of what moved (which `seam_split_rings` holds back
-    near frozen vertices) are not held back as well."""
-    moving = mesh.vertex_attrs[LAPLACIAN_OFFSET].norm(dim=1) >= roar.still_length
+    """(V,) bool: editable input vertices within `roar.still_length` of their start (the
+    START_POSITION column) and more than `roar.still_rings` rings from any vertex that is not
+    (one that moved further, or one the edit added), so that a round's splits near the border of
+    what moved (which `seam_split_rings` holds back near frozen vertices) are not held back too."""
+    if roar.still_length <= 0:
+        return torch.zeros_like(mesh.frozen)
+    moved = (mesh.vertices - mesh.vertex_attrs[START_POSITION]).norm(dim=1) >= roar.still_length
+    moving = moved | (mesh.vertex_attrs["source_index"] < 0)
     edges = build_adjacency(mesh.faces, mesh.num_vertices).edges
     near = ring_distance(edges, moving, roar.still_rings) <= roar.still_rings
     return ~mesh.frozen & ~near
@@ -476,8 +478,8 @@ def _mesh_step(state: _State, moved: torch.Tensor, vertices: torch.Tensor, mesh_
 
 
 def _loss_terms(state, renders: RenderSet, smoothed, cameras, guidance, config: EditConfig, pool) -> dict:
-    """name -> (weight, value) for every active term; `smoothed` is (displacements, edges,
-    editable) of the uniform Laplacian term: the mesh's, or a subdivision surface's cage's."""
+    """name -> (weight, value) for every active term; `smoothed` is (points, edges, editable,
+    target) of the uniform Laplacian term: the mesh's, or a subdivision surface's cage's."""
     w = config.loss
     low = config.render.sdf_resolution
     mesh_low = {k: losses.downsample(v, low) for k, v in renders.mesh.items() if k in ("rgb", "normal", "opacity")}
@@ -600,8 +602,8 @@ def input_region_edges(start: SurfaceMesh) -> tuple[torch.Tensor, torch.Tensor, 
 
 
 def _plain(mesh: SurfaceMesh) -> SurfaceMesh:
-    """`mesh` without the optimisation's own columns (the mesh step's moments, the rest positions)."""
-    return strip_state(replace(mesh, vertex_attrs={k: v for k, v in mesh.vertex_attrs.items() if k != LAPLACIAN_REST}))
+    """`mesh` without the optimisation's own columns (the mesh step's moments, LOOP_COLUMNS)."""
+    return strip_state(replace(mesh, vertex_attrs={k: v for k, v in mesh.vertex_attrs.items() if k not in LOOP_COLUMNS}))
 
 
 def _finished_mesh(state: _State, plan: EditPlan, config: EditConfig) -> SurfaceMesh:

@@ -9,6 +9,8 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
+from magicclay.mesh.adjacency import uniform_laplacian
+
 # Keeps log() finite for opacities of exactly 0 or 1.
 BCE_EPS = 1e-4
 
@@ -38,20 +40,18 @@ def freeze(sdf_values: torch.Tensor, weights: torch.Tensor | None = None) -> tor
     return (weights * sdf_values.square()).sum() / weights.sum().clamp(min=torch.finfo(weights.dtype).tiny)
 
 
-def laplacian(vertices: torch.Tensor, edges: torch.Tensor, editable: torch.Tensor) -> torch.Tensor:
-    """mean |x − mean(neighbours' x)|² over editable vertices (uniform Laplacian) of per-vertex
-    values `vertices` (V, 3). The editing loop passes each vertex's displacement from its rest
-    position, so the term smooths what the edit changes and leaves the input's own shape alone:
-    on a coarse input the shape's own Laplacian is far from zero, and the term shrank it."""
-    num = vertices.shape[0]
-    both = torch.cat([edges, edges.flip(1)])
-    sums = torch.zeros_like(vertices).index_add(0, both[:, 0], vertices[both[:, 1]])
-    degree = torch.zeros(num, dtype=vertices.dtype, device=vertices.device).index_add(
-        0, both[:, 0], torch.ones(len(both), dtype=vertices.dtype, device=vertices.device)
-    )
-    delta = vertices - sums / degree.clamp(min=1.0)[:, None]
+def laplacian(vertices: torch.Tensor, edges: torch.Tensor, editable: torch.Tensor,
+              target: torch.Tensor | None = None) -> torch.Tensor:
+    """mean |δ − target|² over editable vertices, δ the uniform Laplacian
+    (`magicclay.mesh.adjacency.uniform_laplacian`) and `target` (V, 3) the input's own δ (zero
+    by default: the authors' term). With the input's δ as the target, an edit that changes
+    nothing feels no pull: a coarse input's own δ is far from zero, and the authors' term
+    shrank it."""
     if not editable.any():
         return vertices.new_zeros(())
+    delta = uniform_laplacian(vertices, edges)
+    if target is not None:
+        delta = delta - target
     return delta[editable].square().sum(dim=-1).mean()
 
 

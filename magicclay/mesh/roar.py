@@ -116,9 +116,9 @@ class RoarConfig:
         the fraction of the way to the one-ring centroid each moves.
     collapse_passes / split_passes / flip_passes: independent batches per round.
     still_pixels / still_rings: the editing loop holds out of a round (`roar_round`'s `hold`)
-        every vertex that is within `still_length` of its rest position, set to `still_pixels`
-        of the mesh render's pixel footprint, and more than `still_rings` rings from one that
-        is not: a round then remeshes what the edit moved, and a coarse input the edit left alone
+        every input vertex that is within `still_length` of where it started, set to
+        `still_pixels` of the mesh render's pixel footprint, and more than `still_rings` rings
+        from one that is not or that the edit added: a round then remeshes what the edit moved, and a coarse input the edit left alone
         keeps its faces (a smooth SDF would otherwise round off its facets).
     """
 

@@ -224,24 +224,30 @@ def test_the_neus_variance_starts_where_the_settings_say():
 
 
 def test_an_edit_starts_at_rest_and_remeshes_only_what_it_moved():
-    """The Laplacian term sees displacements (zero at iteration 0); a ROAR round holds every
-    vertex farther than `still_rings` rings from one that moved at least `still_length`."""
+    """At iteration 0 the Laplacian term is zero (its target is the input's own Laplacian); a
+    ROAR round holds every input vertex farther than `still_rings` rings from one that moved
+    at least `still_length` or that the edit added."""
     from magicclay.field.sdf import SDFField
-    from magicclay.hybrid.loop import LAPLACIAN_OFFSET, LAPLACIAN_REST, _optimised_state, still_vertices
+    from magicclay.hybrid.losses import laplacian
+    from magicclay.hybrid.loop import LAPLACIAN_TARGET, START_POSITION, _optimised_state, still_vertices
     from magicclay.mesh.adjacency import build_adjacency, ring_distance
     from magicclay.mesh.roar import RoarConfig
 
     state = _optimised_state(cap_input().mesh, SDFField(), tiny_config(), torch.Generator().manual_seed(0))
     mesh = state.mesh
-    assert torch.equal(mesh.vertex_attrs[LAPLACIAN_REST], mesh.vertices)
+    edges = build_adjacency(mesh.faces, mesh.num_vertices).edges
+    assert torch.equal(mesh.vertex_attrs[START_POSITION], mesh.vertices)
+    assert float(laplacian(mesh.vertices, edges, ~mesh.frozen, mesh.vertex_attrs[LAPLACIAN_TARGET])) == 0.0
+    assert float(laplacian(mesh.vertices, edges, ~mesh.frozen)) > 0.0, "the cap is curved: the authors' term pulls"
     editable = torch.nonzero(~mesh.frozen).squeeze(1)
     offsets = torch.zeros_like(mesh.vertices)
     offsets[editable[0]] = torch.tensor([0.0, 0.02, 0.0])
     offsets[editable[1]] = torch.tensor([0.0, 0.005, 0.0])
     moved = mesh.with_vertices(mesh.vertices + offsets)
-    moved.vertex_attrs[LAPLACIAN_OFFSET] = offsets
-    roar = RoarConfig(still_length=0.01, still_rings=1)
-    still = still_vertices(moved, roar)
-    hops = ring_distance(build_adjacency(mesh.faces, mesh.num_vertices).edges, offsets.norm(dim=1) >= 0.01, 1)
-    assert torch.equal(still, ~mesh.frozen & (hops > 1))
-    assert not still[editable[0]] and bool(still.any())
+    moved.vertex_attrs["source_index"][editable[-1]] = -1
+    still = still_vertices(moved, RoarConfig(still_length=0.01, still_rings=1))
+    moving = offsets.norm(dim=1) >= 0.01
+    moving[editable[-1]] = True
+    assert torch.equal(still, ~mesh.frozen & (ring_distance(edges, moving, 1) > 1))
+    assert not still[editable[0]] and not still[editable[-1]] and bool(still.any())
+    assert not still_vertices(moved, RoarConfig()).any(), "no still length, nothing held"
