@@ -401,7 +401,7 @@ def _step(state: _State, guidance, config: EditConfig, pool: tuple[torch.Tensor,
         smoothed = (moved - state.cage.start, state.cage.edges, ~state.cage.mesh.frozen, None)
     else:
         moved = vertices = state.mesh.vertices.detach().requires_grad_(mesh_step > 0)
-        smoothed = (vertices, state.mesh_edges(), ~state.mesh.frozen, state.mesh.vertex_attrs[LAPLACIAN_TARGET])
+        smoothed = (vertices, state.mesh_edges(), ~state.mesh.frozen, laplacian_target(state.mesh, roar.still_length))
     texture = look.on(state.mesh) if look is not None else None
     with clock("renders"):
         renders = render_all(vertices, state.mesh.faces, state.field, cameras, config.render, texture, context)
@@ -432,6 +432,19 @@ def _step(state: _State, guidance, config: EditConfig, pool: tuple[torch.Tensor,
         phase="guided" if guided else "warmup",
         remeshed=remeshed,
     )
+
+
+def laplacian_target(mesh: SurfaceMesh, still_length: float) -> torch.Tensor:
+    """(V, 3) the Laplacian term's target: the input's own Laplacian at a vertex within
+    `still_length` of its start, fading to the authors' zero at twice that distance. What the
+    edit leaves alone keeps its shape, a coarse input's facets included, and what it moves is
+    smoothed as the authors smooth it (measured from the input's Laplacian everywhere, the
+    demo's 2,000-iteration runs creased at the horn's foot: docs/experiments.md)."""
+    own = mesh.vertex_attrs[LAPLACIAN_TARGET]
+    if still_length <= 0:
+        return torch.zeros_like(own)
+    moved = (mesh.vertices - mesh.vertex_attrs[START_POSITION]).norm(dim=1)
+    return own * (2.0 - moved / still_length).clamp(0.0, 1.0)[:, None]
 
 
 def _remeshed(mesh: SurfaceMesh, sdf_fn, roar: RoarConfig) -> SurfaceMesh:

@@ -229,7 +229,7 @@ def test_an_edit_starts_at_rest_and_remeshes_only_what_it_moved():
     at least `still_length` or that the edit added."""
     from magicclay.field.sdf import SDFField
     from magicclay.hybrid.losses import laplacian
-    from magicclay.hybrid.loop import LAPLACIAN_TARGET, START_POSITION, _optimised_state, still_vertices
+    from magicclay.hybrid.loop import LAPLACIAN_TARGET, START_POSITION, _optimised_state, laplacian_target, still_vertices
     from magicclay.mesh.adjacency import build_adjacency, ring_distance
     from magicclay.mesh.roar import RoarConfig
 
@@ -251,3 +251,7 @@ def test_an_edit_starts_at_rest_and_remeshes_only_what_it_moved():
     assert torch.equal(still, ~mesh.frozen & (ring_distance(edges, moving, 1) > 1))
     assert not still[editable[0]] and not still[editable[-1]] and bool(still.any())
     assert not still_vertices(moved, RoarConfig()).any(), "no still length, nothing held"
+    target, own = laplacian_target(moved, 0.004), mesh.vertex_attrs[LAPLACIAN_TARGET]
+    assert torch.equal(target[editable[0]], torch.zeros(3)), "moved 5 still lengths: the authors' zero"
+    assert torch.allclose(target[editable[1]], 0.75 * own[editable[1]]), "1.25 still lengths: fading"
+    assert torch.equal(target[editable[2]], own[editable[2]]), "unmoved: the input's own"
