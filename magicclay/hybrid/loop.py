@@ -401,7 +401,7 @@ def _step(state: _State, guidance, config: EditConfig, pool: tuple[torch.Tensor,
         smoothed = (moved - state.cage.start, state.cage.edges, ~state.cage.mesh.frozen, None)
     else:
         moved = vertices = state.mesh.vertices.detach().requires_grad_(mesh_step > 0)
-        smoothed = (vertices, state.mesh_edges(), ~state.mesh.frozen, laplacian_target(state.mesh, roar.still_length))
+        smoothed = (vertices, state.mesh_edges(), ~state.mesh.frozen, laplacian_target(state.mesh, roar, state.mesh_edges()))
     texture = look.on(state.mesh) if look is not None else None
     with clock("renders"):
         renders = render_all(vertices, state.mesh.faces, state.field, cameras, config.render, texture, context)
@@ -434,17 +434,13 @@ def _step(state: _State, guidance, config: EditConfig, pool: tuple[torch.Tensor,
     )
 
 
-def laplacian_target(mesh: SurfaceMesh, still_length: float) -> torch.Tensor:
-    """(V, 3) the Laplacian term's target: the input's own Laplacian at a vertex within
-    `still_length` of its start, fading to the authors' zero at twice that distance. What the
-    edit leaves alone keeps its shape, a coarse input's facets included, and what it moves is
-    smoothed as the authors smooth it (measured from the input's Laplacian everywhere, the
-    demo's 2,000-iteration runs creased at the horn's foot: docs/experiments.md)."""
-    own = mesh.vertex_attrs[LAPLACIAN_TARGET]
-    if still_length <= 0:
-        return torch.zeros_like(own)
-    moved = (mesh.vertices - mesh.vertex_attrs[START_POSITION]).norm(dim=1)
-    return own * (2.0 - moved / still_length).clamp(0.0, 1.0)[:, None]
+def laplacian_target(mesh: SurfaceMesh, roar: RoarConfig, edges: torch.Tensor) -> torch.Tensor:
+    """(V, 3) the Laplacian term's target: the input's own Laplacian at the vertices a ROAR round
+    would hold (`still_vertices`), the authors' zero elsewhere. What the edit leaves alone keeps
+    its shape, a coarse input's facets included, and what it moves, with a margin of rings, is
+    smoothed as the authors smooth it. (Measured from the input's Laplacian up to the edge of
+    what moved, the demo's 2,000-iteration runs creased at the horn's foot: docs/experiments.md.)"""
+    return mesh.vertex_attrs[LAPLACIAN_TARGET] * still_vertices(mesh, roar, edges)[:, None]
 
 
 def _remeshed(mesh: SurfaceMesh, sdf_fn, roar: RoarConfig) -> SurfaceMesh:
@@ -456,16 +452,17 @@ def _remeshed(mesh: SurfaceMesh, sdf_fn, roar: RoarConfig) -> SurfaceMesh:
     return replace(remeshed, vertex_attrs={**remeshed.vertex_attrs, LAPLACIAN_TARGET: target})
 
 
-def still_vertices(mesh: SurfaceMesh, roar: RoarConfig) -> torch.Tensor:
+def still_vertices(mesh: SurfaceMesh, roar: RoarConfig, edges: torch.Tensor | None = None) -> torch.Tensor:
     """(V,) bool: editable input vertices within `roar.still_length` of their start (the
     START_POSITION column) and more than `roar.still_rings` rings from any vertex that is not
     (one that moved further, or one the edit added), so that a round's splits near the border of
-    what moved (which `seam_split_rings` holds back near frozen vertices) are not held back too."""
+    what moved (which `seam_split_rings` holds back near frozen vertices) are not held back too.
+    `edges`: the mesh's edge list when the caller has it."""
     if roar.still_length <= 0:
         return torch.zeros_like(mesh.frozen)
     moved = (mesh.vertices - mesh.vertex_attrs[START_POSITION]).norm(dim=1) >= roar.still_length
     moving = moved | (mesh.vertex_attrs["source_index"] < 0)
-    edges = build_adjacency(mesh.faces, mesh.num_vertices).edges
+    edges = build_adjacency(mesh.faces, mesh.num_vertices).edges if edges is None else edges
     near = ring_distance(edges, moving, roar.still_rings) <= roar.still_rings
     return ~mesh.frozen & ~near
 

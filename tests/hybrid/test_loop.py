@@ -251,7 +251,6 @@ def test_an_edit_starts_at_rest_and_remeshes_only_what_it_moved():
     assert torch.equal(still, ~mesh.frozen & (ring_distance(edges, moving, 1) > 1))
     assert not still[editable[0]] and not still[editable[-1]] and bool(still.any())
     assert not still_vertices(moved, RoarConfig()).any(), "no still length, nothing held"
-    target, own = laplacian_target(moved, 0.004), mesh.vertex_attrs[LAPLACIAN_TARGET]
-    assert torch.equal(target[editable[0]], torch.zeros(3)), "moved 5 still lengths: the authors' zero"
-    assert torch.allclose(target[editable[1]], 0.75 * own[editable[1]]), "1.25 still lengths: fading"
-    assert torch.equal(target[editable[2]], own[editable[2]]), "unmoved: the input's own"
+    target, own = laplacian_target(moved, RoarConfig(still_length=0.01, still_rings=1), edges), mesh.vertex_attrs[LAPLACIAN_TARGET]
+    assert torch.equal(target[still], own[still]), "held: the input's own"
+    assert not target[~still].any(), "moving or near it: the authors' zero"
