@@ -151,9 +151,9 @@ class LossConfig:
     # the demo's ridge rose with a run four times longer (2.4° to 3.7°); at 0.3 it falls
     # (3.7° to 1.6°; docs/experiments.md).
     soft_selection: float = 0.3
-    # The uniform Laplacian, measured at the input vertices the edit leaves alone from the input's
-    # own (the authors' weight; their target is zero everywhere): an edit that changes nothing
-    # feels no pull (magicclay.hybrid.loop.laplacian_target).
+    # The uniform Laplacian (the authors' weight). On a coarse input it is measured at the input
+    # vertices the edit leaves alone from the input's own, where the authors' target is zero: an
+    # edit that changes nothing feels no pull (magicclay.hybrid.loop.laplacian_target).
     laplacian: float = 1.0
     # Guidance pulls only pixels that show neither a kept face nor a cropped edit's context
     # (GUIDANCE_MASK): the kept surface is the freeze loss's, and a prompt's pull there only

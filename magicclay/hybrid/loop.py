@@ -434,19 +434,22 @@ def _step(state: _State, guidance, config: EditConfig, pool: tuple[torch.Tensor,
     )
 
 
-def laplacian_target(mesh: SurfaceMesh, roar: RoarConfig, edges: torch.Tensor) -> torch.Tensor:
+def laplacian_target(mesh: SurfaceMesh, roar: RoarConfig, edges: torch.Tensor) -> torch.Tensor | None:
     """(V, 3) the Laplacian term's target: the input's own Laplacian at the vertices a ROAR round
-    would hold (`still_vertices`), the authors' zero elsewhere. What the edit leaves alone keeps
+    would hold (`still_vertices`), the authors' zero elsewhere; None (zero everywhere) when the
+    run holds nothing (`run_roar_config`). What the edit leaves alone keeps
     its shape, a coarse input's facets included, and what it moves, with a margin of rings, is
     smoothed as the authors smooth it. (Measured from the input's Laplacian up to the edge of
     what moved, the demo's 2,000-iteration runs creased at the horn's foot: docs/experiments.md.)"""
+    if roar.still_length <= 0:
+        return None
     return mesh.vertex_attrs[LAPLACIAN_TARGET] * still_vertices(mesh, roar, edges)[:, None]
 
 
 def _remeshed(mesh: SurfaceMesh, sdf_fn, roar: RoarConfig) -> SurfaceMesh:
     """One ROAR round over what the edit moved (`still_vertices` sit it out); a vertex it adds
     gets the authors' Laplacian target, zero."""
-    remeshed, _ = roar_round(mesh, sdf_fn, roar, hold=still_vertices(mesh, roar))
+    remeshed, _ = roar_round(mesh, sdf_fn, roar, hold=still_vertices(mesh, roar) if roar.still_length > 0 else None)
     added = remeshed.vertex_attrs["source_index"] < 0
     target = remeshed.vertex_attrs[LAPLACIAN_TARGET].masked_fill(added[:, None], 0.0)
     return replace(remeshed, vertex_attrs={**remeshed.vertex_attrs, LAPLACIAN_TARGET: target})
@@ -566,7 +569,8 @@ def run_roar_config(config: EditConfig, start: SurfaceMesh) -> RoarConfig:
     the edge-length floor at `min_edge_pixels` of the mesh render's pixel footprint (at the
     middle of the camera ranges), the limit at `max_edge_growth` times the median edge of the
     editable region of `start` (the input in the optimisation frame), the still length at
-    `still_pixels` of the same footprint."""
+    `still_pixels` of the same footprint when that median edge is at least `still_min_edge`
+    (a coarse input), else 0: nothing held, the authors' Laplacian."""
     roar = config.roar
     distance = sum(config.cameras.distance) / 2
     fov = math.radians(sum(config.cameras.fov_deg) / 2)
@@ -575,7 +579,8 @@ def run_roar_config(config: EditConfig, start: SurfaceMesh) -> RoarConfig:
     editable = edges[(~start.frozen[edges]).any(dim=1)]
     median = float((start.vertices[editable[:, 0]] - start.vertices[editable[:, 1]]).norm(dim=-1).median())
     return replace(roar, max_faces=start.num_faces + roar.extra_faces, min_edge_length=roar.min_edge_pixels * pixel,
-                   max_edge_length=roar.max_edge_growth * median, still_length=roar.still_pixels * pixel)
+                   max_edge_length=roar.max_edge_growth * median,
+                   still_length=roar.still_pixels * pixel if median >= roar.still_min_edge else 0.0)
 
 
 def _finish(state: _State, plan: EditPlan, config: EditConfig, started: float, device, cage) -> EditResult:

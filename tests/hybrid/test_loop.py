@@ -254,3 +254,15 @@ def test_an_edit_starts_at_rest_and_remeshes_only_what_it_moved():
     target, own = laplacian_target(moved, RoarConfig(still_length=0.01, still_rings=1), edges), mesh.vertex_attrs[LAPLACIAN_TARGET]
     assert torch.equal(target[still], own[still]), "held: the input's own"
     assert not target[~still].any(), "moving or near it: the authors' zero"
+
+
+def test_only_a_coarse_input_holds_its_still_vertices():
+    """`run_roar_config` sets the still length on a region whose median edge is at least
+    `roar.still_min_edge` (in the frame), and 0 on a finer one: nothing held, the authors' term."""
+    from magicclay.hybrid.loop import laplacian_target, run_roar_config
+
+    mesh = cap_input().mesh
+    fine = run_roar_config(tiny_config(roar={"still_min_edge": 10.0}), mesh)
+    coarse = run_roar_config(tiny_config(roar={"still_min_edge": 0.0}), mesh)
+    assert fine.still_length == 0.0 and coarse.still_length > 0.0
+    assert laplacian_target(mesh, fine, mesh.faces[:, :2]) is None
