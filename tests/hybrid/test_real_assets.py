@@ -52,6 +52,10 @@ def test_low_poly_skinned_assets_take_two_edits(tmp_path, tiny_toml, asset, prim
     first = edit(stage, source, tiny_toml, tmp_path / "first.json")
     second = edit(stage, source, tiny_toml, tmp_path / "second.json")
     assert second["layer"] != first["layer"]
+    if asset == RIGGED_SIMPLE:
+        # A coarse input (median region edge 0.68 of the frame): what the identity edit leaves
+        # alone keeps its faces, where ROAR rounds used to round the facets off.
+        assert first["faces_after"] == first["faces_before"] == second["faces_after"]
     for report in (first, second):
         assert "input_uv_charts" in report["quality"] and "input_slivers" in report["quality"]
 
