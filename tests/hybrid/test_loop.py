@@ -219,8 +219,8 @@ def test_the_neus_variance_starts_where_the_settings_say():
 
     config = tiny_config(sdf_optim={"neus_init_theta": 0.42})
     field_ = edit_field(SDFNetwork(field_config(config)), config, "cpu")
-    assert float(field_.neus_theta) == pytest.approx(0.42)
-    assert float(edit_field(SDFNetwork(field_config(tiny_config())), tiny_config(), "cpu").neus_theta) == pytest.approx(0.3)
+    assert field_.neus_theta.item() == pytest.approx(0.42)
+    assert edit_field(SDFNetwork(field_config(tiny_config())), tiny_config(), "cpu").neus_theta.item() == pytest.approx(0.3)
 
 
 def test_an_edit_starts_at_rest_and_remeshes_only_what_it_moved():
