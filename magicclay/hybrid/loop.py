@@ -396,9 +396,7 @@ def _step(state: _State, guidance, config: EditConfig, pool: tuple[torch.Tensor,
     if state.cage is not None:
         moved = state.cage.mesh.vertices.detach().requires_grad_(mesh_step > 0)
         vertices = state.cage.surface(moved)
-        # The cage's topology is fixed, so the Laplacian of its displacement is its Laplacian
-        # less the input cage's.
-        smoothed = (moved - state.cage.start, state.cage.edges, ~state.cage.mesh.frozen, None)
+        smoothed = (moved, state.cage.edges, ~state.cage.mesh.frozen, None)
     else:
         moved = vertices = state.mesh.vertices.detach().requires_grad_(mesh_step > 0)
         smoothed = (vertices, state.mesh_edges(), ~state.mesh.frozen, laplacian_target(state.mesh, roar, state.mesh_edges()))
