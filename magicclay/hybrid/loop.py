@@ -94,12 +94,9 @@ class _State:
         return self.system
 
 
-# Vertex columns of the loop's own: each vertex's position at iteration 0 (what a ROAR round
-# holds still vertices against), and the uniform Laplacian the input has there (the Laplacian
-# term's target; zero for a vertex remeshing adds).
+# The loop's own vertex column: each vertex's position at iteration 0 (what still vertices are
+# judged against, and where the Laplacian term's target comes from).
 START_POSITION = "_start_position"
-LAPLACIAN_TARGET = "_laplacian_target"
-LOOP_COLUMNS = (START_POSITION, LAPLACIAN_TARGET)
 
 
 def resolve_device(name: str) -> torch.device:
@@ -224,8 +221,7 @@ def _optimised_state(mesh: SurfaceMesh, field_: SDFField, config: EditConfig, ge
     groups = field_.param_groups(config.sdf_optim.grid_lr, config.sdf_optim.mlp_lr,
                                   config.sdf_optim.variance_lr)
     optimizer = field_adam(groups, config.sdf_optim.betas, config.sdf_optim.eps)
-    own = uniform_laplacian(mesh.vertices, build_adjacency(mesh.faces, mesh.num_vertices).edges)
-    rested = replace(mesh, vertex_attrs={**mesh.vertex_attrs, START_POSITION: mesh.vertices.clone(), LAPLACIAN_TARGET: own})
+    rested = replace(mesh, vertex_attrs={**mesh.vertex_attrs, START_POSITION: mesh.vertices.clone()})
     return _State(init_state(rested), field_, optimizer, generator, 0, LossHistory())
 
 
@@ -433,24 +429,24 @@ def _step(state: _State, guidance, config: EditConfig, pool: tuple[torch.Tensor,
 
 
 def laplacian_target(mesh: SurfaceMesh, roar: RoarConfig, edges: torch.Tensor) -> torch.Tensor | None:
-    """(V, 3) the Laplacian term's target: the input's own Laplacian at the vertices a ROAR round
-    would hold (`still_vertices`), the authors' zero elsewhere; None (zero everywhere) when the
-    run holds nothing (`run_roar_config`). What the edit leaves alone keeps
-    its shape, a coarse input's facets included, and what it moves, with a margin of rings, is
-    smoothed as the authors smooth it. (Measured from the input's Laplacian up to the edge of
-    what moved, the demo's 2,000-iteration runs creased at the horn's foot: docs/experiments.md.)"""
+    """(V, 3) the Laplacian term's target: at the vertices a ROAR round would hold
+    (`still_vertices`), the Laplacian that today's edges give the start positions, which is the
+    input's own until a round changes a vertex's neighbours; the authors' zero elsewhere. None
+    (zero everywhere) when the run holds nothing (`run_roar_config`). What the edit leaves alone
+    keeps its shape, a coarse input's facets included, and what it moves, with a margin of
+    rings, is smoothed as the authors smooth it. (Measured from the input's Laplacian up to the
+    edge of what moved, the demo's 2,000-iteration runs creased at the horn's foot:
+    docs/experiments.md.)"""
     if roar.still_length <= 0:
         return None
-    return mesh.vertex_attrs[LAPLACIAN_TARGET] * still_vertices(mesh, roar, edges)[:, None]
+    own = uniform_laplacian(mesh.vertex_attrs[START_POSITION], edges)
+    return own * still_vertices(mesh, roar, edges)[:, None]
 
 
 def _remeshed(mesh: SurfaceMesh, sdf_fn, roar: RoarConfig) -> SurfaceMesh:
-    """One ROAR round over what the edit moved (`still_vertices` sit it out); a vertex it adds
-    gets the authors' Laplacian target, zero."""
-    remeshed, _ = roar_round(mesh, sdf_fn, roar, hold=still_vertices(mesh, roar) if roar.still_length > 0 else None)
-    added = remeshed.vertex_attrs["source_index"] < 0
-    target = remeshed.vertex_attrs[LAPLACIAN_TARGET].masked_fill(added[:, None], 0.0)
-    return replace(remeshed, vertex_attrs={**remeshed.vertex_attrs, LAPLACIAN_TARGET: target})
+    """One ROAR round over what the edit moved: `still_vertices` sit it out."""
+    hold = still_vertices(mesh, roar) if roar.still_length > 0 else None
+    return roar_round(mesh, sdf_fn, roar, hold=hold)[0]
 
 
 def still_vertices(mesh: SurfaceMesh, roar: RoarConfig, edges: torch.Tensor | None = None) -> torch.Tensor:
@@ -615,8 +611,8 @@ def input_region_edges(start: SurfaceMesh) -> tuple[torch.Tensor, torch.Tensor, 
 
 
 def _plain(mesh: SurfaceMesh) -> SurfaceMesh:
-    """`mesh` without the optimisation's own columns (the mesh step's moments, LOOP_COLUMNS)."""
-    return strip_state(replace(mesh, vertex_attrs={k: v for k, v in mesh.vertex_attrs.items() if k not in LOOP_COLUMNS}))
+    """`mesh` without the optimisation's own columns (the mesh step's moments, START_POSITION)."""
+    return strip_state(replace(mesh, vertex_attrs={k: v for k, v in mesh.vertex_attrs.items() if k != START_POSITION}))
 
 
 def _finished_mesh(state: _State, plan: EditPlan, config: EditConfig) -> SurfaceMesh:

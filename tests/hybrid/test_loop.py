@@ -229,15 +229,16 @@ def test_an_edit_starts_at_rest_and_remeshes_only_what_it_moved():
     at least `still_length` or that the edit added."""
     from magicclay.field.sdf import SDFField
     from magicclay.hybrid.losses import laplacian
-    from magicclay.hybrid.loop import LAPLACIAN_TARGET, START_POSITION, _optimised_state, laplacian_target, still_vertices
-    from magicclay.mesh.adjacency import build_adjacency, ring_distance
+    from magicclay.hybrid.loop import START_POSITION, _optimised_state, laplacian_target, still_vertices
+    from magicclay.mesh.adjacency import build_adjacency, ring_distance, uniform_laplacian
     from magicclay.mesh.roar import RoarConfig
 
     state = _optimised_state(cap_input().mesh, SDFField(), tiny_config(), torch.Generator().manual_seed(0))
     mesh = state.mesh
     edges = build_adjacency(mesh.faces, mesh.num_vertices).edges
     assert torch.equal(mesh.vertex_attrs[START_POSITION], mesh.vertices)
-    assert float(laplacian(mesh.vertices, edges, ~mesh.frozen, mesh.vertex_attrs[LAPLACIAN_TARGET])) == 0.0
+    at_rest = laplacian_target(mesh, RoarConfig(still_length=0.01, still_rings=1), edges)
+    assert float(laplacian(mesh.vertices, edges, ~mesh.frozen, at_rest)) == 0.0
     assert float(laplacian(mesh.vertices, edges, ~mesh.frozen)) > 0.0, "the cap is curved: the authors' term pulls"
     editable = torch.nonzero(~mesh.frozen).squeeze(1)
     offsets = torch.zeros_like(mesh.vertices)
@@ -251,7 +252,7 @@ def test_an_edit_starts_at_rest_and_remeshes_only_what_it_moved():
     assert torch.equal(still, ~mesh.frozen & (ring_distance(edges, moving, 1) > 1))
     assert not still[editable[0]] and not still[editable[-1]] and bool(still.any())
     assert not still_vertices(moved, RoarConfig()).any(), "no still length, nothing held"
-    target, own = laplacian_target(moved, RoarConfig(still_length=0.01, still_rings=1), edges), mesh.vertex_attrs[LAPLACIAN_TARGET]
+    target, own = laplacian_target(moved, RoarConfig(still_length=0.01, still_rings=1), edges), uniform_laplacian(mesh.vertices, edges)
     assert torch.equal(target[still], own[still]), "held: the input's own"
     assert not target[~still].any(), "moving or near it: the authors' zero"
 
@@ -266,3 +267,37 @@ def test_only_a_coarse_input_holds_its_still_vertices():
     coarse = run_roar_config(tiny_config(roar={"still_min_edge": 0.0}), mesh)
     assert fine.still_length == 0.0 and coarse.still_length > 0.0
     assert laplacian_target(mesh, fine, mesh.faces[:, :2]) is None
+
+
+def test_a_held_round_leaves_still_vertices_no_pull_where_their_neighbours_changed():
+    """A held round may collapse onto a still vertex or flip next to it; its Laplacian target is
+    then that of its new neighbours at their start, so where they have not moved it feels none."""
+    from dataclasses import replace
+
+    from magicclay.hybrid.loop import START_POSITION, _remeshed, laplacian_target, still_vertices
+    from magicclay.mesh.adjacency import build_adjacency, uniform_laplacian
+    from magicclay.mesh.roar import RoarConfig
+    from tests.mesh.helpers import icosphere, sphere_value, with_grad
+
+    mesh = icosphere(4)
+    mesh = replace(mesh, vertex_attrs={**mesh.vertex_attrs, START_POSITION: mesh.vertices.clone()})
+    pole = (mesh.vertices - torch.tensor([0.0, 0.0, 1.0])).norm(dim=1)
+    mesh = mesh.with_vertices(mesh.vertices * (1.0 + 0.3 * (0.5 - pole).clamp(min=0.0))[:, None])
+    roar = RoarConfig(still_length=0.01, still_rings=1, split_threshold=0.0, collapse_threshold=0.05,
+                      collapse_max_face_score=10.0, min_edge_length=0.05)
+    before = build_adjacency(mesh.faces, mesh.num_vertices).edges
+    out = _remeshed(mesh, with_grad(sphere_value(radius=1.0)), roar)
+    edges = build_adjacency(out.faces, out.num_vertices).edges
+    still = still_vertices(out, roar, edges)
+    at_start = (out.vertices == out.vertex_attrs[START_POSITION]).all(dim=1)
+    moved_neighbours = torch.zeros(out.num_vertices, dtype=torch.int64)
+    for a, b in ((0, 1), (1, 0)):
+        moved_neighbours.index_add_(0, edges[:, a], (~at_start[edges[:, b]]).long())
+    ring_at_start = moved_neighbours == 0
+    quiet = still & at_start
+    error = (uniform_laplacian(out.vertices, edges) - laplacian_target(out, roar, edges)).norm(dim=1)
+    assert bool(quiet.any()) and float(error[quiet & ring_at_start].max()) == 0.0
+    source = out.vertex_attrs["source_index"]
+    degree = lambda e, n: torch.bincount(e.reshape(-1), minlength=n)
+    changed = still & (source >= 0) & (degree(edges, out.num_vertices) != degree(before, mesh.num_vertices)[source.clamp(min=0)])
+    assert bool(changed.any()), "the round changed the neighbours of some still vertex"
