@@ -15,8 +15,8 @@ from magicclay.errors import InputError
 from magicclay.mesh import SurfaceMesh
 
 # 2: the guidance's own state (an SDS generator) is saved too. 3: the NeuS variance has its own
-# optimizer group (`sdf_optim.variance_lr`). 4: the mesh carries its vertices' rest positions
-# (the Laplacian term's).
+# optimizer group (`sdf_optim.variance_lr`). 4: the mesh carries each vertex's position at
+# iteration 0 (the loop's START_POSITION column).
 FORMAT_VERSION = 4
 
 

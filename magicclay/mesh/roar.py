@@ -115,15 +115,16 @@ class RoarConfig:
     relax_iterations / relax_weight: tangential relaxation steps at the end of a round and
         the fraction of the way to the one-ring centroid each moves.
     collapse_passes / split_passes / flip_passes: independent batches per round.
-    still_pixels / still_rings / still_min_edge: the editing loop holds out of a round (`roar_round`'s `hold`)
-        every input vertex that is within `still_length` of where it started, set to
-        `still_pixels` of the mesh render's pixel footprint, and more than `still_rings` rings
-        from one that is not or that the edit added: a round then remeshes what the edit
-        moved, and a coarse input the edit left alone keeps its faces (a smooth SDF would otherwise round off its facets). The loop does so
-        only on a coarse input, whose editable region's median edge is `still_min_edge` or more
-        in the optimisation frame (the shape fits a sphere of radius 0.7; the demo's head has
-        0.031, RiggedSimple's cylinder 0.68): on a finer one, holds and the input's own
-        Laplacian as the Laplacian term's target creased the demo's long runs.
+    still_pixels / still_rings / still_min_edge: the editing loop holds out of a round
+        (`roar_round`'s `hold`) every input vertex that is within `still_length` of where it
+        started (the loop sets it to `still_pixels` of the mesh render's pixel footprint) and
+        more than `still_rings` rings from one that is not or that the edit added: a round then
+        remeshes what the edit moved, and a coarse input the edit left alone keeps its faces (a
+        smooth SDF would otherwise round off its facets). The loop does so only on a coarse
+        input, whose editable region's median edge is `still_min_edge` or more in the
+        optimisation frame (the shape fits a sphere of radius 0.7; the demo's head has 0.031,
+        RiggedSimple's cylinder 0.68): on a finer one, holds and the input's own Laplacian as
+        the Laplacian term's target creased the demo's long runs.
     """
 
     subdivisions: int = 3
