@@ -28,6 +28,10 @@ RGB_CHANNELS = 3
 # ears curve most) is far below the band of samples that carry volume-rendering weight.
 BIAS_CACHE_RESOLUTION = 128
 BIAS_CACHE_CHUNK = 1 << 18
+# Rows per block of an evaluation without a graph: a block's (rows, hidden) activations stay
+# in the L2 cache. Measured on 150k points, one thread: the SDF head took 9.5 ms in blocks of
+# 8192 against 43 ms at once, with the same bits (every op is row by row).
+NO_GRAD_BLOCK = 8192
 
 
 @dataclass(frozen=True)
@@ -68,14 +72,14 @@ class SDFNetwork(nn.Module):
             nn.init.zeros_(self.sdf_head[-1].bias)
 
     def sdf(self, points: Tensor) -> Tensor:
-        return self.sdf_head(self.encoding(points)).squeeze(-1)
+        return _in_blocks(self.sdf_head, self.encoding(points)).squeeze(-1)
 
     def rgb(self, points: Tensor) -> Tensor:
-        return torch.sigmoid(self.rgb_head(self.encoding(points)))
+        return torch.sigmoid(_in_blocks(self.rgb_head, self.encoding(points)))
 
     def forward(self, points: Tensor) -> tuple[Tensor, Tensor]:
         features = self.encoding(points)
-        return self.sdf_head(features).squeeze(-1), torch.sigmoid(self.rgb_head(features))
+        return _in_blocks(self.sdf_head, features).squeeze(-1), torch.sigmoid(_in_blocks(self.rgb_head, features))
 
     def evaluate(self, points: Tensor, with_rgb: bool = True) -> tuple[Tensor, Tensor | None, Tensor]:
         """points (N,3), constants -> (sdf (N,), rgb (N,3) or None, ∇sdf (N,3)) in one pass.
@@ -85,16 +89,33 @@ class SDFNetwork(nn.Module):
         backward); no gradient flows to `points`.
         """
         features, jacobian = self.encoding.encode_with_jacobian(points)
-        sdf, feature_gradient = _with_input_gradient(self.sdf_head, features)
-        gradient = (jacobian * feature_gradient[:, None, :]).sum(-1) / self.encoding.unit_extent
-        rgb = torch.sigmoid(self.rgb_head(features)) if with_rgb else None
+        sdf, gradient = _in_blocks(self._sdf_and_gradient, features, jacobian)
+        rgb = torch.sigmoid(_in_blocks(self.rgb_head, features)) if with_rgb else None
         return sdf, rgb, gradient
+
+    def _sdf_and_gradient(self, features: Tensor, jacobian: Tensor) -> tuple[Tensor, Tensor]:
+        sdf, feature_gradient = _with_input_gradient(self.sdf_head, features)
+        return sdf, (jacobian * feature_gradient[:, None, :]).sum(-1) / self.encoding.unit_extent
 
     def grid_parameters(self) -> list[nn.Parameter]:
         return list(self.encoding.parameters())
 
     def mlp_parameters(self) -> list[nn.Parameter]:
         return list(self.sdf_head.parameters()) + list(self.rgb_head.parameters())
+
+
+def _in_blocks(evaluate: Callable, *rows: Tensor):
+    """`evaluate(*rows)` (row by row: a tensor, or a tuple of tensors) over blocks of
+    NO_GRAD_BLOCK rows when no graph is being built, concatenated: the same bits, with
+    cache-sized temporaries. With a graph, in one call: blocks would change the order in which
+    the backward sums the weights' gradients. (The hash grid reads its table level by level
+    over all points at once: blocks of points would read every level's table per block.)"""
+    if torch.is_grad_enabled() or rows[0].shape[0] <= NO_GRAD_BLOCK:
+        return evaluate(*rows)
+    parts = [evaluate(*block) for block in zip(*(r.split(NO_GRAD_BLOCK) for r in rows))]
+    if isinstance(parts[0], Tensor):
+        return torch.cat(parts)
+    return tuple(torch.cat(outputs) for outputs in zip(*parts))
 
 
 def _with_input_gradient(mlp: nn.Sequential, inputs: Tensor) -> tuple[Tensor, Tensor]:
