@@ -157,7 +157,7 @@ def encode_reference(unit_points: Tensor, table: Tensor, layout: _LevelLayout) -
     out = 0.0
     for bits in CORNER_BITS:
         out = out + cells.weight(bits)[..., None] * _gather(table, cells.rows(bits))
-    return out
+    return out.permute(1, 0, 2)
 
 
 def _position_scale(unit_points: Tensor, layout: _LevelLayout) -> Tensor:
@@ -167,18 +167,22 @@ def _position_scale(unit_points: Tensor, layout: _LevelLayout) -> Tensor:
     return resolution * inside[None]
 
 
+# The torch kernels work level-major, (L, N, ...) like `_Cells`; the contract's features and
+# their gradients are point-major (N, L, F).
+
 def _torch_forward(unit_points: Tensor, table: Tensor, layout: _LevelLayout) -> Tensor:
     cells = _Cells(unit_points, layout)
     out = None
     for bits in CORNER_BITS:
         term = cells.weight(bits)[..., None] * _gather(table, cells.rows(bits))
         out = term if out is None else out.add_(term)
-    return out
+    return out.permute(1, 0, 2).contiguous()
 
 
 def _torch_backward(unit_points: Tensor, table: Tensor, grad_out: Tensor, layout: _LevelLayout,
                     want_points: bool, want_table: bool) -> tuple[Tensor | None, Tensor | None]:
     cells = _Cells(unit_points, layout)
+    grad_out = grad_out.permute(1, 0, 2)
     grad_table = torch.zeros_like(table) if want_table else None
     grad_frac = torch.zeros_like(cells.frac) if want_points else None
     for bits in CORNER_BITS:
@@ -198,6 +202,7 @@ def _torch_double_backward(unit_points: Tensor, table: Tensor, grad_out: Tensor,
                            needs: tuple[bool, bool, bool]) -> tuple[Tensor | None, Tensor | None, Tensor | None]:
     cells = _Cells(unit_points, layout)
     scale = _position_scale(unit_points, layout)
+    grad_out = grad_out.permute(1, 0, 2)
     need_points, need_table, need_grad_out = needs
     d_grad_out = torch.zeros_like(grad_out) if need_grad_out else None
     d_table = torch.zeros_like(table) if need_table and upstream_points is not None else None
@@ -222,7 +227,7 @@ def _torch_double_backward(unit_points: Tensor, table: Tensor, grad_out: Tensor,
             if need_points:
                 d_frac.add_((features * grad_out).sum(-1, keepdim=True) * cells.weight_hessian_times(bits, scaled))
     d_points = (d_frac * scale).sum(0) if need_points else None
-    return d_points, d_table, d_grad_out
+    return d_points, d_table, None if d_grad_out is None else d_grad_out.permute(1, 0, 2)
 
 
 def _torch_jacobian_forward(unit_points: Tensor, table: Tensor, layout: _LevelLayout) -> tuple[Tensor, Tensor]:
@@ -270,7 +275,7 @@ def select_kernels(device: torch.device, backend: str = AUTO) -> Kernels:
 
 
 class HashGridFunction(torch.autograd.Function):
-    """(unit_points (N,3) in [0,1], table (rows, F), layout, kernels) -> features (L, N, F).
+    """(unit_points (N,3) in [0,1], table (rows, F), layout, kernels) -> features (N, L, F).
 
     Gradients flow to `table` and `unit_points`; the backward is `_HashGridBackward`, itself
     differentiable, so double backward (Eikonal loss) costs one table-sized accumulator.
@@ -316,7 +321,7 @@ class _HashGridBackward(torch.autograd.Function):
 
 class HashGridJacobianFunction(torch.autograd.Function):
     """(unit_points (N,3), table, layout, kernels) -> (features (N,L,F), jacobian (N,3,L,F)),
-    jacobian[n, a, l, k] = ∂features[n, l, k] / ∂unit_points[n, a]. Point-major (unlike
+    jacobian[n, a, l, k] = ∂features[n, l, k] / ∂unit_points[n, a]. Point-major (as
     `HashGridFunction`) so that the module's (N, D) views need no copy.
 
     The points are constants of this op: gradients flow to the table only, in one pass. This
@@ -387,7 +392,7 @@ class HashGrid(nn.Module):
             features = HashGridFunction.apply(unit, self.table, self.layout, kernels)
         else:
             features = encode_reference(unit, self.table, self.layout)
-        return features.permute(1, 0, 2).reshape(points.shape[0], self.output_dim)
+        return features.reshape(points.shape[0], self.output_dim)
 
     def encode_with_jacobian(self, points: Tensor) -> tuple[Tensor, Tensor]:
         """World points (N, 3), treated as constants -> (features (N, D), unit_jacobian (N, 3, D)),

@@ -163,10 +163,12 @@ void for_each_level(int64_t levels, bool parallel, const Body& body) {
   });
 }
 
-// The Jacobian forward writes point-major (N, 3, L, F) rows: a level-by-level sweep over all
-// points would touch three cache lines per point per level, so it sweeps blocks of points
-// (each block's rows stay cached across its levels); blocks run in parallel, as they write
-// only their own points. (The backward's reads measured faster level by level.)
+// The forwards write point-major rows, features (N, L, F) and Jacobian (N, 3, L, F), which the
+// module views as (N, D) without a copy: a level-by-level sweep over all points would touch a
+// point's row once per level, so they sweep blocks of points (each block's rows stay cached
+// across its levels); blocks run in parallel, as they write only their own points. The
+// backwards read those point-major gradients level by level (measured faster), so each
+// table row sums its points' contributions in the points' order.
 constexpr int64_t kPointBlock = 512;
 
 template <typename Body>
@@ -200,11 +202,12 @@ template <typename T, int kF>
 void forward_kernel(const T* __restrict__ points, const T* __restrict__ table, T* __restrict__ out, int64_t n,
                     int64_t f_runtime, const Layout& layout) {
   const int64_t f = kF > 0 ? kF : f_runtime;
-  for_each_level(layout.levels, true, [&](int64_t level) {
-    CellRing<T> ring(points, layout, level, 0, n, f, table, nullptr);
-    for (int64_t i = 0; i < n; ++i) {
+  const int64_t levels = layout.levels;
+  for_each_point_block(n, [&](int64_t level, int64_t begin, int64_t end) {
+    CellRing<T> ring(points, layout, level, begin, end, f, table, nullptr);
+    for (int64_t i = begin; i < end; ++i) {
       const Cell<T> cell = ring.take(i);
-      T* o = out + (level * n + i) * f;
+      T* o = out + (i * levels + level) * f;
 #pragma GCC unroll 8
       for (int c = 0; c < kCorners; ++c) {
         const T w = cell.weight(c);
@@ -212,7 +215,7 @@ void forward_kernel(const T* __restrict__ points, const T* __restrict__ table, T
         for (int64_t k = 0; k < f; ++k) o[k] = c == 0 ? w * row[k] : o[k] + w * row[k];
       }
     }
-  });
+  }, levels);
 }
 
 at::Tensor hashgrid_forward(const at::Tensor& points_in, const at::Tensor& table_in, const at::Tensor& resolution,
@@ -222,7 +225,7 @@ at::Tensor hashgrid_forward(const at::Tensor& points_in, const at::Tensor& table
   const auto points = points_in.contiguous();
   const auto table = table_in.contiguous();
   const int64_t n = points.size(0), f = table.size(1);
-  auto out = at::empty({layout.levels, n, f}, table.options());
+  auto out = at::empty({n, layout.levels, f}, table.options());
   AT_DISPATCH_FLOATING_TYPES(table.scalar_type(), "hashgrid_forward", [&] {
     const auto kernel = f == kDefaultFeatures ? forward_kernel<scalar_t, kDefaultFeatures> : forward_kernel<scalar_t, 0>;
     kernel(points.data_ptr<scalar_t>(), table.data_ptr<scalar_t>(), out.data_ptr<scalar_t>(), n, f, layout);
@@ -240,7 +243,7 @@ void backward_kernel(const T* __restrict__ points, const T* __restrict__ table, 
     T dots[kCorners], grad_frac[3];
     for (int64_t i = 0; i < n; ++i) {
       const Cell<T> cell = ring.take(i);
-      const T* g = grad_out + (level * n + i) * f;
+      const T* g = grad_out + (i * layout.levels + level) * f;
 #pragma GCC unroll 8
       for (int c = 0; c < kCorners; ++c) {
         if (kTable) {
@@ -274,7 +277,7 @@ std::tuple<at::Tensor, at::Tensor> hashgrid_backward(const at::Tensor& points_in
   const auto table = table_in.contiguous();
   const auto grad_out = grad_out_in.contiguous();
   const int64_t n = points.size(0), f = table.size(1);
-  TORCH_CHECK(grad_out.sizes() == at::IntArrayRef({layout.levels, n, f}), "hashgrid: grad_out must be (L, N, F)");
+  TORCH_CHECK(grad_out.sizes() == at::IntArrayRef({n, layout.levels, f}), "hashgrid: grad_out must be (N, L, F)");
   auto grad_points = want_points ? at::zeros({n, 3}, table.options()) : at::empty({0}, table.options());
   auto grad_table = want_table ? at::zeros_like(table) : at::empty({0}, table.options());
   AT_DISPATCH_FLOATING_TYPES(table.scalar_type(), "hashgrid_backward", [&] {
@@ -304,7 +307,7 @@ struct DoubleBackwardArgs {
   const T* upstream_table;   // (rows, F) or null
   T* d_points;               // (N, 3) or null
   T* d_table;                // (rows, F) or null
-  T* d_grad_out;             // (L, N, F) or null
+  T* d_grad_out;             // (N, L, F) or null
 };
 
 template <typename T, int kF>
@@ -315,8 +318,8 @@ void double_backward_kernel(const DoubleBackwardArgs<T>& x, int64_t n, int64_t f
     T dw[3], upstream_dots[kCorners], feature_dots[kCorners], first[3], second[3];
     for (int64_t i = 0; i < n; ++i) {
       make_cell(x.points + 3 * i, layout, level, cell);
-      const T* g = x.grad_out + (level * n + i) * f;
-      T* dg = x.d_grad_out ? x.d_grad_out + (level * n + i) * f : nullptr;
+      const T* g = x.grad_out + (i * layout.levels + level) * f;
+      T* dg = x.d_grad_out ? x.d_grad_out + (i * layout.levels + level) * f : nullptr;
       T scaled[3] = {T(0), T(0), T(0)};
       if (x.upstream_points) {
         for (int a = 0; a < 3; ++a) scaled[a] = cell.scale[a] * x.upstream_points[3 * i + a];

@@ -57,7 +57,7 @@ def test_custom_double_backward_gradgradcheck(kernels):
 
 def test_custom_gradients_match_autograd_reference(kernels):
     points, table, layout = _inputs(40)
-    weights = torch.randn(SMALL.levels, 40, SMALL.features_per_level, dtype=torch.float64)
+    weights = torch.randn(40, SMALL.levels, SMALL.features_per_level, dtype=torch.float64)
     custom = torch.autograd.grad((HashGridFunction.apply(points, table, layout, kernels) * weights).sum(), (points, table))
     reference = torch.autograd.grad((encode_reference(points, table, layout) * weights).sum(), (points, table))
     for got, expected in zip(custom, reference):
@@ -139,10 +139,10 @@ def test_backend_selection():
 def test_jacobian_forward_matches_autograd(kernels):
     points, table, layout = _inputs(30)
     features, jacobian = HashGridJacobianFunction.apply(points.detach(), table, layout, kernels)
-    torch.testing.assert_close(features, encode_reference(points, table, layout).permute(1, 0, 2))
+    torch.testing.assert_close(features, encode_reference(points, table, layout))
     for level in range(SMALL.levels):
         for feature in range(SMALL.features_per_level):
-            (expected,) = torch.autograd.grad(encode_reference(points, table, layout)[level, :, feature].sum(), points)
+            (expected,) = torch.autograd.grad(encode_reference(points, table, layout)[:, level, feature].sum(), points)
             torch.testing.assert_close(jacobian[:, :, level, feature], expected)
 
 
@@ -178,7 +178,7 @@ def test_native_results_do_not_depend_on_the_thread_count():
         return (native_kernels.forward(unit, grid.table, grid.layout),
                 *native_kernels.jacobian_forward(unit, grid.table, grid.layout),
                 native_kernels.jacobian_backward(unit, grid.table, grad_out, grad_jacobian, grid.layout),
-                native_kernels.backward(unit, grid.table, torch.randn(6, 3000, 2, generator=torch.Generator().manual_seed(1)),
+                native_kernels.backward(unit, grid.table, torch.randn(3000, 6, 2, generator=torch.Generator().manual_seed(1)),
                                         grid.layout, False, True)[1])
 
     threads = torch.get_num_threads()
