@@ -1,12 +1,14 @@
-"""Native CPU kernels of the hash grid (`hashgrid_cpu.cpp`), built on first use.
+"""Native CPU kernels of the field, built on first use: the hash grid's (`hashgrid_cpu.cpp`)
+and a trilinear read of dense grids (`dense_grid_cpu.cpp`, torch's grid_sample bit for bit).
 
-The C++ source is compiled with torch's extension builder (ninja and the system C++
+The C++ sources are compiled with torch's extension builder (ninja and the system C++
 compiler) into a folder of torch's extension cache (`TORCH_EXTENSIONS_DIR`, by default
-~/.cache/torch_extensions) named after the torch and Python versions and the source's hash, once
+~/.cache/torch_extensions) named after the torch and Python versions and the sources' hash, once
 per machine and source version, with a one-line notice on stderr; later processes only load
-it. The build reads a copy of the source kept in that folder: torch's builder rebuilds whenever
-the source path changes, so two checkouts of one version would otherwise rebuild in turn. Where it cannot be built the hash grid falls back to its torch kernels with one warning,
-so a machine without a compiler is slower, never broken. MAGICCLAY_NATIVE=0 skips the build.
+it. The build reads copies of the sources kept in that folder: torch's builder rebuilds whenever
+a source path changes, so two checkouts of one version would otherwise rebuild in turn. Where
+they cannot be built the field falls back to torch's kernels with one warning, so a machine
+without a compiler is slower, never broken. MAGICCLAY_NATIVE=0 skips the build.
 """
 
 from __future__ import annotations
@@ -24,8 +26,9 @@ import torch
 from magicclay.atomic import write_bytes
 from magicclay.field.kernels import Kernels
 
-SOURCE = Path(__file__).with_name("hashgrid_cpu.cpp")
+SOURCES = tuple(Path(__file__).with_name(name) for name in ("hashgrid_cpu.cpp", "dense_grid_cpu.cpp"))
 EXTENSION_NAME = "magicclay_hashgrid"
+DENSE_GRID_OPS = "magicclay_dense_grid"
 DISABLE_ENV = "MAGICCLAY_NATIVE"
 SOURCE_HASH_DIGITS = 12
 # OpenMP: at::parallel_for's pragmas are compiled into the extension (torch's own pool is
@@ -50,6 +53,14 @@ def cpu_kernels(required: bool = False):
     return None
 
 
+def trilinear_op():
+    """The native trilinear read, `(grid (1, C, D, H, W), points (N, 3)) -> (C, N)` as
+    `magicclay.field.sdf.read_trilinear` documents it, or None where the kernels cannot be had
+    (the hash grid's warning says why)."""
+    ops, _ = _load()
+    return None if ops is None else getattr(torch.ops, DENSE_GRID_OPS).trilinear
+
+
 @functools.lru_cache(maxsize=1)
 def _load():
     """(ops namespace, None) or (None, reason)."""
@@ -61,12 +72,14 @@ def _load():
         _put_ninja_on_path()
         folder = build_directory()
         folder.mkdir(parents=True, exist_ok=True)
-        source = folder / SOURCE.name  # the folder is named by its hash: present means current
-        if not source.exists():
-            sys.stderr.write("magicclay: building the native hash-grid kernels (once per machine and version, ~30 s)\n")
-            write_bytes(source, SOURCE.read_bytes())  # renamed in: a build beside it never reads half a file
-        cpp_extension.load(EXTENSION_NAME, [str(source)], extra_cflags=COMPILE_FLAGS, extra_ldflags=LINK_FLAGS,
-                           build_directory=str(folder), is_python_module=False, verbose=False)
+        copies = [folder / source.name for source in SOURCES]  # the folder is named by their hash
+        if not all(copy.exists() for copy in copies):
+            sys.stderr.write("magicclay: building the native field kernels (once per machine and version, ~30 s)\n")
+            for source, copy in zip(SOURCES, copies):
+                write_bytes(copy, source.read_bytes())  # renamed in: a build beside it never reads half a file
+        cpp_extension.load(EXTENSION_NAME, [str(copy) for copy in copies], extra_cflags=COMPILE_FLAGS,
+                           extra_ldflags=LINK_FLAGS, build_directory=str(folder), is_python_module=False,
+                           verbose=False)
     except Exception as exc:  # any build or load failure means: use the torch kernels
         return None, f"{type(exc).__name__}: {str(exc).strip().splitlines()[-1] if str(exc).strip() else ''}"
     return getattr(torch.ops, EXTENSION_NAME), None
@@ -76,7 +89,7 @@ def build_directory() -> Path:
     """Where the kernels are built: one folder per torch and Python version and source."""
     root = Path(os.environ.get("TORCH_EXTENSIONS_DIR") or Path.home() / ".cache" / "torch_extensions")
     version = f"torch{torch.__version__}-py{sys.version_info.major}{sys.version_info.minor}"
-    source = hashlib.sha256(SOURCE.read_bytes()).hexdigest()[:SOURCE_HASH_DIGITS]
+    source = hashlib.sha256(b"".join(source.read_bytes() for source in SOURCES)).hexdigest()[:SOURCE_HASH_DIGITS]
     return root / f"{EXTENSION_NAME}-{version.replace('+', '_')}-{source}"
 
 

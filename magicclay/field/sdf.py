@@ -16,6 +16,7 @@ from typing import Callable
 import torch
 from torch import Tensor, nn
 
+from magicclay.field import native
 from magicclay.field.hashgrid import HashGrid, HashGridConfig
 
 NEUS_INIT_THETA = 0.3
@@ -171,10 +172,21 @@ class ResidualWeight(nn.Module):
 
     def _read(self, grid: Tensor, points: Tensor) -> Tensor:
         with torch.no_grad():
-            where = (points.detach() / self.half_extent).to(grid.dtype).reshape(1, 1, 1, -1, 3)
-            read = torch.nn.functional.grid_sample(grid, where, mode="bilinear", padding_mode="border",
-                                                   align_corners=True)
-        return read.reshape(grid.shape[1], -1).to(points.dtype)
+            read = read_trilinear(grid, (points.detach() / self.half_extent).to(grid.dtype))
+        return read.to(points.dtype)
+
+
+def read_trilinear(grid: Tensor, where: Tensor) -> Tensor:
+    """(C, N): `grid` (1, C, D, H, W) read trilinearly at `where` (N, 3), (x, y, z) in [-1, 1]
+    from its first node to its last, the border node beyond: torch's `grid_sample` (bilinear,
+    border padding, corners aligned), or on a CPU its native twin (`dense_grid_cpu.cpp`: the
+    same bits, at about half the time on the field's grids). No gradient flows."""
+    native_read = native.trilinear_op() if grid.device.type == "cpu" else None
+    if native_read is not None:
+        return native_read(grid.detach(), where.detach())
+    read = torch.nn.functional.grid_sample(grid, where.reshape(1, 1, 1, -1, 3), mode="bilinear",
+                                           padding_mode="border", align_corners=True)
+    return read.reshape(grid.shape[1], -1)
 
 
 class SDFField(nn.Module):
@@ -237,9 +249,7 @@ class SDFField(nn.Module):
             if self.bias is None:
                 return residual
             cache = self._bias_grid(half_extent, residual.device)
-            grid = (points / half_extent).to(cache.dtype).reshape(1, 1, 1, -1, 3)
-            bias = torch.nn.functional.grid_sample(cache, grid, mode="bilinear", padding_mode="border",
-                                                   align_corners=True)
+            bias = read_trilinear(cache, (points / half_extent).to(cache.dtype))
             return residual + bias.reshape(-1).to(residual.dtype)
 
     def _bias_grid(self, half_extent: float, device: torch.device) -> Tensor:

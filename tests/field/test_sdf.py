@@ -1,12 +1,14 @@
 """SDF field: bias + residual, NeuS variance, analytic and finite-difference gradients, Eikonal backward."""
 
 import math
+import shutil
 
 import pytest
 import torch
 
+from magicclay.field import native
 from magicclay.field.hashgrid import HashGridConfig
-from magicclay.field.sdf import FieldConfig, SDFField, SphereSDF
+from magicclay.field.sdf import NO_GRAD_BLOCK, FieldConfig, SDFField, SDFNetwork, SphereSDF, read_trilinear
 
 TINY = FieldConfig(grid=HashGridConfig(levels=3, log2_table_size=10, base_resolution=4), hidden_dim=8)
 
@@ -166,3 +168,33 @@ def test_the_pruning_pass_reads_the_same_weight_as_the_shaded_pass():
         residual = field.residual.sdf(points) * weight
     bias_only = SDFField(TINY, bias=SphereSDF(0.5))
     torch.testing.assert_close(field.pruning_sdf(points, 1.0) - residual, bias_only.pruning_sdf(points, 1.0))
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("channels_last", [False, True])
+def test_native_trilinear_read_has_grid_samples_bits(dtype, channels_last):
+    if shutil.which("c++") is None:
+        pytest.skip("no C++ compiler: the reads go through grid_sample here")
+    generator = torch.Generator().manual_seed(5)
+    grid = torch.randn(1, 4, 9, 6, 5, generator=generator, dtype=dtype)
+    if channels_last:
+        grid = grid.contiguous(memory_format=torch.channels_last_3d)
+    where = torch.rand(3000, 3, generator=generator, dtype=dtype) * 2.6 - 1.3  # beyond the border too
+    where[:8] = torch.tensor([[1.0, -1.0, 1.0]], dtype=dtype)  # nodes exactly, the last ones included
+    where[8, 0] = float("nan")
+    native_read = native.trilinear_op()
+    assert native_read is not None  # with a compiler the build must work
+    expected = torch.nn.functional.grid_sample(grid, where.reshape(1, 1, 1, -1, 3), mode="bilinear",
+                                               padding_mode="border", align_corners=True).reshape(4, -1)
+    assert torch.equal(native_read(grid, where), expected)
+    assert torch.equal(read_trilinear(grid[:, 1:2], where), expected[1:2])
+
+
+def test_evaluations_without_a_graph_run_in_blocks_with_the_same_bits():
+    network = SDFNetwork(TINY)
+    points = torch.rand(NO_GRAD_BLOCK * 2 + 17, 3, generator=torch.Generator().manual_seed(2)) * 2 - 1
+    whole = (network.sdf(points), *network(points), *network.evaluate(points))  # a graph: one call
+    with torch.no_grad():
+        blocks = (network.sdf(points), *network(points), *network.evaluate(points))
+    for a, b in zip(whole, blocks):
+        assert torch.equal(a.detach(), b)
