@@ -14,6 +14,7 @@ from typing import Callable, Iterable
 
 import numpy as np
 import torch
+from scipy.ndimage import binary_dilation
 from scipy.spatial import cKDTree
 
 from magicclay.errors import Interrupted, OptimizationError
@@ -241,17 +242,33 @@ def soft_selection(mesh: SurfaceMesh, config: EditConfig) -> ResidualWeight | No
     half = config.render.volume_bound_radius
     nodes = min(SOFT_SELECTION_MAX_RESOLUTION, math.ceil(2 * half * SOFT_SELECTION_CELLS_PER_WIDTH / width) + 1)
     axis = np.linspace(-half, half, nodes)
-    z, y, x = np.meshgrid(axis, axis, axis, indexing="ij")
     cell = axis[1] - axis[0]
     start = math.sqrt(3.0) * cell
-    # Nodes further than the blend are 1 (inf here): bounding the search keeps it to seconds.
-    distance, _ = cKDTree(points.detach().cpu().double().numpy()).query(
-        np.stack([x, y, z], -1).reshape(-1, 3), distance_upper_bound=start + width)
-    t = np.clip((distance.reshape(z.shape) - start) / width, 0.0, 1.0)
+    # Nodes further than the blend are 1 (inf here).
+    distance = node_distances(points.detach().cpu().double().numpy(), axis, start + width)
+    t = np.clip((distance - start) / width, 0.0, 1.0)
     weight = t * t * (3.0 - 2.0 * t)
     dz, dy, dx = np.gradient(weight, cell)
     grid = torch.from_numpy(np.stack([weight, dx, dy, dz])[None]).float().to(mesh.device)
     return ResidualWeight(grid, half)
+
+
+def node_distances(points: np.ndarray, axis: np.ndarray, bound: float) -> np.ndarray:
+    """(R, R, R) distances, indexed [z, y, x], from the nodes of the grid over `axis` (R,) on
+    every axis to the nearest of `points` (P, 3), inf where none lies within `bound`. Only the
+    nodes in or beside a block (`bound` wide) that holds a point are searched: a point within
+    `bound` of a node lies in the node's block or the next one, and around a surface's samples
+    that is a small share of a volume's nodes (the same distances as searching them all)."""
+    blocks = max(1, math.ceil((axis[-1] - axis[0]) / bound))
+    node_block = np.minimum(((axis - axis[0]) / bound).astype(np.int64), blocks - 1)
+    point_block = np.clip(np.floor((points - axis[0]) / bound).astype(np.int64), 0, blocks - 1)
+    occupied = np.zeros((blocks,) * 3, dtype=bool)
+    occupied[point_block[:, 2], point_block[:, 1], point_block[:, 0]] = True
+    near = binary_dilation(occupied, structure=np.ones((3, 3, 3), dtype=bool))
+    z, y, x = np.nonzero(near[np.ix_(node_block, node_block, node_block)])
+    distance = np.full((len(axis),) * 3, np.inf)
+    distance[z, y, x], _ = cKDTree(points).query(np.stack([axis[x], axis[y], axis[z]], -1), distance_upper_bound=bound)
+    return distance
 
 
 def _fit_progress(mesh: SurfaceMesh, sinks: list[EventSink], cancel: Callable[[], bool],

@@ -85,3 +85,20 @@ def test_the_soft_selection_is_zero_on_the_kept_surface_and_one_deep_inside():
     inside, _ = weight.value_and_gradient(selected)
     assert ((inside > 0) & (inside < 1)).any(), "a blend, not a step"
     assert inside[selected[:, 1] < 0.25].mean() < inside[selected[:, 1] > 0.35].mean()
+
+
+def test_node_distances_search_only_near_blocks_and_match_a_full_search():
+    import numpy as np
+    from scipy.spatial import cKDTree
+
+    from magicclay.hybrid.loop import node_distances
+
+    generator = np.random.default_rng(4)
+    directions = generator.normal(size=(3000, 3))
+    surface = 0.5 * directions / np.linalg.norm(directions, axis=1, keepdims=True)
+    points = np.concatenate([surface, [[1.3, -1.2, 0.95]]])  # one beyond the grid's last nodes
+    for nodes, bound in ((33, 0.1), (20, 0.27), (9, 5.0)):
+        axis = np.linspace(-1.0, 1.0, nodes)
+        z, y, x = np.meshgrid(axis, axis, axis, indexing="ij")
+        full, _ = cKDTree(points).query(np.stack([x, y, z], -1).reshape(-1, 3), distance_upper_bound=bound)
+        assert np.array_equal(node_distances(points, axis, bound), full.reshape(z.shape))
