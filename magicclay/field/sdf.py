@@ -30,8 +30,8 @@ RGB_CHANNELS = 3
 BIAS_CACHE_RESOLUTION = 128
 BIAS_CACHE_CHUNK = 1 << 18
 # Rows per block of an evaluation without a graph: a block's (rows, hidden) activations stay
-# in the L2 cache. Measured on 150k points, one thread: the SDF head took 9.5 ms in blocks of
-# 8192 against 43 ms at once, with the same bits (every op is row by row).
+# in the L2 cache. Measured on 150k points, one thread: the SDF head took 9.6-10 ms in blocks of
+# 8192 against 32-43 ms at once, with the same bits (every op is row by row).
 NO_GRAD_BLOCK = 8192
 
 
@@ -109,8 +109,8 @@ def _in_blocks(evaluate: Callable, *rows: Tensor):
     """`evaluate(*rows)` (row by row: a tensor, or a tuple of tensors) over blocks of
     NO_GRAD_BLOCK rows when no graph is being built, concatenated: the same bits, with
     cache-sized temporaries. With a graph, in one call: blocks would change the order in which
-    the backward sums the weights' gradients. (The hash grid reads its table level by level
-    over all points at once: blocks of points would read every level's table per block.)"""
+    the backward sums the weights' gradients. (The grid encoding stays one call: its kernels
+    block their own sweeps, and the encoding in blocks measured no faster.)"""
     if torch.is_grad_enabled() or rows[0].shape[0] <= NO_GRAD_BLOCK:
         return evaluate(*rows)
     parts = [evaluate(*block) for block in zip(*(r.split(NO_GRAD_BLOCK) for r in rows))]
