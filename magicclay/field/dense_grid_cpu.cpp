@@ -88,6 +88,7 @@ at::Tensor trilinear(const at::Tensor& grid, const at::Tensor& where_in) {
   TORCH_CHECK(grid.dim() == 5 && grid.size(0) == 1, "trilinear: grid must be (1, C, D, H, W)");
   TORCH_CHECK(where_in.dim() == 2 && where_in.size(1) == 3, "trilinear: points must be (N, 3)");
   TORCH_CHECK(grid.scalar_type() == where_in.scalar_type(), "trilinear: grid and points dtypes differ");
+  TORCH_CHECK(grid.size(2) > 0 && grid.size(3) > 0 && grid.size(4) > 0, "trilinear: the grid has an empty dimension");
   const auto where = where_in.contiguous();
   const int64_t channels = grid.size(1), n = where.size(0);
   const int64_t size[3] = {grid.size(2), grid.size(3), grid.size(4)};

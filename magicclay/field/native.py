@@ -55,10 +55,13 @@ def cpu_kernels(required: bool = False):
 
 def trilinear_op():
     """The native trilinear read, `(grid (1, C, D, H, W), points (N, 3)) -> (C, N)` as
-    `magicclay.field.sdf.read_trilinear` documents it, or None where the kernels cannot be had
-    (the hash grid's warning says why)."""
-    ops, _ = _load()
-    return None if ops is None else getattr(torch.ops, DENSE_GRID_OPS).trilinear
+    `magicclay.field.sdf.read_trilinear` documents it, or None (after the kernels' one warning)
+    where they cannot be had."""
+    ops, reason = _load()
+    if ops is None:
+        _warn_once(reason)
+        return None
+    return getattr(torch.ops, DENSE_GRID_OPS).trilinear
 
 
 @functools.lru_cache(maxsize=1)

@@ -33,6 +33,8 @@ BIAS_CACHE_CHUNK = 1 << 18
 # in the L2 cache. Measured on 150k points, one thread: the SDF head took 9.6-10 ms in blocks of
 # 8192 against 32-43 ms at once, with the same bits (every op is row by row).
 NO_GRAD_BLOCK = 8192
+# The dtypes the native trilinear read takes; others (half, bfloat16) go through grid_sample.
+NATIVE_DTYPES = (torch.float32, torch.float64)
 
 
 @dataclass(frozen=True)
@@ -154,11 +156,11 @@ class ResidualWeight(nn.Module):
     def __init__(self, grid: Tensor, half_extent: float) -> None:
         super().__init__()
         self.half_extent = half_extent
-        # Channels last: a corner's four values share a cache line (the same bits, a third faster).
+        # Channels last: a corner's four values share a cache line (the same bits; with
+        # grid_sample, a third faster).
         self.register_buffer("grid", grid.contiguous(memory_format=torch.channels_last_3d), persistent=False)
-        # w alone, for the passes that need no gradient: grid_sample reads each channel of a
-        # channels-first grid from its own volume, so one channel costs far less than four
-        # (measured: 13 ms against 85-118 ms at 262k points) and gives the same bits as channel 0.
+        # w alone, for the passes that need no gradient: a one-channel read costs far less than
+        # four (grid_sample: 13 ms against 85-118 ms at 262k points) and gives channel 0's bits.
         self.register_buffer("value_grid", grid[:, :1].contiguous(), persistent=False)
 
     def value(self, points: Tensor) -> Tensor:
@@ -181,7 +183,7 @@ def read_trilinear(grid: Tensor, where: Tensor) -> Tensor:
     from its first node to its last, the border node beyond: torch's `grid_sample` (bilinear,
     border padding, corners aligned), or on a CPU its native twin (`dense_grid_cpu.cpp`: the
     same bits, at about half the time on the field's grids). No gradient flows."""
-    native_read = native.trilinear_op() if grid.device.type == "cpu" else None
+    native_read = native.trilinear_op() if grid.device.type == "cpu" and grid.dtype in NATIVE_DTYPES else None
     if native_read is not None:
         return native_read(grid.detach(), where.detach())
     read = torch.nn.functional.grid_sample(grid, where.reshape(1, 1, 1, -1, 3), mode="bilinear",

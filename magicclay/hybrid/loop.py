@@ -51,6 +51,9 @@ COLOR_FIT_BATCH = 4096
 SOFT_SELECTION_CELLS_PER_WIDTH = 4
 SOFT_SELECTION_MAX_RESOLUTION = 128
 SOFT_SELECTION_SAMPLES = 1 << 16
+# `node_distances`' blocks are this much wider than the search bound, so that rounding in the
+# block indices never puts a point within the bound two blocks from its node.
+NODE_BLOCK_MARGIN = 1e-9
 
 
 @dataclass
@@ -256,12 +259,14 @@ def soft_selection(mesh: SurfaceMesh, config: EditConfig) -> ResidualWeight | No
 def node_distances(points: np.ndarray, axis: np.ndarray, bound: float) -> np.ndarray:
     """(R, R, R) distances, indexed [z, y, x], from the nodes of the grid over `axis` (R,) on
     every axis to the nearest of `points` (P, 3), inf where none lies within `bound`. Only the
-    nodes in or beside a block (`bound` wide) that holds a point are searched: a point within
-    `bound` of a node lies in the node's block or the next one, and around a surface's samples
-    that is a small share of a volume's nodes (the same distances as searching them all)."""
-    blocks = max(1, math.ceil((axis[-1] - axis[0]) / bound))
-    node_block = np.minimum(((axis - axis[0]) / bound).astype(np.int64), blocks - 1)
-    point_block = np.clip(np.floor((points - axis[0]) / bound).astype(np.int64), 0, blocks - 1)
+    nodes in or beside a block (a little wider than `bound`) that holds a point are searched: a
+    point within `bound` of a node lies in the node's block or the next one, and around a
+    surface's samples that is a small share of a volume's nodes (the same distances as searching
+    them all)."""
+    width = bound * (1.0 + NODE_BLOCK_MARGIN)
+    blocks = max(1, math.ceil((axis[-1] - axis[0]) / width))
+    node_block = np.minimum(((axis - axis[0]) / width).astype(np.int64), blocks - 1)
+    point_block = np.clip(np.floor((points - axis[0]) / width).astype(np.int64), 0, blocks - 1)
     occupied = np.zeros((blocks,) * 3, dtype=bool)
     occupied[point_block[:, 2], point_block[:, 1], point_block[:, 0]] = True
     near = binary_dilation(occupied, structure=np.ones((3, 3, 3), dtype=bool))

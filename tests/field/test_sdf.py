@@ -188,6 +188,8 @@ def test_native_trilinear_read_has_grid_samples_bits(dtype, channels_last):
                                                padding_mode="border", align_corners=True).reshape(4, -1)
     assert torch.equal(native_read(grid, where), expected)
     assert torch.equal(read_trilinear(grid[:, 1:2], where), expected[1:2])
+    with pytest.raises(RuntimeError, match="empty dimension"):
+        native_read(grid[:, :, :0], where)
 
 
 def test_evaluations_without_a_graph_run_in_blocks_with_the_same_bits():

@@ -97,8 +97,11 @@ def test_node_distances_search_only_near_blocks_and_match_a_full_search():
     directions = generator.normal(size=(3000, 3))
     surface = 0.5 * directions / np.linalg.norm(directions, axis=1, keepdims=True)
     points = np.concatenate([surface, [[1.3, -1.2, 0.95]]])  # one beyond the grid's last nodes
-    for nodes, bound in ((33, 0.1), (20, 0.27), (9, 5.0)):
+    # A point 0.175 from the node at x = -0.125, whose block index rounds down a whole block.
+    rounding = np.array([[0.05, 0.0, 0.0]])
+    for cloud, nodes, bound in ((points, 33, 0.1), (points, 20, 0.27), (points, 9, 5.0),
+                                (rounding, 33, 0.17500000000000002)):
         axis = np.linspace(-1.0, 1.0, nodes)
         z, y, x = np.meshgrid(axis, axis, axis, indexing="ij")
-        full, _ = cKDTree(points).query(np.stack([x, y, z], -1).reshape(-1, 3), distance_upper_bound=bound)
-        assert np.array_equal(node_distances(points, axis, bound), full.reshape(z.shape))
+        full, _ = cKDTree(cloud).query(np.stack([x, y, z], -1).reshape(-1, 3), distance_upper_bound=bound)
+        assert np.array_equal(node_distances(cloud, axis, bound), full.reshape(z.shape))
