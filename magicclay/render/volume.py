@@ -51,10 +51,17 @@ class MeshGuidedConfig:
     """Samples around the mesh hit distance t: `intervals` equal intervals over [t − spread, t + spread].
 
     The authors' default: two intervals [t − 0.1, t] and [t, t + 0.1] (3 SDF evaluations).
+    `opaque_ends` (NeuS only) lays what a whole ray would gather outside the window on its end
+    samples: the opacity in front of it, 1 − Φ_s(f_0), on the first, and whatever light the
+    window lets through on the last, so that a covered pixel composites to full opacity as a
+    closed surface does in a full render. Without it the window alone holds 1 − Φ_s(−d)/Φ_s(d)
+    of a ray meeting the surface with SDF ±d at its ends: 0.86 head-on at the starting s ≈ 20
+    and spread 0.1, 0.63 at 60° from it, against a target's 1.
     """
 
     intervals: int = 2
     spread: float = 0.1
+    opaque_ends: bool = False
 
 
 def interval_alpha(sdf: Tensor, t: Tensor, inv_s: Tensor, method: str = NEUS) -> Tensor:
@@ -267,7 +274,28 @@ def render_mesh_guided(field: SDFField, cameras: Cameras, depth: Tensor, mask: T
                              device=origins.device, dtype=origins.dtype)
     t = (hit[:, None] + offsets).clamp_min(0.0)
     points = origins[:, None] + t[..., None] * directions[:, None]
-    per_ray, gradient = _composite_all(field, points, t, method, normal_method)
+    if config.opaque_ends:
+        per_ray, gradient = _composite_opaque_ends(field, points, t, method, normal_method)
+    else:
+        per_ray, gradient = _composite_all(field, points, t, method, normal_method)
     images = _to_images(per_ray, rows, (batch, height, width), origins)
     images["sdf_gradient"] = gradient
     return images
+
+
+def _composite_opaque_ends(field: SDFField, points: Tensor, t: Tensor, method: str,
+                           normal_method: str) -> tuple[dict[str, Tensor], Tensor]:
+    """`_composite_all` with `MeshGuidedConfig.opaque_ends`: the end samples are repeated, so that
+    the two extra zero-length intervals carry the ray's opacity in front of the window and the
+    light it lets through, each shaded by its end sample alone."""
+    if method != NEUS:
+        raise ValueError(f"opaque_ends needs the NeuS renderer, not {method!r}")
+    rays, samples = t.shape
+    sdf, rgb, gradient = field.query(points.reshape(-1, 3), method=normal_method)
+    sdf = sdf.reshape(rays, samples)
+    front = 1.0 - torch.sigmoid(sdf[:, :1] * field.inv_s)
+    window = composite_weights(interval_alpha(sdf, t, field.inv_s, method)) * (1.0 - front)
+    back = 1.0 - front - window.sum(1, keepdim=True)
+    weights = torch.cat((front, window, back), 1)
+    ends = [0] + list(range(samples)) + [samples - 1]
+    return _shade(weights, t[:, ends], rgb.reshape(rays, samples, 3)[:, ends], gradient.reshape(rays, samples, 3)[:, ends]), gradient
