@@ -186,7 +186,7 @@ def _add_edit_options(p) -> None:
     _add_threads(p)
     p.add_argument("--preset", choices=("draft", "final"),
                    help="a named schedule under --config and the flags. draft: 200 iterations at 64² with a CPU-sized "
-                        "field, a little over a minute end to end for Spot's head on one core of a 2-core CPU. final (the "
+                        "field, about a minute end to end for Spot's head on one core of a 2-core CPU. final (the "
                         "default): the paper's 10,000 iterations at 512², about 9 s an iteration on that core, so a day; "
                         "GPU costs not measured yet (docs/benchmarks.md)")
     p.add_argument("--config", type=Path, help="TOML file overriding EditConfig fields")
