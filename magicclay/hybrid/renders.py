@@ -52,7 +52,7 @@ def render_all(vertices: torch.Tensor, faces: torch.Tensor, field: SDFField, cam
         bound_radius=config.volume_bound_radius, prune_weight=DEFAULT_PRUNE_WEIGHT if config.volume_prune else None,
         max_depth=None if low is None else _stop_before(low, config.guided_spread),
     ), premultiplied=True)
-    guided = MeshGuidedConfig(intervals=config.guided_intervals, spread=config.guided_spread, opaque_ends=config.guided_opaque_ends)
+    guided = MeshGuidedConfig(intervals=config.guided_intervals, spread=config.guided_spread, normalized=config.guided_normalized)
     sdf_high = with_coverage_depth(render_mesh_guided(field, cameras, mesh["depth"].detach(), covered, guided), premultiplied=True)
     if context is not None:
         sdf_low, sdf_high = over(sdf_low, low), over(sdf_high, high)

@@ -44,6 +44,9 @@ DEFAULT_PRUNE_WEIGHT = 1e-4
 PRUNE_STRIDE = 8  # a power of two
 PRUNE_LIPSCHITZ = 2.0
 DEFAULT_SAMPLES_PER_RAY = 64
+# A normalised mesh-guided window whose weights sum to less than this fades to zero instead: a
+# ray whose window misses the SDF's surface has no normal worth amplifying.
+NORMALIZE_FLOOR = 1e-3
 
 
 @dataclass(frozen=True)
@@ -51,17 +54,16 @@ class MeshGuidedConfig:
     """Samples around the mesh hit distance t: `intervals` equal intervals over [t − spread, t + spread].
 
     The authors' default: two intervals [t − 0.1, t] and [t, t + 0.1] (3 SDF evaluations).
-    `opaque_ends` (NeuS only) lays what a whole ray would gather outside the window on its end
-    samples: the opacity in front of it, 1 − Φ_s(f_0), on the first, and whatever light the
-    window lets through on the last, so that a covered pixel composites to full opacity as a
-    closed surface does in a full render. Without it the window alone holds 1 − Φ_s(−d)/Φ_s(d)
-    of a ray meeting the surface with SDF ±d at its ends: 0.86 head-on at the starting s ≈ 20
-    and spread 0.1, 0.63 at 60° from it, against a target's 1.
+    `normalized` divides the window's weights by their sum (where it reaches NORMALIZE_FLOOR), so
+    that a covered pixel composites to full opacity, its colour and normal the window's weighted
+    mean, as a closed surface's do in a full render. Without it the window alone holds
+    1 − Φ_s(−d)/Φ_s(d) of a ray meeting the surface with SDF ±d at its ends: 0.86 head-on at the
+    starting s ≈ 20 and spread 0.1, 0.63 at 60° from it, against a target's 1.
     """
 
     intervals: int = 2
     spread: float = 0.1
-    opaque_ends: bool = False
+    normalized: bool = False
 
 
 def interval_alpha(sdf: Tensor, t: Tensor, inv_s: Tensor, method: str = NEUS) -> Tensor:
@@ -177,11 +179,13 @@ def render_volume(field: SDFField, cameras: Cameras, resolution: int | tuple[int
 
 
 def _composite_all(field: SDFField, points: Tensor, t: Tensor, method: str,
-                   normal_method: str) -> tuple[dict[str, Tensor], Tensor]:
+                   normal_method: str, normalized: bool = False) -> tuple[dict[str, Tensor], Tensor]:
     rays, samples = t.shape
     sdf, rgb, gradient = field.query(points.reshape(-1, 3), method=normal_method)
     alpha = interval_alpha(sdf.reshape(rays, samples), t, field.inv_s, method)
     weights = composite_weights(alpha)
+    if normalized:
+        weights = weights / weights.sum(1, keepdim=True).clamp_min(NORMALIZE_FLOOR)
     return _shade(weights, t, rgb.reshape(rays, samples, 3), gradient.reshape(rays, samples, 3)), gradient
 
 
@@ -274,28 +278,8 @@ def render_mesh_guided(field: SDFField, cameras: Cameras, depth: Tensor, mask: T
                              device=origins.device, dtype=origins.dtype)
     t = (hit[:, None] + offsets).clamp_min(0.0)
     points = origins[:, None] + t[..., None] * directions[:, None]
-    if config.opaque_ends:
-        per_ray, gradient = _composite_opaque_ends(field, points, t, method, normal_method)
-    else:
-        per_ray, gradient = _composite_all(field, points, t, method, normal_method)
+    per_ray, gradient = _composite_all(field, points, t, method, normal_method, config.normalized)
     images = _to_images(per_ray, rows, (batch, height, width), origins)
     images["sdf_gradient"] = gradient
     return images
 
-
-def _composite_opaque_ends(field: SDFField, points: Tensor, t: Tensor, method: str,
-                           normal_method: str) -> tuple[dict[str, Tensor], Tensor]:
-    """`_composite_all` with `MeshGuidedConfig.opaque_ends`: the end samples are repeated, so that
-    the two extra zero-length intervals carry the ray's opacity in front of the window and the
-    light it lets through, each shaded by its end sample alone."""
-    if method != NEUS:
-        raise ValueError(f"opaque_ends needs the NeuS renderer, not {method!r}")
-    rays, samples = t.shape
-    sdf, rgb, gradient = field.query(points.reshape(-1, 3), method=normal_method)
-    sdf = sdf.reshape(rays, samples)
-    front = 1.0 - torch.sigmoid(sdf[:, :1] * field.inv_s)
-    window = composite_weights(interval_alpha(sdf, t, field.inv_s, method)) * (1.0 - front)
-    back = 1.0 - front - window.sum(1, keepdim=True)
-    weights = torch.cat((front, window, back), 1)
-    ends = [0] + list(range(samples)) + [samples - 1]
-    return _shade(weights, t[:, ends], rgb.reshape(rays, samples, 3)[:, ends], gradient.reshape(rays, samples, 3)[:, ends]), gradient

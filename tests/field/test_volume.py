@@ -108,16 +108,16 @@ def test_mesh_guided_render_of_sphere(sphere_field, cameras):
     assert images["sdf_gradient"].shape == (int(mask.sum()) * 3, 3)
 
 
-@pytest.mark.parametrize("opaque_ends", [False, True])
-def test_mesh_guided_window_at_the_starting_sharpness(cameras, opaque_ends):
+@pytest.mark.parametrize("normalized", [False, True])
+def test_mesh_guided_window_at_the_starting_sharpness(cameras, normalized):
     # At θ₀ = 0.3 (s ≈ 20) the window of ±0.1 holds a fraction of each ray's opacity; with its
-    # ends laid on, every covered pixel is opaque and its normal unit, as in a full render.
+    # weights normalised, every covered pixel is opaque and its normal unit, as in a full render.
     field = SDFField(TINY_GRID, bias=SphereSDF(SPHERE_RADIUS))
     depth, mask = _sphere_hits(cameras)
     with torch.no_grad():
-        images = render_mesh_guided(field, cameras, depth, mask, MeshGuidedConfig(4, 0.1, opaque_ends))
+        images = render_mesh_guided(field, cameras, depth, mask, MeshGuidedConfig(4, 0.1, normalized))
     opacity, normal = images["opacity"][mask][:, 0], images["normal"][mask].norm(dim=-1)
-    if opaque_ends:
+    if normalized:
         assert torch.allclose(opacity, torch.ones_like(opacity), atol=1e-5)
         assert normal.min() > 0.97
     else:
@@ -129,27 +129,28 @@ def test_reference_loss_on_the_mesh_guided_render_barely_rewards_growth(cameras)
     # Reference guidance compares this render with the target's raster (opacity 1, unit normals)
     # on the pixels the mesh covers. With the window alone, a sphere 2% larger than the target
     # scores far better than the target itself, so the guidance grows the SDF past the mesh;
-    # with the ends laid on, what is left (the window's mean of normals along the ray) is a
-    # two-hundredth of that (measured: 28.4 against 0.13).
+    # normalised, growing gains nothing (measured: 28.4 against −0.03).
     depth, mask = _sphere_hits(cameras)
     origins, directions = cameras.rays(RESOLUTION, RESOLUTION)
     target_normal = torch.nn.functional.normalize(origins + depth[..., None] * directions, dim=-1) * mask[..., None]
 
-    def loss(radius, opaque_ends):
+    def loss(radius, normalized):
         field = SDFField(TINY_GRID, bias=SphereSDF(radius))
         with torch.no_grad():
-            images = render_mesh_guided(field, cameras, depth, mask, MeshGuidedConfig(4, 0.1, opaque_ends))
+            images = render_mesh_guided(field, cameras, depth, mask, MeshGuidedConfig(4, 0.1, normalized))
         return float((images["opacity"][..., 0] - mask.float()).square().sum() + (images["normal"] - target_normal).square().sum())
 
-    gain = {ends: loss(SPHERE_RADIUS, ends) - loss(1.02 * SPHERE_RADIUS, ends) for ends in (False, True)}
+    gain = {n: loss(SPHERE_RADIUS, n) - loss(1.02 * SPHERE_RADIUS, n) for n in (False, True)}
     assert gain[False] > 10.0
     assert abs(gain[True]) < 0.02 * gain[False]
 
 
-def test_opaque_ends_need_neus(sphere_field, cameras):
-    depth, mask = _sphere_hits(cameras, 8)
-    with pytest.raises(ValueError, match="NeuS"):
-        render_mesh_guided(sphere_field, cameras, depth, mask, MeshGuidedConfig(2, 0.1, True), method=VOLSDF)
+def test_normalized_window_passes_gradients_to_the_field(sphere_field, cameras):
+    depth, mask = _sphere_hits(cameras, 16)
+    images = render_mesh_guided(sphere_field, cameras, depth, mask, MeshGuidedConfig(4, 0.1, normalized=True))
+    loss = images["normal"].sum() + images["rgb"].mean()
+    grads = torch.autograd.grad(loss, [sphere_field.neus_theta, sphere_field.residual.encoding.table])
+    assert all(torch.isfinite(g).all() and g.abs().sum() > 0 for g in grads)
 
 
 def test_neus_alpha_of_a_step_through_the_surface():
