@@ -63,7 +63,7 @@ class RenderConfig:
     guided_intervals: int = 4  # intervals over [t-spread, t+spread] around each mesh hit (authors: 2; thin parts need 4)
     guided_spread: float = 0.1
     # MeshGuidedConfig.normalized. Off: on an identity reference edit of a sphere's cap it took
-    # the growth from 0.0025 of the radius to 0.0002, but CesiumMan's head grew nearly as much
+    # the growth from 0.0025 of the radius to −0.0002, but CesiumMan's head grew nearly as much
     # (0.0087 against 0.0096) and its seam ridge rose from 5.7° to 12.1° (docs/experiments.md).
     guided_normalized: bool = False
     batch: int = 2  # cameras per iteration (4 needs ~56 GB on a GPU)

@@ -282,4 +282,3 @@ def render_mesh_guided(field: SDFField, cameras: Cameras, depth: Tensor, mask: T
     images = _to_images(per_ray, rows, (batch, height, width), origins)
     images["sdf_gradient"] = gradient
     return images
-
