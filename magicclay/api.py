@@ -60,7 +60,8 @@ def list_history(stage: str | Path) -> list[dict]:
 def revert_edits(stage: str | Path, *, keep: int | None = None, delete: bool = False) -> tuple[int, int]:
     """Drops the edits of the stage at `stage` numbered above `keep` (None: the strongest one) from
     its sublayers, their files too when `delete`; (edits removed, edits left)."""
-    root = open_stage(stage).GetRootLayer()
+    opened = open_stage(stage)  # its layers live only as long as a stage holds them
+    root = opened.GetRootLayer()
     records = list_edits(root)
     if not records:
         raise InputError(f"{stage}: no edits to revert")

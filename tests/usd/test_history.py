@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 
 import numpy as np
 from pxr import Usd, UsdGeom
@@ -62,6 +64,18 @@ def test_two_edits_history_revert_and_mute(tmp_path, capsys):
     assert not first.layer_path.exists()
     third = _edit(stage_path, prim, "again", 3)
     assert third.number == 3, "a reverted number is never reused"
+
+
+def test_revert_in_a_fresh_process(tmp_path):
+    """Nothing else holds the stage's layers open there, as in a shell (in-process tests keep
+    them alive through their own stages, which once hid an expired root layer)."""
+    stage_path, prim = spot_stage(tmp_path)
+    original = _points(stage_path, prim)
+    _edit(stage_path, prim, "horn", 1)
+    done = subprocess.run([sys.executable, "-m", "magicclay.cli", "revert", str(stage_path), "--last"],
+                          capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    assert _points(stage_path, prim).tobytes() == original.tobytes()
 
 
 def test_an_unreadable_edit_layer_can_still_be_listed_and_reverted(tmp_path, capsys):
