@@ -105,7 +105,7 @@ def _add_revert(sub) -> None:
     which = p.add_mutually_exclusive_group(required=True)
     which.add_argument("--last", action="store_true", help="undo the strongest edit")
     which.add_argument("--to", type=int, metavar="N", help="keep edits 1..N")
-    p.add_argument("--delete", action="store_true", help="also delete the removed layer files")
+    p.add_argument("--delete", action="store_true", help="also delete the removed edits' files: layer, report and texture tiles")
     p.set_defaults(run=_run_revert)
 
 

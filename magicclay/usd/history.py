@@ -264,7 +264,8 @@ def copy_stage_metadata(stage: Usd.Stage, layer: Sdf.Layer) -> None:
 
 
 def revert(root_layer_path: Path, keep: int, delete: bool = False) -> list[EditRecord]:
-    """Drop every edit numbered above `keep` from the sublayers (files kept unless `delete`)."""
+    """Drop every edit numbered above `keep` from the sublayers (files kept unless `delete`:
+    then each edit's layer, report and texture tiles, `edit_files`)."""
     root = Sdf.Layer.FindOrOpen(str(root_layer_path))
     if root is None:
         raise InputError(f"{root_layer_path}: cannot open the root layer")
@@ -277,8 +278,16 @@ def revert(root_layer_path: Path, keep: int, delete: bool = False) -> list[EditR
     root.Reload(force=True)
     if delete:
         for record in removed:
-            Path(record.layer_path).unlink(missing_ok=True)
+            for path in edit_files(record):
+                path.unlink(missing_ok=True)
     return removed
+
+
+def edit_files(record: EditRecord) -> list[Path]:
+    """What an edit wrote beside its layer, the layer included: the files named `<edit_id>.*`
+    in the layer's folder (the report `.json`, the UDIM tiles `.<tile>.png`)."""
+    layer = Path(record.layer_path)
+    return [layer, *(path for path in layer.parent.glob(f"{record.edit_id}.*") if path != layer)]
 
 
 def mute_edit(stage: Usd.Stage, record: EditRecord, muted: bool = True) -> None:

@@ -59,9 +59,11 @@ def test_two_edits_history_revert_and_mute(tmp_path, capsys):
     assert _points(stage_path, prim).tobytes() == after_first.tobytes()
     assert second.layer_path.exists()
 
+    first.layer_path.with_suffix(".json").write_text("{}")
+    first.layer_path.with_suffix(".1002.png").write_bytes(b"")
     assert main(["revert", str(stage_path), "--to", "0", "--delete"]) == 0
     assert _points(stage_path, prim).tobytes() == original.tobytes()
-    assert not first.layer_path.exists()
+    assert not list(first.layer_path.parent.glob(f"{first.edit_id}.*")), "its report and tiles go with the layer"
     third = _edit(stage_path, prim, "again", 3)
     assert third.number == 3, "a reverted number is never reused"
 
