@@ -173,6 +173,17 @@ class LossConfig:
     # authors' code only pulls the SDF. Without this term the mesh follows the SDF's silhouette
     # only through normals and ROAR, which is slow when the shape moves far.
     opacity_mesh_from_sdf: float = 1.0
+    # Each editable vertex pulled, in 3D, onto the level set of the SDF that passed through it
+    # when the mesh began to move (magicclay.hybrid.loop.START_LEVEL): the mesh follows what the
+    # SDF changes, not the start SDF's own fit error. A smooth field rounds the crease an earlier
+    # edit left along the selection border, and following that rounding sharpened the crease by
+    # 20° in CesiumMan's second edit; with this pull both draft edits land (docs/experiments.md).
+    # Weight 10: at 100 the demo's seam ridge doubled (7.2°), at 30 its border band creased.
+    # 0 is the authors' loop, where only the renders tie the mesh to the SDF. Applied to a fine
+    # input only: not to a coarse one, which keeps its facets by the ROAR holds (at weight 10
+    # RiggedSimple's cylinder crumpled into 33 charts), nor to a subdivision cage, whose
+    # vertices are not on its surface.
+    level_mesh_from_sdf: float = 10.0
     opacity_bce: float = 0.1
     normal_orientation: float = 0.1
 

@@ -98,9 +98,12 @@ class _State:
         return self.system
 
 
-# The loop's own vertex column: each vertex's position at iteration 0 (what still vertices are
-# judged against, and where the Laplacian term's target comes from).
+# The loop's own vertex columns: each vertex's position at iteration 0 (what still vertices are
+# judged against, and where the Laplacian term's target comes from), and the SDF's value there
+# when the mesh began to move (the level set `loss.level_mesh_from_sdf` holds it on; a vertex a
+# remeshing adds gets its parents' blend, like any float column).
 START_POSITION = "_start_position"
+START_LEVEL = "_start_level"
 
 
 def resolve_device(name: str) -> torch.device:
@@ -416,6 +419,8 @@ def _step(state: _State, guidance, config: EditConfig, pool: tuple[torch.Tensor,
         vertices = state.cage.surface(moved)
         smoothed = (moved, state.cage.edges, ~state.cage.mesh.frozen, None)
     else:
+        if mesh_step > 0 and follows_levels(config, roar) and START_LEVEL not in state.mesh.vertex_attrs:
+            state.mesh = with_start_levels(state.mesh, state.field)
         moved = vertices = state.mesh.vertices.detach().requires_grad_(mesh_step > 0)
         smoothed = (vertices, state.mesh_edges(), ~state.mesh.frozen, laplacian_target(state.mesh, roar, state.mesh_edges()))
     texture = look.on(state.mesh) if look is not None else None
@@ -448,6 +453,31 @@ def _step(state: _State, guidance, config: EditConfig, pool: tuple[torch.Tensor,
         phase="guided" if guided else "warmup",
         remeshed=remeshed,
     )
+
+
+def follows_levels(config: EditConfig, roar: RoarConfig) -> bool:
+    """Whether the run's mesh is pulled onto its start levels (`loss.level_mesh_from_sdf`): on a
+    fine input only. A coarse one (`run_roar_config`) keeps its facets by the ROAR holds, and
+    following the SDF's levels, which round those facets, crumpled RiggedSimple's cylinder."""
+    return config.loss.level_mesh_from_sdf > 0 and roar.still_length <= 0
+
+
+def with_start_levels(mesh: SurfaceMesh, field_: SDFField) -> SurfaceMesh:
+    """`mesh` with its START_LEVEL column: the field's value at each vertex's start position."""
+    with torch.no_grad():
+        level = field_.sdf(mesh.vertex_attrs[START_POSITION]).reshape(-1)
+    return replace(mesh, vertex_attrs={**mesh.vertex_attrs, START_LEVEL: level})
+
+
+def level_offsets(mesh: SurfaceMesh, vertices: torch.Tensor, field_: SDFField) -> torch.Tensor:
+    """(E,) how far each editable vertex of `vertices` (V, 3) lies off the level set of its
+    START_LEVEL, to first order. The field is linearised at the vertices (same value and
+    gradient), so the term's gradient reaches the mesh only: the SDF answers to the guidance and
+    the kept surface, and must not be pulled back toward the mesh by it."""
+    editable = ~mesh.frozen
+    points = vertices[editable]
+    sdf, gradient = _sdf_fn(field_)(points)
+    return sdf.reshape(-1) + (gradient * (points - points.detach())).sum(dim=1) - mesh.vertex_attrs[START_LEVEL][editable]
 
 
 def laplacian_target(mesh: SurfaceMesh, roar: RoarConfig, edges: torch.Tensor) -> torch.Tensor | None:
@@ -525,6 +555,8 @@ def _loss_terms(state, renders: RenderSet, smoothed, cameras, guidance, config: 
         "eikonal": (w.eikonal, losses.eikonal(_eikonal_gradients(renders))),
         "laplacian": (w.laplacian, losses.laplacian(*smoothed)),
     }
+    if START_LEVEL in state.mesh.vertex_attrs:  # from the first mesh step of a run that follows levels
+        terms["level_mesh"] = (w.level_mesh_from_sdf, level_offsets(state.mesh, smoothed[0], state.field).square().mean())
     points, weights = pool
     if len(points):
         pick = torch.randint(len(points), (min(FREEZE_POINTS_PER_STEP, len(points)),), generator=state.generator, device=points.device)
@@ -633,8 +665,10 @@ def input_region_edges(start: SurfaceMesh) -> tuple[torch.Tensor, torch.Tensor, 
 
 
 def _plain(mesh: SurfaceMesh) -> SurfaceMesh:
-    """`mesh` without the optimisation's own columns (the mesh step's moments, START_POSITION)."""
-    return strip_state(replace(mesh, vertex_attrs={k: v for k, v in mesh.vertex_attrs.items() if k != START_POSITION}))
+    """`mesh` without the optimisation's own columns (the mesh step's moments, START_POSITION,
+    START_LEVEL)."""
+    own = (START_POSITION, START_LEVEL)
+    return strip_state(replace(mesh, vertex_attrs={k: v for k, v in mesh.vertex_attrs.items() if k not in own}))
 
 
 def _finished_mesh(state: _State, plan: EditPlan, config: EditConfig) -> SurfaceMesh:

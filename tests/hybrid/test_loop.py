@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 
 import signal
+from dataclasses import replace
 
 import pytest
 import torch
@@ -301,3 +302,40 @@ def test_a_held_round_leaves_still_vertices_no_pull_where_their_neighbours_chang
     degree = lambda e, n: torch.bincount(e.reshape(-1), minlength=n)
     changed = still & (source >= 0) & (degree(edges, out.num_vertices) != degree(before, mesh.num_vertices)[source.clamp(min=0)])
     assert bool(changed.any()), "the round changed the neighbours of some still vertex"
+
+
+def test_the_mesh_follows_what_the_sdf_changes_not_its_fit_error():
+    """Each editable vertex is pulled onto the level set that passed through it when the mesh
+    began to move: nothing pulls at the start, whatever the SDF's value there, and when the SDF
+    grows by d every vertex is pulled out by d, through the mesh only."""
+    from magicclay.field.sdf import SDFField, SphereSDF
+    from magicclay.hybrid.loop import START_LEVEL, START_POSITION, level_offsets, with_start_levels
+    from tests.field.test_volume import TINY_GRID
+
+    mesh = cap_input().mesh
+    mesh = replace(mesh, vertex_attrs={**mesh.vertex_attrs, START_POSITION: mesh.vertices.clone()})
+    field = SDFField(TINY_GRID, bias=SphereSDF(0.49))
+    mesh = with_start_levels(mesh, field)
+    assert float(mesh.vertex_attrs[START_LEVEL][~mesh.frozen].mean()) > 0.005, "the start SDF misses the mesh"
+    vertices = mesh.vertices.clone().requires_grad_(True)
+    assert float(level_offsets(mesh, vertices, field).detach().abs().max()) < 1e-6
+    field.bias = SphereSDF(0.51)
+    offsets = level_offsets(mesh, vertices, field)
+    assert torch.allclose(offsets, torch.full_like(offsets, -0.02), atol=1e-5)
+    offsets.square().mean().backward()
+    outward = (-vertices.grad * torch.nn.functional.normalize(mesh.vertices, dim=1)).sum(dim=1)
+    assert bool((outward[~mesh.frozen] > 0).all()) and not vertices.grad[mesh.frozen].any()
+    assert all(p.grad is None for p in field.parameters()), "the SDF is not pulled toward the mesh"
+
+
+def test_only_a_fine_input_follows_the_start_levels():
+    """The loop records the start levels at its first mesh step and pulls toward them on a fine
+    input; a coarse one keeps its facets by the ROAR holds instead. The written mesh carries
+    neither of the loop's own columns."""
+    from magicclay.hybrid.loop import START_LEVEL, START_POSITION
+
+    for still_min_edge, follows in ((10.0, True), (0.0, False)):
+        history = LossHistory()
+        result = run(cap_input(), _reference_guidance(), tiny_config(roar={"still_min_edge": still_min_edge}), [history])
+        assert ("level_mesh" in history.terms) == follows
+        assert START_LEVEL not in result.mesh.vertex_attrs and START_POSITION not in result.mesh.vertex_attrs
