@@ -177,13 +177,15 @@ class LossConfig:
     # when the mesh began to move (magicclay.hybrid.loop.START_LEVEL): the mesh follows what the
     # SDF changes, not the start SDF's own fit error. A smooth field rounds the crease an earlier
     # edit left along the selection border, and following that rounding sharpened the crease by
-    # 20° in CesiumMan's second edit; with this pull both draft edits land (docs/experiments.md).
-    # Weight 10: at 100 the demo's seam ridge doubled (7.2°), at 30 its border band creased.
-    # 0 is the authors' loop, where only the renders tie the mesh to the SDF. Applied to a fine
+    # 20° in CesiumMan's second edit; at weight 10 both draft edits land (docs/experiments.md).
+    # Off (0, the authors' loop, where only the renders tie the mesh to the SDF) until it passes
+    # the demo's quality matrix: at 10 CesiumMan's two edits land, but the demo at 200
+    # iterations at 128² creased its border band (4.2% unexcused against the 2% bound); at 100
+    # the demo's seam ridge doubled (7.2° at 64²), at 30 its band creased. Applied to a fine
     # input only: not to a coarse one, which keeps its facets by the ROAR holds (at weight 10
     # RiggedSimple's cylinder crumpled into 33 charts), nor to a subdivision cage, whose
     # vertices are not on its surface.
-    level_mesh_from_sdf: float = 10.0
+    level_mesh_from_sdf: float = 0.0
     opacity_bce: float = 0.1
     normal_orientation: float = 0.1
 

@@ -329,13 +329,15 @@ def test_the_mesh_follows_what_the_sdf_changes_not_its_fit_error():
 
 
 def test_only_a_fine_input_follows_the_start_levels():
-    """The loop records the start levels at its first mesh step and pulls toward them on a fine
-    input; a coarse one keeps its facets by the ROAR holds instead. The written mesh carries
-    neither of the loop's own columns."""
+    """With `loss.level_mesh_from_sdf` set (it is off by default), the loop records the start
+    levels at its first mesh step and pulls toward them on a fine input; a coarse one keeps its
+    facets by the ROAR holds instead. The written mesh carries neither of the loop's own
+    columns."""
     from magicclay.hybrid.loop import START_LEVEL, START_POSITION
 
-    for still_min_edge, follows in ((10.0, True), (0.0, False)):
+    for weight, still_min_edge, follows in ((10.0, 10.0, True), (10.0, 0.0, False), (0.0, 10.0, False)):
         history = LossHistory()
-        result = run(cap_input(), _reference_guidance(), tiny_config(roar={"still_min_edge": still_min_edge}), [history])
+        config = tiny_config(roar={"still_min_edge": still_min_edge}, loss={"level_mesh_from_sdf": weight})
+        result = run(cap_input(), _reference_guidance(), config, [history])
         assert ("level_mesh" in history.terms) == follows
         assert START_LEVEL not in result.mesh.vertex_attrs and START_POSITION not in result.mesh.vertex_attrs
