@@ -107,7 +107,8 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--jobs", type=int, default=2)
-    parser.add_argument("--only", nargs="*", choices=run_names(), help="a subset of the runs")
+    parser.add_argument("--only", nargs="+", action="extend", choices=run_names(),
+                        help="a subset of the runs (repeatable: each adds to the last)")
     args = parser.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     names = args.only or run_names()
