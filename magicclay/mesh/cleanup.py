@@ -21,8 +21,11 @@ from magicclay.mesh.surface import SurfaceMesh
 
 # Share of the way to the neighbours' mean a vertex moves per round.
 CLEANUP_STEP = 0.5
-# Crease refinement stops at edges this share of the region's median edge.
-CREASE_MIN_EDGE_SHARE = 0.25
+# Crease refinement stops at edges this share of the region's median edge. At 0.25 the demo at
+# 200 iterations at 128², whose remesher refines the horn's collar to a quarter of the head's
+# edges and below, kept 2.08% of its border band past 30° (the gate's bound is 2%), and more
+# rounds split nothing more; at 0.06 it keeps 1.87% (docs/experiments.md).
+CREASE_MIN_EDGE_SHARE = 0.06
 # A crease split whose four faces would have a corner below this (or below their parents'
 # smallest, where that is lower) is not made: it would trade the crease for slivers.
 CREASE_SPLIT_MIN_ANGLE_DEG = 20.0
