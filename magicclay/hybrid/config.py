@@ -179,9 +179,10 @@ class LossConfig:
     # edit left along the selection border, and following that rounding sharpened the crease by
     # 20° in CesiumMan's second edit; at weight 10 both draft edits land (docs/experiments.md).
     # Off (0, the authors' loop, where only the renders tie the mesh to the SDF) until it passes
-    # the demo's quality matrix: at 10 CesiumMan's two edits land, but the demo at 200
-    # iterations at 128² creased its border band (4.2% unexcused against the 2% bound); at 100
-    # the demo's seam ridge doubled (7.2° at 64²), at 30 its band creased. Applied to a fine
+    # the demo's quality matrix: at 10, with the crease refinement's earlier floor (a quarter of
+    # the median edge), the demo at 200 iterations at 128² creased its border band (4.2%
+    # unexcused against the 2% bound); at 100 the demo's seam ridge doubled (7.2° at 64²), at 30
+    # its band creased. Not yet measured with today's floor (mesh.cleanup). Applied to a fine
     # input only: not to a coarse one, which keeps its facets by the ROAR holds (at weight 10
     # RiggedSimple's cylinder crumpled into 33 charts), nor to a subdivision cage, whose
     # vertices are not on its surface.
